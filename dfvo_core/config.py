@@ -1,0 +1,249 @@
+"""One typed configuration tree whose defaults are the paper's reference model.
+
+Defaults follow ``options/examples/default_configuration.yml`` of the reference implementation
+(dfvo-reference.md §1.12) except where a field's description says it improves on it (one MAGSAC run
+with the full K instead of five RANSAC runs with fx only, a closed-form scale consensus instead of
+sklearn's RANSAC, correct grid cells). ``DfvoConfig.reference()`` restores the reference-style values
+that matter for speed and robustness, for side-by-side benchmarks.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from dfvo_core.errors import ConfigError
+
+__all__ = [
+    "DepthConfig",
+    "DfvoConfig",
+    "EssentialConfig",
+    "EssentialMethod",
+    "GricSigma",
+    "HomographyMethod",
+    "ImageConfig",
+    "KeypointConfig",
+    "PnPConfig",
+    "ScaleConfig",
+    "ScaleMethod",
+    "SelectionMethod",
+    "TrackingConfig",
+    "TrackingMode",
+    "ValidityMethod",
+]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+Crop = tuple[tuple[float, float], tuple[float, float]]
+
+
+class ImageConfig(_Frozen):
+    """Working resolution. ``height=None`` keeps the input's aspect ratio, rounded to a multiple of 32
+    (KITTI 1226x370 → 640x192, TUM 640x480 → 640x480)."""
+
+    width: int = Field(640, ge=32, le=4096)
+    height: int | None = Field(None, ge=32, le=4096)
+
+    def working_size(self, native_width: int, native_height: int) -> tuple[int, int]:
+        if self.height is not None:
+            return self.width, self.height
+        h = max(32, round(self.width * native_height / native_width / 32) * 32)
+        return self.width, h
+
+
+class DepthConfig(_Frozen):
+    """Validity of depth maps used for scale recovery and PnP (reference ``depth`` and ``crop``)."""
+
+    min_depth_m: float = Field(0.0, ge=0.0)
+    max_depth_m: float = Field(50.0, gt=0.0)
+    crop: Crop = Field(
+        ((0.3, 1.0), (0.0, 1.0)),
+        description="(rows, cols) fractions of the image whose depth is used; the reference drops the top 30 %",
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> DepthConfig:
+        if self.min_depth_m >= self.max_depth_m:
+            raise ValueError("min_depth_m must be below max_depth_m")
+        for lo, hi in self.crop:
+            if not 0.0 <= lo < hi <= 1.0:
+                raise ValueError("crop fractions must satisfy 0 <= lo < hi <= 1")
+        return self
+
+
+class SelectionMethod(StrEnum):
+    LOCAL_BEST_N = "local_best_n"
+    GLOBAL_BEST_N = "global_best_n"
+    UNIFORM = "uniform"
+
+
+class KeypointConfig(_Frozen):
+    """Correspondence selection from dense forward/backward flow (dfvo-reference.md §1.4)."""
+
+    method: SelectionMethod = SelectionMethod.LOCAL_BEST_N
+    num_points: int = Field(2000, ge=8)
+    grid_rows: int = Field(10, ge=1)
+    grid_cols: int = Field(10, ge=1)
+    fb_threshold_px: float = Field(0.1, gt=0.0, description="max forward-backward inconsistency")
+    min_valid_ratio: float = Field(0.1, ge=0.0, le=1.0, description="of num_points, else the frame fails")
+    min_cell_ratio: float = Field(0.1, ge=0.0, le=1.0, description="of grid cells with a point, else fail")
+
+
+class EssentialMethod(StrEnum):
+    MAGSAC = "magsac"
+    RANSAC = "ransac"
+
+
+class ValidityMethod(StrEnum):
+    GRIC = "gric"
+    FLOW = "flow"
+    NONE = "none"
+
+
+class HomographyMethod(StrEnum):
+    RHO = "rho"
+    RANSAC = "ransac"
+
+
+class GricSigma(StrEnum):
+    FIXED = "fixed"
+    AUTO = "auto"
+    AUTO_WITHOUT_DEPTH = "auto_without_depth"
+
+
+class EssentialConfig(_Frozen):
+    """Essential-matrix tracker (dfvo-reference.md §1.5)."""
+
+    method: EssentialMethod = Field(
+        EssentialMethod.MAGSAC, description="MAGSAC++ (ours, one run) or the reference's plain RANSAC"
+    )
+    threshold_px: float = Field(0.2, gt=0.0)
+    confidence: float = Field(0.999, gt=0.0, lt=1.0)
+    max_iterations: int = Field(1000, ge=1)
+    repeat: int = Field(1, ge=1, description="independent runs; the reference uses 5")
+    validity: ValidityMethod = ValidityMethod.GRIC
+    gric_sigma_px: float = Field(0.8, gt=0.0, description="GRIC noise σ (the reference's fixed value), or its cap")
+    gric_sigma: GricSigma = Field(
+        GricSigma.AUTO_WITHOUT_DEPTH,
+        description="fixed σ, σ estimated from the E residuals, or estimated only when PnP has no depth (ours)",
+    )
+    gric_sigma_min_px: float = Field(0.1, gt=0.0)
+    homography_threshold_px: float = Field(1.0, gt=0.0)
+    homography_method: HomographyMethod = Field(
+        HomographyMethod.RHO, description="robust H fit for GRIC: RHO (ours, ~5x faster) or RANSAC"
+    )
+    flow_threshold_px: float = Field(5.0, ge=0.0, description="mean flow needed with validity=flow")
+    min_cheirality_ratio: float = Field(0.1, ge=0.0, le=1.0)
+
+
+class ScaleMethod(StrEnum):
+    CONSENSUS = "consensus"
+    RANSAC = "ransac"
+
+
+class ScaleConfig(_Frozen):
+    """Scale from triangulated vs. current-frame depth (dfvo-reference.md §1.6a)."""
+
+    method: ScaleMethod = Field(
+        ScaleMethod.CONSENSUS, description="deterministic closed-form consensus, or sklearn-style RANSAC"
+    )
+    ratio_threshold: float = Field(0.1, gt=0.0, lt=1.0, description="inlier if |1 − s·z_tri/z_depth| < this")
+    min_points: int = Field(10, ge=3)
+    ransac_trials: int = Field(100, ge=1)
+
+
+class PnPConfig(_Frozen):
+    """PnP on the reference frame's depth (dfvo-reference.md §1.7)."""
+
+    iterations: int = Field(100, ge=1)
+    reprojection_px: float = Field(1.0, gt=0.0)
+    confidence: float = Field(0.99, gt=0.0, lt=1.0)
+    repeat: int = Field(1, ge=1, description="independent runs; the reference uses 5")
+    min_points: int = Field(6, ge=4)
+    min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="else PnP counts as failed")
+    refine: bool = Field(True, description="Levenberg–Marquardt refinement on the inliers (ours)")
+
+
+class TrackingMode(StrEnum):
+    HYBRID = "hybrid"
+    ESSENTIAL = "essential"
+    PNP = "pnp"
+
+
+class TrackingConfig(_Frozen):
+    """Decision logic between trackers (dfvo-reference.md §1.9) and our additions."""
+
+    mode: TrackingMode = TrackingMode.HYBRID
+    no_motion_flow_px: float = Field(
+        0.25, ge=0.0, description="median flow below this is reported as no motion (0 disables; ours)"
+    )
+    rotation_fallback: bool = Field(
+        True, description="fit a pure rotation when E is rejected and PnP has no depth (ours)"
+    )
+
+
+class DfvoConfig(_Frozen):
+    image: ImageConfig = ImageConfig()
+    depth: DepthConfig = DepthConfig()
+    keypoints: KeypointConfig = KeypointConfig()
+    essential: EssentialConfig = EssentialConfig()
+    scale: ScaleConfig = ScaleConfig()
+    pnp: PnPConfig = PnPConfig()
+    tracking: TrackingConfig = TrackingConfig()
+    seed: int = 4869
+
+    @classmethod
+    def reference(cls) -> DfvoConfig:
+        """The reference implementation's behaviour where it differs from our defaults."""
+        return cls(
+            essential=EssentialConfig(
+                method=EssentialMethod.RANSAC, repeat=5, confidence=0.99, gric_sigma=GricSigma.FIXED,
+                homography_method=HomographyMethod.RANSAC,
+            ),
+            scale=ScaleConfig(method=ScaleMethod.RANSAC),
+            pnp=PnPConfig(repeat=5, refine=False, min_inlier_ratio=0.0),
+            tracking=TrackingConfig(no_motion_flow_px=0.0, rotation_fallback=False),
+        )
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DfvoConfig:
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(f"invalid configuration: {exc}") from exc
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> DfvoConfig:
+        """Load a ``.toml`` or ``.json`` file holding any subset of the tree."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read config {path}: {exc}") from exc
+        try:
+            data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"cannot parse config {path}: {exc}") from exc
+        return cls.from_dict(data)
+
+    def merged(self, overrides: dict[str, Any]) -> DfvoConfig:
+        """A copy with a nested dict of overrides applied key by key."""
+        return DfvoConfig.from_dict(_deep_merge(self.model_dump(mode="json"), overrides))
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out

@@ -1,0 +1,162 @@
+"""Rotation and translation direction from the essential matrix (dfvo-reference.md §1.5).
+
+One MAGSAC++ run with the full camera matrix by default (the reference runs plain RANSAC five times
+with fx only), GRIC against a homography, and a vectorised cheirality test over the inliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.config import EssentialConfig, EssentialMethod, GricSigma, HomographyMethod, ValidityMethod
+from dfvo_core.model_selection import (
+    fundamental_from_essential,
+    gric,
+    homography_sampson_sq,
+    sampson_sq,
+)
+from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views
+from dfvo_core.types import Correspondences
+
+__all__ = ["EssentialResult", "pose_from_essential"]
+
+F64 = NDArray[np.float64]
+
+_METHODS = {EssentialMethod.MAGSAC: cv2.USAC_MAGSAC, EssentialMethod.RANSAC: cv2.RANSAC}
+_H_METHODS = {HomographyMethod.RHO: cv2.RHO, HomographyMethod.RANSAC: cv2.RANSAC}
+
+
+@dataclass(frozen=True)
+class EssentialResult:
+    """``R_ref_cur`` (3,3) and unit ``t_ref_cur`` (3,), or ``failure`` set and both None."""
+
+    R_ref_cur: F64 | None
+    t_ref_cur: F64 | None
+    inlier_mask_n: NDArray[np.bool_]  # E inliers in front of both cameras
+    num_inliers: int
+    num_cheirality: int
+    gric_e: float | None
+    gric_h: float | None
+    failure: str | None
+
+
+def _find_essential(kp_cur: F64, kp_ref: F64, K: F64, config: EssentialConfig) -> tuple[F64, NDArray[np.bool_]] | None:
+    E, mask = cv2.findEssentialMat(
+        kp_cur, kp_ref, K, method=_METHODS[config.method], prob=config.confidence,
+        threshold=config.threshold_px, maxIters=config.max_iterations,
+    )
+    if E is None or E.shape[0] < 3 or mask is None:
+        return None
+    return E[:3].astype(np.float64), mask.ravel().astype(bool)
+
+
+def gric_sigma_px(e_sq: F64, config: EssentialConfig, has_depth_fallback: bool) -> float:
+    """Noise level σ for GRIC: the reference's fixed 0.8 px, or a robust estimate from the E residuals.
+
+    Torr's GRIC assumes σ is known. With accurate flow (σ ≈ 0.05 px at 640x192) a fixed 0.8 px makes a
+    homography win on clearly translating frames. When PnP on metric depth can take over, that caution
+    pays (measured on TUM fr1/xyz: small-baseline E is worse than PnP), so by default σ is estimated,
+    ``1.4826·median|e|`` clipped to ``[gric_sigma_min_px, gric_sigma_px]``, only when there is no depth.
+    """
+    mode = config.gric_sigma
+    if mode is GricSigma.FIXED or (mode is GricSigma.AUTO_WITHOUT_DEPTH and has_depth_fallback):
+        return config.gric_sigma_px
+    sigma = 1.4826 * float(np.sqrt(np.median(e_sq)))
+    return float(np.clip(sigma, config.gric_sigma_min_px, config.gric_sigma_px))
+
+
+def _gric_scores(
+    E: F64, H: F64 | None, corr: Correspondences, K: F64, config: EssentialConfig, has_depth_fallback: bool
+) -> tuple[float, float]:
+    e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
+    sigma = gric_sigma_px(e_sq, config, has_depth_fallback)
+    gric_e = gric(e_sq, sigma, d=3, k=5)
+    if H is None:
+        return gric_e, float("inf")
+    h_sq = homography_sampson_sq(H, corr.kp_cur_n2, corr.kp_ref_n2)
+    return gric_e, gric(h_sq, sigma, d=2, k=8)
+
+
+def _decompose_with_cheirality(
+    E: F64, corr: Correspondences, inliers: NDArray[np.bool_], K: F64
+) -> tuple[F64, F64, NDArray[np.bool_]]:
+    """Pick the (R, t) of the four decompositions with the most points in front of both cameras.
+
+    Unlike ``recoverPose`` no distance cap is applied: on small baselines almost every point is
+    beyond OpenCV's 50 baselines, yet the wrong rotation of the twisted pair still puts nearly all of
+    them behind a camera, and for the sign of t the far points' random signs cancel out.
+    """
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
+    f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
+    best: tuple[F64, F64, NDArray[np.bool_]] | None = None
+    for R in (R1, R2):
+        for sign in (1.0, -1.0):
+            tt = sign * t.ravel()
+            z_ref, z_cur = depths_from_two_views(f_ref, f_cur, R, tt)
+            good = inliers & (z_ref > 0) & (z_cur > 0)
+            if best is None or good.sum() > best[2].sum():
+                best = (R.astype(np.float64), tt.astype(np.float64), good)
+    assert best is not None
+    return best
+
+
+def pose_from_essential(
+    corr: Correspondences, K: F64, config: EssentialConfig, rng: np.random.Generator, has_depth_fallback: bool = False
+) -> EssentialResult:
+    """Estimate ``T_ref_cur`` up to scale. ``rng`` shuffles the points between repeated runs;
+    ``has_depth_fallback`` says whether PnP on metric depth could take over (it sets GRIC's σ)."""
+    n = len(corr)
+    none_mask = np.zeros(n, dtype=bool)
+
+    def fail(reason: str, inl: int = 0, chei: int = 0, ge: float | None = None, gh: float | None = None) -> EssentialResult:
+        return EssentialResult(None, None, none_mask, inl, chei, ge, gh, reason)
+
+    if n <= 10:
+        return fail(f"too few correspondences for E ({n})")
+    H = None
+    if config.validity is ValidityMethod.GRIC:
+        H, _ = cv2.findHomography(
+            corr.kp_cur_n2, corr.kp_ref_n2, _H_METHODS[config.homography_method],
+            config.homography_threshold_px, confidence=0.99,
+        )
+    best: tuple[F64, NDArray[np.bool_]] | None = None
+    best_scores: tuple[float, float] | None = None
+    valid_runs = 0
+    for run in range(config.repeat):
+        order = rng.permutation(n) if run > 0 or config.repeat > 1 else np.arange(n)
+        found = _find_essential(corr.kp_cur_n2[order], corr.kp_ref_n2[order], K, config)
+        if found is None:
+            continue
+        E, mask_shuffled = found
+        mask = np.empty(n, dtype=bool)
+        mask[order] = mask_shuffled
+        if config.validity is ValidityMethod.GRIC:
+            scores = _gric_scores(E, H, corr, K, config, has_depth_fallback)
+            valid_runs += scores[1] > scores[0]
+        elif config.validity is ValidityMethod.FLOW:
+            mean_flow = float(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1).mean())
+            valid_runs += mean_flow > config.flow_threshold_px
+            scores = (float("nan"), float("nan"))
+        else:
+            valid_runs += 1
+            scores = (float("nan"), float("nan"))
+        if best is None or mask.sum() > best[1].sum():
+            best, best_scores = (E, mask), scores
+    if best is None:
+        return fail("essential-matrix estimation found no model")
+    E, inliers = best
+    gric_e, gric_h = (None, None) if best_scores is None or np.isnan(best_scores[0]) else best_scores
+    num_inliers = int(inliers.sum())
+    if valid_runs <= config.repeat / 2:
+        why = "GRIC prefers a homography" if config.validity is ValidityMethod.GRIC else "flow too small for E"
+        return fail(why, num_inliers, 0, gric_e, gric_h)
+    R, t, front = _decompose_with_cheirality(E, corr, inliers, K)
+    num_front = int(front.sum())
+    if num_front <= config.min_cheirality_ratio * n:
+        return fail(f"cheirality: only {num_front} of {n} points in front", num_inliers, num_front, gric_e, gric_h)
+    return EssentialResult(R, t / np.linalg.norm(t), front, num_inliers, num_front, gric_e, gric_h, None)

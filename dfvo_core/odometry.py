@@ -1,0 +1,92 @@
+"""DF-VO end to end for one camera: prepare the frame, measure depth and flow, track.
+
+``VisualOdometry.process(state, frame)`` is pure in the same sense as :meth:`Tracker.step`; the state
+holds the tracker state and the previous working image (what the flow of the next frame needs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.camera import Intrinsics
+from dfvo_core.config import DfvoConfig
+from dfvo_core.errors import StateError
+from dfvo_core.frames import Frame, FramePreparer
+from dfvo_core.sources.base import DepthSource, FlowSource
+from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
+from dfvo_core.tracker import FrameObservation, Tracker
+from dfvo_core.types import FrameResult, StageClock
+
+__all__ = ["OdometryState", "VisualOdometry"]
+
+
+@dataclass(frozen=True)
+class OdometryState:
+    tracker: TrackerState = field(default_factory=TrackerState)
+    image_ref_work: NDArray[np.uint8] | None = None  # working-size image of the last frame
+
+    def to_bytes(self) -> bytes:
+        arrays = {} if self.image_ref_work is None else {"image_ref_work": self.image_ref_work}
+        return encode_arrays({"tracker": self.tracker.to_bytes().hex()}, arrays)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> OdometryState:
+        meta, arrays = decode_arrays(data)
+        try:
+            tracker = TrackerState.from_bytes(bytes.fromhex(meta["tracker"]))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise StateError(f"odometry state is incomplete: {exc}") from exc
+        return cls(tracker, arrays.get("image_ref_work"))  # type: ignore[arg-type]
+
+
+class VisualOdometry:
+    """Composes frame preparation, a depth source (optional), a flow source and the tracker."""
+
+    def __init__(
+        self,
+        camera: Intrinsics,
+        flow_source: FlowSource,
+        depth_source: DepthSource | None = None,
+        config: DfvoConfig | None = None,
+    ) -> None:
+        self.config = config or DfvoConfig()
+        self.preparer = FramePreparer(camera, self.config.image.working_size(camera.width, camera.height))
+        self.tracker = Tracker(self.preparer.camera_work, self.config)
+        self.flow_source = flow_source
+        self.depth_source = depth_source
+
+    @property
+    def camera_work(self) -> Intrinsics:
+        return self.preparer.camera_work
+
+    def process(self, state: OdometryState, frame: Frame) -> tuple[OdometryState, FrameResult]:
+        clock = StageClock()
+        if frame.index <= state.tracker.frame_index:
+            # let the tracker raise its ordering error before any expensive work
+            self.tracker.step(state.tracker, FrameObservation(frame.index))
+        with clock.stage("prepare"):
+            prepared = self.preparer.prepare(frame)
+        depth = None
+        if self.depth_source is not None:
+            with clock.stage("depth"):
+                raw = self.depth_source.depth(prepared)
+                depth = None if raw is None else self.preparer.depth_to_work(raw)
+        flow = None
+        if state.image_ref_work is not None:
+            with clock.stage("flow"):
+                flow = self.flow_source.flow_pair(state.image_ref_work, prepared.image_work)
+        obs = FrameObservation(frame.index, frame.timestamp, flow, depth, frame.translation_norm_m)
+        tracker_state, result = self.tracker.step(state.tracker, obs)
+        result = replace(result, timings_ms={**clock.ms, **result.timings_ms})
+        return OdometryState(tracker_state, prepared.image_work), result
+
+    def run(self, frames: Iterable[Frame], state: OdometryState | None = None) -> Iterator[FrameResult]:
+        """Track a sequence; yields one result per frame."""
+        state = state or OdometryState()
+        for frame in frames:
+            state, result = self.process(state, frame)
+            yield result

@@ -1,0 +1,105 @@
+"""Metric scale of the essential-matrix translation from depth (dfvo-reference.md §1.6a).
+
+Points triangulated with ‖t‖ = 1 have depths ``z_tri`` in the cur camera; the depth map gives
+``z_depth`` at the same pixels. The model is ``1 ≈ s·rᵢ`` with ``rᵢ = z_tri,i / z_depth,i``; inliers
+satisfy ``|1 − s·rᵢ| < τ`` and the estimate is the least-squares refit ``s = Σrᵢ / Σrᵢ²`` on them.
+The default consensus is exact and deterministic: in log space the inlier set of any s is a window
+of fixed width over the sorted ``log(1/rᵢ)``, so a sweep finds the largest one (O(N log N)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.config import ScaleConfig, ScaleMethod
+from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views
+from dfvo_core.types import Correspondences
+
+__all__ = ["ScaleResult", "depth_pairs_for_scale", "sample_depth_nearest", "scale_from_depth_ratio"]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ScaleResult:
+    scale: float | None
+    num_inliers: int
+    num_candidates: int
+    failure: str | None = None
+
+
+def sample_depth_nearest(depth_hw: NDArray[np.floating], kp_n2: F64) -> F64:
+    """(N,) depth at the nearest pixel of each keypoint; 0 outside the image (0 means invalid)."""
+    h, w = depth_hw.shape
+    xs = np.rint(kp_n2[:, 0]).astype(np.intp)
+    ys = np.rint(kp_n2[:, 1]).astype(np.intp)
+    inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+    out = np.zeros(len(kp_n2))
+    out[inside] = depth_hw[ys[inside], xs[inside]]
+    return out
+
+
+def depth_pairs_for_scale(
+    corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64, depth_cur_hw: NDArray[np.floating]
+) -> tuple[F64, F64]:
+    """(z_tri, z_depth) at the correspondences where both are valid (> 0 and finite)."""
+    f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
+    f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
+    _, z_tri = depths_from_two_views(f_ref, f_cur, R_ref_cur, t_ref_cur)
+    z_depth = sample_depth_nearest(depth_cur_hw, corr.kp_cur_n2)
+    ok = np.isfinite(z_tri) & (z_tri > 0) & (z_depth > 0)
+    return z_tri[ok], z_depth[ok]
+
+
+def _refit(r: F64, inliers: NDArray[np.bool_]) -> float:
+    ri = r[inliers]
+    return float(ri.sum() / np.dot(ri, ri))
+
+
+def _consensus(r: F64, tau: float) -> NDArray[np.bool_]:
+    u = np.sort(np.log(1.0 / r))
+    width = np.log(1.0 + tau) - np.log(1.0 - tau)
+    ends = np.searchsorted(u, u + width, side="left")
+    counts = ends - np.arange(u.size)
+    best = int(np.argmax(counts))
+    centre = 0.5 * (u[best] + u[ends[best] - 1])
+    # log s sits at the window centre shifted by the asymmetric bounds; test inliers in ratio space
+    s = np.exp(centre + 0.5 * (np.log(1.0 - tau) + np.log(1.0 + tau)))
+    inl: NDArray[np.bool_] = np.abs(1.0 - s * r) < tau
+    return inl
+
+
+def _ransac(r: F64, tau: float, trials: int, rng: np.random.Generator) -> NDArray[np.bool_]:
+    best = np.zeros(r.size, dtype=bool)
+    for _ in range(trials):
+        sample = rng.choice(r.size, size=3, replace=False)
+        s = _refit(r, np.isin(np.arange(r.size), sample))
+        inl = np.abs(1.0 - s * r) < tau
+        if inl.sum() > best.sum():
+            best = inl
+    return best
+
+
+def scale_from_depth_ratio(
+    z_tri_n: F64, z_depth_n: F64, config: ScaleConfig, rng: np.random.Generator
+) -> ScaleResult:
+    """Robust ``s ≈ z_depth / z_tri``; ``scale=None`` with a reason when it cannot be trusted."""
+    n = int(z_tri_n.size)
+    if n <= config.min_points:
+        return ScaleResult(None, 0, n, f"only {n} points with depth for scale")
+    r = z_tri_n / z_depth_n
+    tau = config.ratio_threshold
+    if config.method is ScaleMethod.CONSENSUS:
+        inliers = _consensus(r, tau)
+    else:
+        inliers = _ransac(r, tau, config.ransac_trials, rng)
+    if inliers.sum() < 3:
+        return ScaleResult(None, int(inliers.sum()), n, "no scale consensus")
+    s = _refit(r, inliers)
+    inliers = np.abs(1.0 - s * r) < tau  # one re-selection at the refined scale
+    if inliers.sum() >= 3:
+        s = _refit(r, inliers)
+    return ScaleResult(s, int(inliers.sum()), n)

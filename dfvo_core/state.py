@@ -1,0 +1,107 @@
+"""Tracker state as an explicit value with a versioned bytes encoding (no pickle).
+
+Layout: ``b"DFVO-STATE"``, a format byte, a 4-byte little-endian header length, a JSON header,
+then the arrays named in the header as zlib-compressed raw bytes in header order.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.errors import StateError
+
+__all__ = ["TrackerState", "decode_arrays", "encode_arrays"]
+
+_MAGIC = b"DFVO-STATE"
+_VERSION = 1
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """Everything the tracker needs from the past to process the next frame."""
+
+    frame_index: int = -1  # last processed frame; -1 before the first
+    timestamp: float | None = None
+    T_w_ref: F64 = field(default_factory=lambda: np.eye(4))  # (4,4) pose of the last frame
+    T_ref_prev: F64 = field(default_factory=lambda: np.eye(4))  # (4,4) last relative motion
+    t_direction: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # (3,) last unit translation
+    scale: float | None = None  # last metric scale
+    depth_ref_hw: NDArray[np.float32] | None = None  # valid depth of the last frame (0 = invalid)
+
+    @property
+    def started(self) -> bool:
+        return self.frame_index >= 0
+
+    def to_bytes(self) -> bytes:
+        meta = {
+            "frame_index": self.frame_index,
+            "timestamp": self.timestamp,
+            "T_w_ref": self.T_w_ref.tolist(),
+            "T_ref_prev": self.T_ref_prev.tolist(),
+            "t_direction": self.t_direction.tolist(),
+            "scale": self.scale,
+        }
+        arrays = {} if self.depth_ref_hw is None else {"depth_ref_hw": self.depth_ref_hw}
+        return encode_arrays(meta, arrays)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> TrackerState:
+        meta, arrays = decode_arrays(data)
+        try:
+            return cls(
+                frame_index=int(meta["frame_index"]),
+                timestamp=None if meta["timestamp"] is None else float(meta["timestamp"]),
+                T_w_ref=np.array(meta["T_w_ref"], dtype=np.float64).reshape(4, 4),
+                T_ref_prev=np.array(meta["T_ref_prev"], dtype=np.float64).reshape(4, 4),
+                t_direction=np.array(meta["t_direction"], dtype=np.float64).reshape(3),
+                scale=None if meta["scale"] is None else float(meta["scale"]),
+                depth_ref_hw=arrays.get("depth_ref_hw"),  # type: ignore[arg-type]
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StateError(f"tracker state is incomplete: {exc}") from exc
+
+
+def encode_arrays(meta: dict[str, Any], arrays: dict[str, NDArray[Any]]) -> bytes:
+    """Encode a JSON-able dict and named arrays."""
+    blobs = []
+    specs = []
+    for name, arr in arrays.items():
+        arr = np.ascontiguousarray(arr)
+        blob = zlib.compress(arr.tobytes(), 1)
+        specs.append({"name": name, "dtype": arr.dtype.str, "shape": list(arr.shape), "nbytes": len(blob)})
+        blobs.append(blob)
+    header = json.dumps({"version": _VERSION, "meta": meta, "arrays": specs}).encode()
+    return _MAGIC + struct.pack("<BI", _VERSION, len(header)) + header + b"".join(blobs)
+
+
+def decode_arrays(data: bytes) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
+    """Inverse of :func:`encode_arrays`; raises :class:`StateError` on anything malformed."""
+    head = len(_MAGIC) + 5
+    if len(data) < head or not data.startswith(_MAGIC):
+        raise StateError("not a dfvo state (bad magic)")
+    version, hlen = struct.unpack("<BI", data[len(_MAGIC) : head])
+    if version != _VERSION:
+        raise StateError(f"unsupported state version {version}")
+    try:
+        header = json.loads(data[head : head + hlen])
+        offset = head + hlen
+        arrays: dict[str, NDArray[Any]] = {}
+        for spec in header["arrays"]:
+            blob = data[offset : offset + spec["nbytes"]]
+            offset += spec["nbytes"]
+            arr = np.frombuffer(zlib.decompress(blob), dtype=np.dtype(spec["dtype"]))
+            arrays[spec["name"]] = arr.reshape(spec["shape"]).copy()
+    except (ValueError, KeyError, TypeError, zlib.error) as exc:
+        raise StateError(f"corrupt dfvo state: {exc}") from exc
+    if offset != len(data):
+        raise StateError("corrupt dfvo state: trailing or missing bytes")
+    meta: dict[str, Any] = header["meta"]
+    return meta, arrays

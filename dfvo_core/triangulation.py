@@ -1,0 +1,45 @@
+"""Two-view triangulation along bearing rays, vectorised (midpoint method).
+
+For ``T_ref_cur = [R | t]`` a point seen along bearings ``f_ref`` and ``f_cur`` (normalised image
+coordinates with z = 1) satisfies ``z_ref·f_ref ≈ z_cur·R·f_cur + t``; the two depths are the
+least-squares solution of that 3x2 system.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["bearings_from_pixels", "depths_from_two_views"]
+
+F64 = NDArray[np.float64]
+
+
+def bearings_from_pixels(kp_n2: F64, K: F64) -> F64:
+    """(N,3) normalised coordinates ``K⁻¹ [x, y, 1]ᵀ`` (z = 1) with the full K."""
+    x = (kp_n2[:, 0] - K[0, 2]) / K[0, 0]
+    y = (kp_n2[:, 1] - K[1, 2]) / K[1, 1]
+    return np.column_stack([x, y, np.ones_like(x)])
+
+
+def depths_from_two_views(f_ref_n3: F64, f_cur_n3: F64, R_ref_cur: F64, t_ref_cur: F64) -> tuple[F64, F64]:
+    """(z_ref, z_cur), each (N,): depths of the triangulated points in the ref and the cur camera.
+
+    Rays that are (near) parallel get depth +inf along both views.
+    """
+    a = f_ref_n3
+    b = -(f_cur_n3 @ R_ref_cur.T)
+    t = np.asarray(t_ref_cur, dtype=np.float64).reshape(3)
+    aa = np.einsum("ij,ij->i", a, a)
+    ab = np.einsum("ij,ij->i", a, b)
+    bb = np.einsum("ij,ij->i", b, b)
+    at = a @ t
+    bt = b @ t
+    det = aa * bb - ab**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_ref = (bb * at - ab * bt) / det
+        z_cur = (aa * bt - ab * at) / det
+    parallel = np.abs(det) < 1e-12 * aa * bb
+    z_ref[parallel] = np.inf
+    z_cur[parallel] = np.inf
+    return z_ref, z_cur

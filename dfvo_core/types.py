@@ -1,0 +1,126 @@
+"""Typed values passed between the stages of the tracker.
+
+Every array field states its shape and frame. Pixel coordinates are (x, y) at the working resolution.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "Correspondences",
+    "FlowPair",
+    "FrameResult",
+    "ScaleSource",
+    "StageClock",
+    "TrackingMethod",
+    "TrackingState",
+]
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+
+class TrackingMethod(StrEnum):
+    """How a frame's relative pose was obtained."""
+
+    INITIAL = "initial"  # first frame of a session: identity
+    ESSENTIAL = "essential"  # essential matrix + scale from depth (or ground truth / unknown)
+    PNP = "pnp"  # PnP on the reference frame's depth
+    ROTATION_ONLY = "rotation_only"  # pure rotation fit: E rejected and no depth for PnP
+    NO_MOTION = "no_motion"  # flow below the no-motion threshold: identity
+    CONSTANT_MOTION = "constant_motion"  # correspondences failed: previous motion repeated
+
+
+class TrackingState(StrEnum):
+    INITIALISING = "initialising"
+    TRACKING = "tracking"
+    LOST = "lost"  # the pose is extrapolated (constant motion), not measured
+
+
+class ScaleSource(StrEnum):
+    DEPTH = "depth"  # triangulated vs. current-frame depth
+    PNP = "pnp"  # metric through PnP on the reference depth
+    GROUND_TRUTH = "ground_truth"  # translation length given by the caller (--gt-scale)
+    PREVIOUS = "previous"  # no depth this frame: previous scale kept
+    UNKNOWN = "unknown"  # monocular without depth: unit translation per essential frame
+    NONE = "none"  # no translation (no motion, pure rotation, first frame)
+
+
+@dataclass(frozen=True)
+class FlowPair:
+    """Dense optical flow between ref (frame k−1) and cur (frame k), in working-resolution pixels.
+
+    ``forward_hw2[y, x]`` moves ref pixel (x, y) to cur; ``backward_hw2`` moves cur pixels to ref.
+    """
+
+    forward_hw2: F32
+    backward_hw2: F32
+
+
+@dataclass(frozen=True)
+class Correspondences:
+    """Selected ref↔cur pixel pairs: ``kp_ref_n2`` (N,2), ``kp_cur_n2`` (N,2), ``score_n`` (N,) fb error px."""
+
+    kp_ref_n2: F64
+    kp_cur_n2: F64
+    score_n: F64
+
+    def __len__(self) -> int:
+        return int(self.kp_ref_n2.shape[0])
+
+    def subset(self, mask_or_index: NDArray[np.bool_] | NDArray[np.intp]) -> Correspondences:
+        return Correspondences(
+            self.kp_ref_n2[mask_or_index], self.kp_cur_n2[mask_or_index], self.score_n[mask_or_index]
+        )
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What the tracker did with one frame. Expected failures are reported here, never raised."""
+
+    frame_index: int
+    timestamp: float | None
+    T_w_cur: F64  # (4,4) camera-to-world pose of this frame
+    T_ref_cur: F64  # (4,4) motion from the previous frame, cur → ref
+    method: TrackingMethod
+    state: TrackingState
+    scale: float | None  # metres per unit of essential-matrix translation, if it applies
+    scale_source: ScaleSource
+    num_correspondences: int = 0
+    num_essential_inliers: int = 0
+    num_cheirality: int = 0
+    num_pnp_inliers: int = 0
+    num_scale_inliers: int = 0
+    median_flow_px: float | None = None
+    gric_e: float | None = None
+    gric_h: float | None = None
+    reason: str | None = None  # why a fallback was taken
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def metric(self) -> bool:
+        """True when the translation is in metres (depth, PnP or ground-truth scale)."""
+        return self.scale_source in (ScaleSource.DEPTH, ScaleSource.PNP, ScaleSource.GROUND_TRUTH)
+
+
+class StageClock:
+    """Collects wall-clock milliseconds per named stage (kept outside the math)."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - start) * 1e3

@@ -1,0 +1,215 @@
+"""The ``dfvo`` command: run, eval, bench geometry, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dfvo_core import DfvoConfig, DfvoError, FrameResult
+from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions, evaluate_odometry
+from service.trajectory_io import PoseEntry, TrajectoryFormat, read_trajectory
+
+__all__ = ["main"]
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from exc
+
+
+def _format_metrics(m: OdometryMetrics) -> str:
+    def f(v: float | None, unit: str, digits: int = 4) -> str:
+        return "n/a (path < 100 m)" if v is None else f"{v:.{digits}f} {unit}"
+
+    share = f", {100 * m.ate / m.path_length_m:.2f} % of it" if m.path_length_m > 1.0 else ""
+    scale = f", scale {m.scale:.4f}" if m.scale != 1.0 else ""
+    return (
+        f"  align {m.alignment}: ATE {m.ate:.4f} m over {m.num_frames} frames ({m.path_length_m:.2f} m path{share})\n"
+        f"    t_err {f(m.t_err, '%')}, r_err {f(m.r_err, 'deg/100m')}, "
+        f"RPE {m.rpe_m:.4f} m / {m.rpe_deg:.4f} deg{scale}"
+    )
+
+
+def _load_config(path: str | None) -> DfvoConfig:
+    return DfvoConfig.from_file(path) if path else DfvoConfig()
+
+
+def _method_counts(results: list[FrameResult]) -> str:
+    counts: dict[str, int] = {}
+    for r in results:
+        counts[str(r.method)] = counts.get(str(r.method), 0) + 1
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from service.datasets import open_sequence
+    from service.plots import plot_trajectory
+    from service.runner import (
+        DepthKind,
+        FlowKind,
+        build_odometry,
+        evaluate_against,
+        run_sequence,
+        translation_norms_from_gt,
+    )
+
+    seq = open_sequence(args.source, args.intrinsics)
+    vo, depth = build_odometry(seq, DepthKind(args.depth), FlowKind(args.flow), _load_config(args.config))
+    gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
+    cam = vo.camera_work
+    print(
+        f"dfvo run: {seq.kind} '{seq.name}', {len(seq)} frames, {seq.camera.width}x{seq.camera.height} → "
+        f"{cam.width}x{cam.height} (fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f}"
+        f"{', undistorted' if seq.camera.is_distorted else ''}); depth {depth}, flow {args.flow}"
+        f"{', translation length from ground truth' if gt_norms is not None else ''}",
+        file=sys.stderr,
+    )
+    out = Path(args.out)
+    bar = tqdm(total=len(seq) or None, unit="frame", disable=args.quiet or not sys.stderr.isatty(), file=sys.stderr)
+    summary = run_sequence(seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update())
+    bar.close()
+    results = summary.results
+    ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
+    metric = any(r.metric for r in results)
+    print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
+    print(f"  methods: {_method_counts(results)}; median {ms:.1f} ms/frame; scale {'metric' if metric else 'unknown (no depth)'}")
+    gt = seq.ground_truth
+    if args.gt:
+        gt = {int(e.key): e.T_w_c for e in read_trajectory(args.gt)}
+    if gt:
+        metrics = {a: evaluate_against(gt, results, a) for a in (Alignment.NONE, Alignment.SIX_DOF, Alignment.SEVEN_DOF)}
+        for m in metrics.values():
+            print(_format_metrics(m))
+        pred = {float(r.frame_index): r.T_w_cur for r in results if r.frame_index in gt}
+        align = Alignment(args.plot_align)
+        est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in gt.items()}, pred, align)
+        plot = plot_trajectory(
+            out.with_suffix(".png"), est_xyz, gt_xyz, f"dfvo {seq.name} (depth {depth}, flow {args.flow})",
+            f"ATE ({align}) {metrics.get(align, evaluate_against(gt, results, align)).ate:.3f} m",
+        )
+        print(f"  plot → {plot}")
+        if args.json:
+            print(json.dumps({str(a): m.as_dict() for a, m in metrics.items()}))
+    else:
+        xyz = np.array([r.T_w_cur[:3, 3] for r in results])
+        print(f"  no ground truth; plot → {plot_trajectory(out.with_suffix('.png'), xyz, None, f'dfvo {seq.name}')}")
+    return 0
+
+
+def _pairs_for_eval(gt_entries: list[PoseEntry], pred_entries: list[PoseEntry]) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
+    from service.datasets.tum import associate
+
+    if pred_entries[0].timestamp is not None and gt_entries[0].timestamp is not None:
+        idx = associate([float(e.timestamp or 0) for e in pred_entries], [float(e.timestamp or 0) for e in gt_entries])
+        matched = [(i, j) for i, j in enumerate(idx) if j is not None]
+        gt = {float(n): gt_entries[j].T_w_c for n, (_, j) in enumerate(matched)}
+        pred = {float(n): pred_entries[i].T_w_c for n, (i, _) in enumerate(matched)}
+        return gt, pred
+    return {e.key: e.T_w_c for e in gt_entries}, {e.key: e.T_w_c for e in pred_entries}
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    gt, pred = _pairs_for_eval(read_trajectory(args.gt), read_trajectory(args.pred))
+    align = Alignment(args.align)
+    m = evaluate_odometry(gt, pred, align)
+    if args.json:
+        d = m.as_dict()
+        print(json.dumps({k: d[k] for k in ("t_err", "r_err", "ate", "rpe_m", "rpe_deg")}))
+    else:
+        print(f"dfvo eval: {args.pred} against {args.gt}")
+        print(_format_metrics(m))
+    if args.plot:
+        from service.plots import plot_trajectory
+
+        est_xyz, gt_xyz = aligned_positions(gt, pred, align)
+        path = plot_trajectory(Path(args.plot), est_xyz, gt_xyz, f"{Path(args.pred).name}", f"ATE ({align}) {m.ate:.3f} m")
+        if not args.json:
+            print(f"  plot → {path}")
+    return 0
+
+
+def cmd_bench_geometry(args: argparse.Namespace) -> int:
+    from service.bench import bench_geometry
+
+    report = bench_geometry(frames=args.frames, noise_px=args.noise_px)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(
+            f"dfvo bench geometry: 640x192, {report['num_points']} correspondences, flow noise {report['noise_px']} px, "
+            f"{report['frames']} frames\n"
+            f"  ours      median {report['median_ms']:.2f} ms/frame  {report['stages_ms']}\n"
+            f"  reference median {report['reference_median_ms']:.2f} ms/frame  {report['reference_stages_ms']}\n"
+            f"  speed-up {report['speedup']:.2f}x; rotation error ours {report['rot_err_deg']:.4f} deg, "
+            f"reference {report['reference_rot_err_deg']:.4f} deg"
+        )
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from service.demo import run_demo
+
+    return run_demo(Path(args.out), frames=args.frames)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dfvo", description="DF-VO monocular visual odometry")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="track a sequence offline and write its trajectory")
+    r.add_argument("source", help="KITTI / TUM / EuRoC folder, image folder or video file")
+    r.add_argument("--out", required=True, help="trajectory file to write")
+    r.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
+    r.add_argument("--depth", choices=["auto", "stereo", "files", "none"], default="auto")
+    r.add_argument("--flow", choices=["dis", "dis-fine", "dis-fast"], default="dis", help="DIS presets: medium (default), fine, fast")
+    r.add_argument("--config", help="TOML or JSON file overriding any part of the configuration")
+    r.add_argument("--intrinsics", type=_floats, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
+    r.add_argument("--gt-scale", help="ground-truth trajectory: take each frame's translation length from it")
+    r.add_argument("--gt", help="ground-truth trajectory for the final evaluation (else the dataset's own)")
+    r.add_argument("--plot-align", choices=[a.value for a in Alignment], default="none")
+    r.add_argument("--json", action="store_true", help="also print the metrics as JSON")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    e = sub.add_parser("eval", help="KITTI-protocol metrics of a trajectory against ground truth")
+    e.add_argument("--gt", required=True)
+    e.add_argument("--pred", required=True)
+    e.add_argument("--align", choices=[a.value for a in Alignment], default="none")
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--plot", help="write a PNG plot here")
+    e.set_defaults(func=cmd_eval)
+
+    b = sub.add_parser("bench", help="benchmarks")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    bg = bsub.add_parser("geometry", help="per-frame geometry time, ours vs. reference-style, same run")
+    bg.add_argument("--frames", type=int, default=60)
+    bg.add_argument("--noise-px", type=float, default=0.1)
+    bg.add_argument("--json", action="store_true")
+    bg.set_defaults(func=cmd_bench_geometry)
+
+    d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--frames", type=int, default=60)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except DfvoError as exc:
+        print(f"dfvo: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,35 @@
+"""Open whatever SOURCE points at: a KITTI, TUM or EuRoC folder, an image folder or a video."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from service.datasets.base import DatasetError, Sequence
+from service.datasets.euroc import is_euroc, open_euroc
+from service.datasets.folder import VIDEO_EXTENSIONS, open_folder, open_video
+from service.datasets.kitti import is_kitti, open_kitti
+from service.datasets.tum import is_tum, open_tum
+
+__all__ = ["open_sequence"]
+
+
+def open_sequence(source: str | Path, intrinsics: list[float] | None = None) -> Sequence:
+    """``intrinsics`` (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) override or supply the calibration."""
+    root = Path(source)
+    if root.is_file() and root.suffix.lower() in VIDEO_EXTENSIONS:
+        return open_video(root, intrinsics)
+    if not root.is_dir():
+        raise DatasetError(f"{root} is neither a folder nor a video file ({', '.join(VIDEO_EXTENSIONS)})")
+    if is_kitti(root):
+        seq = open_kitti(root)
+    elif is_tum(root):
+        return open_tum(root, intrinsics)
+    elif is_euroc(root):
+        seq = open_euroc(root)
+    else:
+        return open_folder(root, intrinsics)
+    if intrinsics is not None:
+        from dfvo_core import Intrinsics
+
+        seq.camera = Intrinsics.from_values(intrinsics, seq.camera.width, seq.camera.height)
+    return seq

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import cv2
 import numpy as np
@@ -47,15 +48,18 @@ class Intrinsics:
             raise ConfigError("distortion must have 5 values (k1, k2, p1, p2, k3)")
 
     @classmethod
-    def from_values(
-        cls, values: list[float] | tuple[float, ...], width: int, height: int
-    ) -> Intrinsics:
+    def from_values(cls, values: list[float] | tuple[float, ...], width: int, height: int) -> Intrinsics:
         """From ``fx, fy, cx, cy`` optionally followed by 1–5 distortion values (k1 k2 p1 p2 k3)."""
         if not 4 <= len(values) <= 9:
             raise ConfigError("intrinsics need fx,fy,cx,cy and at most 5 distortion values")
         dist = [float(v) for v in values[4:]] + [0.0] * (9 - len(values))
         return cls(
-            float(values[0]), float(values[1]), float(values[2]), float(values[3]), width, height,
+            float(values[0]),
+            float(values[1]),
+            float(values[2]),
+            float(values[3]),
+            width,
+            height,
             (dist[0], dist[1], dist[2], dist[3], dist[4]),
         )
 
@@ -77,8 +81,13 @@ class Intrinsics:
         """Intrinsics of the same camera after ``cv2.resize`` to ``width`` x ``height`` (distortion kept)."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(
-            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-            width, height, self.distortion,
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+            width,
+            height,
+            self.distortion,
         )
 
     def undistorted(self) -> Intrinsics:
@@ -98,9 +107,9 @@ class Undistorter:
         map_x, map_y = cv2.initUndistortRectifyMap(
             K, np.array(self.camera.distortion), None, K, self.camera.size, cv2.CV_32FC1
         )
-        return map_x, map_y
+        return np.asarray(map_x, dtype=np.float32), np.asarray(map_y, dtype=np.float32)
 
-    def image(self, image: NDArray[np.generic], nearest: bool = False) -> NDArray[np.generic]:
+    def image(self, image: NDArray[Any], nearest: bool = False) -> NDArray[Any]:
         """Undistort an image (or a depth map with ``nearest=True``) of the camera's native size."""
         if not self.camera.is_distorted:
             return image
@@ -110,5 +119,4 @@ class Undistorter:
             )
         map_x, map_y = self._remap
         interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-        out: NDArray[np.generic] = cv2.remap(image, map_x, map_y, interp, borderMode=cv2.BORDER_CONSTANT)
-        return out
+        return np.asarray(cv2.remap(image, map_x, map_y, interp, borderMode=cv2.BORDER_CONSTANT))

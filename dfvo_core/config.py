@@ -205,7 +205,10 @@ class DfvoConfig(_Frozen):
         """The reference implementation's behaviour where it differs from our defaults."""
         return cls(
             essential=EssentialConfig(
-                method=EssentialMethod.RANSAC, repeat=5, confidence=0.99, gric_sigma=GricSigma.FIXED,
+                method=EssentialMethod.RANSAC,
+                repeat=5,
+                confidence=0.99,
+                gric_sigma=GricSigma.FIXED,
                 homography_method=HomographyMethod.RANSAC,
             ),
             scale=ScaleConfig(method=ScaleMethod.RANSAC),

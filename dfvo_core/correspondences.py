@@ -39,9 +39,7 @@ class Selection:
 def check_flow_pair(flow: FlowPair) -> tuple[int, int]:
     fwd, bwd = flow.forward_hw2, flow.backward_hw2
     if fwd.ndim != 3 or fwd.shape[2] != 2 or fwd.shape != bwd.shape:
-        raise InvalidInputError(
-            f"flow must be two (H,W,2) arrays of one shape, got {fwd.shape} and {bwd.shape}"
-        )
+        raise InvalidInputError(f"flow must be two (H,W,2) arrays of one shape, got {fwd.shape} and {bwd.shape}")
     if fwd.shape[0] < 2 or fwd.shape[1] < 2:
         raise InvalidInputError(f"flow maps are too small: {fwd.shape}")
     if not (np.isfinite(fwd).all() and np.isfinite(bwd).all()):
@@ -62,7 +60,7 @@ def fb_inconsistency_px(flow: FlowPair) -> F32:
     target = _pixel_grid(h, w) + fwd  # (H,W,2) q = p + F_fwd(p)
     bwd_at_q = cv2.remap(bwd, target, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     d = cv2.add(fwd, bwd_at_q)
-    diff: F32 = cv2.magnitude(d[..., 0], d[..., 1])
+    diff = np.asarray(cv2.magnitude(d[..., 0], d[..., 1]), dtype=np.float32)
     inside = cv2.inRange(target, (0.0, 0.0), (w - 1.0, h - 1.0))
     diff[inside == 0] = np.inf
     return diff

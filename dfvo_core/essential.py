@@ -46,8 +46,13 @@ class EssentialResult:
 
 def _find_essential(kp_cur: F64, kp_ref: F64, K: F64, config: EssentialConfig) -> tuple[F64, NDArray[np.bool_]] | None:
     E, mask = cv2.findEssentialMat(
-        kp_cur, kp_ref, K, method=_METHODS[config.method], prob=config.confidence,
-        threshold=config.threshold_px, maxIters=config.max_iterations,
+        kp_cur,
+        kp_ref,
+        K,
+        method=_METHODS[config.method],
+        prob=config.confidence,
+        threshold=config.threshold_px,
+        maxIters=config.max_iterations,
     )
     if E is None or E.shape[0] < 3 or mask is None:
         return None
@@ -90,7 +95,7 @@ def _decompose_with_cheirality(
     beyond OpenCV's 50 baselines, yet the wrong rotation of the twisted pair still puts nearly all of
     them behind a camera, and for the sign of t the far points' random signs cancel out.
     """
-    R1, R2, t = cv2.decomposeEssentialMat(E)
+    R1, R2, t = (np.asarray(m, dtype=np.float64) for m in cv2.decomposeEssentialMat(E))
     f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
     f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
     best: tuple[F64, F64, NDArray[np.bool_]] | None = None
@@ -106,24 +111,34 @@ def _decompose_with_cheirality(
 
 
 def pose_from_essential(
-    corr: Correspondences, K: F64, config: EssentialConfig, rng: np.random.Generator, has_depth_fallback: bool = False
+    corr: Correspondences,
+    K: F64,
+    config: EssentialConfig,
+    rng: np.random.Generator,
+    has_depth_fallback: bool = False,
 ) -> EssentialResult:
     """Estimate ``T_ref_cur`` up to scale. ``rng`` shuffles the points between repeated runs;
     ``has_depth_fallback`` says whether PnP on metric depth could take over (it sets GRIC's σ)."""
     n = len(corr)
     none_mask = np.zeros(n, dtype=bool)
 
-    def fail(reason: str, inl: int = 0, chei: int = 0, ge: float | None = None, gh: float | None = None) -> EssentialResult:
+    def fail(
+        reason: str, inl: int = 0, chei: int = 0, ge: float | None = None, gh: float | None = None
+    ) -> EssentialResult:
         return EssentialResult(None, None, none_mask, inl, chei, ge, gh, reason)
 
     if n <= 10:
         return fail(f"too few correspondences for E ({n})")
-    H = None
+    H: F64 | None = None
     if config.validity is ValidityMethod.GRIC:
-        H, _ = cv2.findHomography(
-            corr.kp_cur_n2, corr.kp_ref_n2, _H_METHODS[config.homography_method],
-            config.homography_threshold_px, confidence=0.99,
+        H_found, _ = cv2.findHomography(
+            corr.kp_cur_n2,
+            corr.kp_ref_n2,
+            _H_METHODS[config.homography_method],
+            config.homography_threshold_px,
+            confidence=0.99,
         )
+        H = None if H_found is None else np.asarray(H_found, dtype=np.float64)
     best: tuple[F64, NDArray[np.bool_]] | None = None
     best_scores: tuple[float, float] | None = None
     valid_runs = 0

@@ -10,6 +10,7 @@ Poses are ``T_w_c`` 4x4 arrays in dicts keyed by frame index. Steps, in the refe
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -23,11 +24,11 @@ __all__ = ["Alignment", "OdometryMetrics", "aligned_positions", "evaluate_odomet
 F64 = NDArray[np.float64]
 Poses = dict[float, F64]
 
+
 def _inv(T: F64) -> F64:
     """General 4x4 inverse, as the reference evaluator uses: stored poses are not exactly orthonormal,
     and a rigid inverse would change small rotation errors in the 4th digit."""
-    out: F64 = np.linalg.inv(T)
-    return out
+    return np.asarray(np.linalg.inv(T), dtype=np.float64)
 
 
 SEGMENT_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -58,9 +59,16 @@ class OdometryMetrics:
 
     def as_dict(self) -> dict[str, float | int | str | None]:
         return {
-            "t_err": self.t_err, "r_err": self.r_err, "ate": self.ate, "rpe_m": self.rpe_m,
-            "rpe_deg": self.rpe_deg, "num_segments": self.num_segments, "num_frames": self.num_frames,
-            "path_length_m": self.path_length_m, "alignment": str(self.alignment), "scale": self.scale,
+            "t_err": self.t_err,
+            "r_err": self.r_err,
+            "ate": self.ate,
+            "rpe_m": self.rpe_m,
+            "rpe_deg": self.rpe_deg,
+            "num_segments": self.num_segments,
+            "num_frames": self.num_frames,
+            "path_length_m": self.path_length_m,
+            "alignment": str(self.alignment),
+            "scale": self.scale,
         }
 
 
@@ -117,7 +125,7 @@ def _align(pred: Poses, gt: Poses, alignment: Alignment) -> tuple[Poses, float]:
 def _segment_errors(gt: Poses, pred: Poses) -> list[tuple[float, float]]:
     """(t_err, r_err) per metre for every (start, length) segment both trajectories hold."""
     keys = sorted(gt)
-    steps = [np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in zip(keys[:-1], keys[1:], strict=True)]
+    steps = [np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in itertools.pairwise(keys)]
     dist = np.concatenate([[0.0], np.cumsum(steps)])
     errors = []
     for first in range(0, len(keys), SEGMENT_STEP_FRAMES):
@@ -171,14 +179,21 @@ def evaluate_odometry(gt: Poses, pred: Poses, alignment: Alignment = Alignment.N
     ate = float(np.sqrt(np.mean(pos_err**2)))
 
     trans, rots = [], []
-    for a, b in zip(keys[:-1], keys[1:], strict=True):
+    for a, b in itertools.pairwise(keys):
         rel_err = _inv(_inv(gt[a]) @ gt[b]) @ (_inv(pred[a]) @ pred[b])
         trans.append(_translation_error(rel_err))
         rots.append(_rotation_error_rad(rel_err))
     gk = sorted(gt)
-    path = float(sum(np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in zip(gk[:-1], gk[1:], strict=True)))
+    path = float(sum(np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in itertools.pairwise(gk)))
     return OdometryMetrics(
-        t_err=t_err, r_err=r_err, ate=ate,
-        rpe_m=float(np.mean(trans)), rpe_deg=float(np.degrees(np.mean(rots))),
-        num_segments=len(seg), num_frames=len(pred), path_length_m=path, alignment=alignment, scale=scale,
+        t_err=t_err,
+        r_err=r_err,
+        ate=ate,
+        rpe_m=float(np.mean(trans)),
+        rpe_deg=float(np.degrees(np.mean(rots))),
+        num_segments=len(seg),
+        num_frames=len(pred),
+        path_length_m=path,
+        alignment=alignment,
+        scale=scale,
     )

@@ -50,8 +50,7 @@ class PreparedFrame:
 def to_gray(image: Image) -> Image:
     if image.ndim == 2:
         return image
-    gray: Image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    return gray
+    return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
 
 
 def _check_image(image: NDArray[np.generic], camera: Intrinsics, name: str) -> Image:
@@ -79,20 +78,26 @@ class FramePreparer:
         self.working_size = working_size
 
     def prepare(self, frame: Frame) -> PreparedFrame:
-        image = self.undistorter.image(_check_image(frame.image, self.camera, "image"))
+        image = self.undistorter.image(_check_image(frame.image, self.camera, "image")).astype(np.uint8, copy=False)
         right = None
         if frame.right_image is not None:
             right = self.undistorter.image(_check_image(frame.right_image, self.camera, "right_image"))
+            right = right.astype(np.uint8, copy=False)
         depth = None
         if frame.depth_m is not None:
             d = np.asarray(frame.depth_m)
             if d.shape != (self.camera.height, self.camera.width):
                 raise InvalidInputError(f"depth is {d.shape}, the camera is {self.camera.height}x{self.camera.width}")
             depth = self.undistorter.image(np.nan_to_num(d.astype(np.float32), nan=0.0), nearest=True)
+            depth = depth.astype(np.float32, copy=False)
         interp = cv2.INTER_AREA if self.working_size[0] < self.camera.width else cv2.INTER_LINEAR
-        work = image if self.working_size == self.camera.size else cv2.resize(image, self.working_size, interpolation=interp)
+        work = (
+            image
+            if self.working_size == self.camera.size
+            else np.asarray(cv2.resize(image, self.working_size, interpolation=interp), dtype=np.uint8)
+        )
         return PreparedFrame(
-            frame.index, frame.timestamp, image, work, right, depth, self.camera_native, self.camera_work  # type: ignore[arg-type]
+            frame.index, frame.timestamp, image, work, right, depth, self.camera_native, self.camera_work
         )
 
     def depth_to_work(self, depth_hw: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -100,5 +105,4 @@ class FramePreparer:
         d = np.asarray(depth_hw, dtype=np.float32)
         if (d.shape[1], d.shape[0]) == self.working_size:
             return d
-        out: NDArray[np.float32] = cv2.resize(d, self.working_size, interpolation=cv2.INTER_NEAREST)
-        return out
+        return np.asarray(cv2.resize(d, self.working_size, interpolation=cv2.INTER_NEAREST), dtype=np.float32)

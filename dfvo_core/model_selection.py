@@ -11,9 +11,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "fundamental_from_essential",
     "gric",
     "homography_sampson_sq",
-    "fundamental_from_essential",
     "sampson_sq",
 ]
 

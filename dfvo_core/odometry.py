@@ -40,7 +40,7 @@ class OdometryState:
             tracker = TrackerState.from_bytes(bytes.fromhex(meta["tracker"]))
         except (KeyError, ValueError, TypeError) as exc:
             raise StateError(f"odometry state is incomplete: {exc}") from exc
-        return cls(tracker, arrays.get("image_ref_work"))  # type: ignore[arg-type]
+        return cls(tracker, arrays.get("image_ref_work"))
 
 
 class VisualOdometry:

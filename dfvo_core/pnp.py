@@ -34,7 +34,11 @@ class PnPResult:
 
 
 def pose_from_pnp(
-    corr: Correspondences, depth_ref_hw: NDArray[np.floating], K: F64, config: PnPConfig, rng: np.random.Generator
+    corr: Correspondences,
+    depth_ref_hw: NDArray[np.floating],
+    K: F64,
+    config: PnPConfig,
+    rng: np.random.Generator,
 ) -> PnPResult:
     h, w = depth_ref_hw.shape
     kp_cur = corr.kp_cur_n2
@@ -50,21 +54,28 @@ def pose_from_pnp(
     for run in range(config.repeat):
         order = rng.permutation(n) if config.repeat > 1 or run > 0 else np.arange(n)
         found, rvec, tvec, inl = cv2.solvePnPRansac(
-            X_ref[order], pts[order], K, None, iterationsCount=config.iterations,
-            reprojectionError=config.reprojection_px, confidence=config.confidence,
+            X_ref[order],
+            pts[order],
+            K,
+            None,
+            iterationsCount=config.iterations,
+            reprojectionError=config.reprojection_px,
+            confidence=config.confidence,
         )
         if not found or inl is None:
             continue
-        inl_orig = order[inl.ravel()]
+        inl_orig = order[np.asarray(inl).ravel()]
         if best is None or inl_orig.size > best[2].size:
-            best = (rvec, tvec, inl_orig)
+            best = (np.asarray(rvec, dtype=np.float64), np.asarray(tvec, dtype=np.float64), inl_orig)
     if best is None:
         return PnPResult(None, 0, n, "PnP RANSAC found no pose")
     rvec, tvec, inl = best
     if inl.size < max(config.min_points, config.min_inlier_ratio * n):
         return PnPResult(None, int(inl.size), n, f"PnP supported by only {inl.size} of {n} points")
     if config.refine:
-        rvec, tvec = cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
-    R_cur_ref, _ = cv2.Rodrigues(rvec)
+        rvec, tvec = (
+            np.asarray(v, dtype=np.float64) for v in cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
+        )
+    R_cur_ref = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
     T_cur_ref = se3_from_rt(R_cur_ref, tvec.ravel())
     return PnPResult(se3_inverse(T_cur_ref), int(inl.size), n)

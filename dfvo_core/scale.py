@@ -18,7 +18,13 @@ from dfvo_core.config import ScaleConfig, ScaleMethod
 from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views
 from dfvo_core.types import Correspondences
 
-__all__ = ["ScaleResult", "depth_pairs_for_scale", "sample_depth_nearest", "scale_from_depth_ratio"]
+__all__ = [
+    "ScaleResult",
+    "depth_pairs_for_scale",
+    "sample_depth_bilinear",
+    "sample_depth_nearest",
+    "scale_from_depth_ratio",
+]
 
 F64 = NDArray[np.float64]
 
@@ -42,6 +48,36 @@ def sample_depth_nearest(depth_hw: NDArray[np.floating], kp_n2: F64) -> F64:
     return out
 
 
+def sample_depth_bilinear(depth_hw: NDArray[np.floating], kp_n2: F64, max_step: float = 0.1) -> F64:
+    """(N,) depth at sub-pixel keypoints by bilinear interpolation of *inverse* depth.
+
+    Inverse depth is affine in the image over a plane, so this is exact on piecewise-planar scenes
+    away from edges. A point is invalid (0) unless its four neighbours have valid depth that differs
+    by less than ``max_step`` (relative): no blending across depth edges. The reference truncates
+    coordinates into a sparse map instead.
+    """
+    h, w = depth_hw.shape
+    x, y = kp_n2[:, 0], kp_n2[:, 1]
+    x0 = np.floor(x).astype(np.intp)
+    y0 = np.floor(y).astype(np.intp)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    out = np.zeros(len(kp_n2))
+    if not inside.any():
+        return out
+    xi, yi = x0[inside], y0[inside]
+    fx, fy = x[inside] - xi, y[inside] - yi
+    d = np.stack([depth_hw[yi, xi], depth_hw[yi, xi + 1], depth_hw[yi + 1, xi], depth_hw[yi + 1, xi + 1]], axis=1)
+    d = d.astype(np.float64)
+    valid = (d > 0).all(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        valid &= d.max(axis=1) < (1.0 + max_step) * d.min(axis=1)
+        inv = 1.0 / d
+        wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+        z = 1.0 / np.einsum("ij,ij->i", inv, wts)
+    out[np.flatnonzero(inside)[valid]] = z[valid]
+    return out
+
+
 def depth_pairs_for_scale(
     corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64, depth_cur_hw: NDArray[np.floating]
 ) -> tuple[F64, F64]:
@@ -49,7 +85,7 @@ def depth_pairs_for_scale(
     f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
     f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
     _, z_tri = depths_from_two_views(f_ref, f_cur, R_ref_cur, t_ref_cur)
-    z_depth = sample_depth_nearest(depth_cur_hw, corr.kp_cur_n2)
+    z_depth = sample_depth_bilinear(depth_cur_hw, corr.kp_cur_n2)
     ok = np.isfinite(z_tri) & (z_tri > 0) & (z_depth > 0)
     return z_tri[ok], z_depth[ok]
 
@@ -83,9 +119,7 @@ def _ransac(r: F64, tau: float, trials: int, rng: np.random.Generator) -> NDArra
     return best
 
 
-def scale_from_depth_ratio(
-    z_tri_n: F64, z_depth_n: F64, config: ScaleConfig, rng: np.random.Generator
-) -> ScaleResult:
+def scale_from_depth_ratio(z_tri_n: F64, z_depth_n: F64, config: ScaleConfig, rng: np.random.Generator) -> ScaleResult:
     """Robust ``s ≈ z_depth / z_tri``; ``scale=None`` with a reason when it cannot be trusted."""
     n = int(z_tri_n.size)
     if n <= config.min_points:

@@ -63,7 +63,7 @@ class TrackerState:
                 T_ref_prev=np.array(meta["T_ref_prev"], dtype=np.float64).reshape(4, 4),
                 t_direction=np.array(meta["t_direction"], dtype=np.float64).reshape(3),
                 scale=None if meta["scale"] is None else float(meta["scale"]),
-                depth_ref_hw=arrays.get("depth_ref_hw"),  # type: ignore[arg-type]
+                depth_ref_hw=arrays.get("depth_ref_hw"),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise StateError(f"tracker state is incomplete: {exc}") from exc
@@ -73,8 +73,8 @@ def encode_arrays(meta: dict[str, Any], arrays: dict[str, NDArray[Any]]) -> byte
     """Encode a JSON-able dict and named arrays."""
     blobs = []
     specs = []
-    for name, arr in arrays.items():
-        arr = np.ascontiguousarray(arr)
+    for name, value in arrays.items():
+        arr = np.ascontiguousarray(value)
         blob = zlib.compress(arr.tobytes(), 1)
         specs.append({"name": name, "dtype": arr.dtype.str, "shape": list(arr.shape), "nbytes": len(blob)})
         blobs.append(blob)

@@ -19,8 +19,8 @@ from dfvo_core.types import FlowPair
 
 __all__ = [
     "StreetScene",
-    "flow_from_depth",
     "exact_flow_pair",
+    "flow_from_depth",
     "street_trajectory",
 ]
 
@@ -75,7 +75,9 @@ class StreetScene:
         """(grey image (H,W) uint8, depth (H,W) float32 metres along the optical axis)."""
         h, w = camera.height, camera.width
         xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        rays_c = np.stack([(xs - camera.cx) / camera.fx, (ys - camera.cy) / camera.fy, np.ones_like(xs)], -1).reshape(-1, 3)
+        rays_c = np.stack([(xs - camera.cx) / camera.fx, (ys - camera.cy) / camera.fy, np.ones_like(xs)], -1).reshape(
+            -1, 3
+        )
         R, o = T_w_c[:3, :3], T_w_c[:3, 3]
         d = rays_c @ R.T  # world directions with z_cam = 1, so the ray parameter is the depth
         t_best = np.full(d.shape[0], np.inf)
@@ -86,19 +88,25 @@ class StreetScene:
                 t = (value - o[axis]) / d[:, axis]
                 hit = (t > 1e-6) & (t < t_best)
                 t_best[hit], surface[hit] = t[hit], sid
+            inv_d = [1.0 / d[:, a] for a in range(3)]
             for bid, box in enumerate(self.boxes):
-                t0 = (box.lo - o) / d
-                t1 = (box.hi - o) / d
-                t_near = np.nanmax(np.minimum(t0, t1), axis=1)
-                t_far = np.nanmin(np.maximum(t0, t1), axis=1)
+                if box.hi[2] < o[2] - 1.0:  # behind the camera
+                    continue
+                # slab method, one axis at a time (fmax/fmin skip the NaN of 0·inf)
+                t_near = np.full(d.shape[0], -np.inf)
+                t_far = np.full(d.shape[0], np.inf)
+                for a in range(3):
+                    ta, tb = (box.lo[a] - o[a]) * inv_d[a], (box.hi[a] - o[a]) * inv_d[a]
+                    t_near = np.fmax(t_near, np.fmin(ta, tb))
+                    t_far = np.fmin(t_far, np.fmax(ta, tb))
                 hit = (t_near <= t_far) & (t_near > 1e-6) & (t_near < t_best)
                 t_best[hit], surface[hit] = t_near[hit], 4 + bid
         p = o + d * t_best[:, None]
         u = np.where(surface == 1, p[:, 2], np.where(surface == 2, p[:, 2], p[:, 0]))
         v = np.where(surface == 0, p[:, 2], p[:, 1])
-        box = surface >= 4
-        u = np.where(box, p[:, 0] + p[:, 2], u)
-        v = np.where(box, p[:, 1] + 0.37 * surface, v)
+        on_box = surface >= 4
+        u = np.where(on_box, p[:, 0] + p[:, 2], u)
+        v = np.where(on_box, p[:, 1] + 0.37 * surface, v)
         shade = 0.55 + 0.08 * (surface % 5)
         grey = 255.0 * np.clip(shade * (0.25 + 1.1 * self._noise(u + 13.0 * surface, v)), 0.0, 1.0)
         depth = np.where(np.isfinite(t_best), t_best, 0.0).reshape(h, w).astype(np.float32)

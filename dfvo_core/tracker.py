@@ -76,7 +76,14 @@ class Tracker:
         clock = StageClock()
         depth = None if obs.depth_hw is None else valid_depth(obs.depth_hw, self.config.depth)
         if not state.started:
-            return self._finish(state, obs, depth, _Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE), {}, clock)
+            return self._finish(
+                state,
+                obs,
+                depth,
+                _Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE),
+                {},
+                clock,
+            )
         assert obs.flow is not None
         rng = np.random.default_rng([self.config.seed, obs.frame_index])
         counts: dict[str, int | float | None] = {}
@@ -86,12 +93,24 @@ class Tracker:
         corr = selection.correspondences
         counts["num_correspondences"] = len(corr)
         if selection.failure is not None:
-            motion = _Motion(state.T_ref_prev, TrackingMethod.CONSTANT_MOTION, state.scale, ScaleSource.PREVIOUS, selection.failure)
+            motion = _Motion(
+                state.T_ref_prev,
+                TrackingMethod.CONSTANT_MOTION,
+                state.scale,
+                ScaleSource.PREVIOUS,
+                selection.failure,
+            )
             return self._finish(state, obs, depth, motion, counts, clock)
         median_flow = float(np.median(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1)))
         counts["median_flow_px"] = median_flow
         if median_flow < self.config.tracking.no_motion_flow_px:
-            motion = _Motion(np.eye(4), TrackingMethod.NO_MOTION, None, ScaleSource.NONE, f"median flow {median_flow:.3f} px")
+            motion = _Motion(
+                np.eye(4),
+                TrackingMethod.NO_MOTION,
+                None,
+                ScaleSource.NONE,
+                f"median flow {median_flow:.3f} px",
+            )
             return self._finish(state, obs, depth, motion, counts, clock)
         # Essential matrix with model selection, then scale from depth
         found: _Motion | None = None
@@ -99,20 +118,34 @@ class Tracker:
         reason: str | None = None
         if self.config.tracking.mode is not TrackingMode.PNP:
             with clock.stage("essential"):
-                pnp_possible = self.config.tracking.mode is not TrackingMode.ESSENTIAL and state.depth_ref_hw is not None
+                pnp_possible = (
+                    self.config.tracking.mode is not TrackingMode.ESSENTIAL and state.depth_ref_hw is not None
+                )
                 ess = pose_from_essential(corr, self.K, self.config.essential, rng, pnp_possible)
-            counts.update(num_essential_inliers=ess.num_inliers, num_cheirality=ess.num_cheirality, gric_e=ess.gric_e, gric_h=ess.gric_h)
+            counts.update(
+                num_essential_inliers=ess.num_inliers,
+                num_cheirality=ess.num_cheirality,
+                gric_e=ess.gric_e,
+                gric_h=ess.gric_h,
+            )
             reason = ess.failure
             if ess.failure is None:
                 assert ess.R_ref_cur is not None and ess.t_ref_cur is not None
                 with clock.stage("scale"):
                     found, reason = self._scaled_essential(ess, corr, depth, obs, state, counts)
                 unscaled = _Motion(
-                    se3_from_rt(ess.R_ref_cur, (state.scale or 1.0) * ess.t_ref_cur), TrackingMethod.ESSENTIAL,
-                    state.scale, ScaleSource.PREVIOUS if state.scale else ScaleSource.UNKNOWN, reason,
+                    se3_from_rt(ess.R_ref_cur, (state.scale or 1.0) * ess.t_ref_cur),
+                    TrackingMethod.ESSENTIAL,
+                    state.scale,
+                    ScaleSource.PREVIOUS if state.scale else ScaleSource.UNKNOWN,
+                    reason,
                 )
         # PnP on the reference depth
-        if (found is None or found.scale_source is ScaleSource.UNKNOWN) and self.config.tracking.mode is not TrackingMode.ESSENTIAL and state.depth_ref_hw is not None:
+        if (
+            (found is None or found.scale_source is ScaleSource.UNKNOWN)
+            and self.config.tracking.mode is not TrackingMode.ESSENTIAL
+            and state.depth_ref_hw is not None
+        ):
             with clock.stage("pnp"):
                 pnp = pose_from_pnp(corr, state.depth_ref_hw, self.K, self.config.pnp, rng)
             counts["num_pnp_inliers"] = pnp.num_inliers
@@ -127,7 +160,13 @@ class Tracker:
             with clock.stage("rotation"):
                 rot = rotation_from_bearings(corr, self.K, self.config.pnp.reprojection_px, rng)
             if rot.R_ref_cur is not None:
-                found = _Motion(se3_from_rt(rot.R_ref_cur, np.zeros(3)), TrackingMethod.ROTATION_ONLY, None, ScaleSource.NONE, reason)
+                found = _Motion(
+                    se3_from_rt(rot.R_ref_cur, np.zeros(3)),
+                    TrackingMethod.ROTATION_ONLY,
+                    None,
+                    ScaleSource.NONE,
+                    reason,
+                )
         if found is None:
             found = _Motion(state.T_ref_prev, TrackingMethod.CONSTANT_MOTION, state.scale, ScaleSource.PREVIOUS, reason)
         return self._finish(state, obs, depth, self._with_hint(found, obs, state), counts, clock)
@@ -144,13 +183,17 @@ class Tracker:
         assert ess.R_ref_cur is not None and ess.t_ref_cur is not None
         R, t = ess.R_ref_cur, ess.t_ref_cur
         if obs.translation_norm_m is not None:
-            return _Motion(se3_from_rt(R, t), TrackingMethod.ESSENTIAL, obs.translation_norm_m, ScaleSource.GROUND_TRUTH), None
+            return _Motion(
+                se3_from_rt(R, t), TrackingMethod.ESSENTIAL, obs.translation_norm_m, ScaleSource.GROUND_TRUTH
+            ), None
         if depth is None:
             if state.depth_ref_hw is not None:
                 return None, "no depth for this frame"
             return _Motion(se3_from_rt(R, t), TrackingMethod.ESSENTIAL, None, ScaleSource.UNKNOWN), None
         z_tri, z_depth = depth_pairs_for_scale(corr.subset(ess.inlier_mask_n), R, t, self.K, depth)
-        sc = scale_from_depth_ratio(z_tri, z_depth, self.config.scale, np.random.default_rng([self.config.seed, obs.frame_index, 1]))
+        sc = scale_from_depth_ratio(
+            z_tri, z_depth, self.config.scale, np.random.default_rng([self.config.seed, obs.frame_index, 1])
+        )
         counts["num_scale_inliers"] = sc.num_inliers
         if sc.scale is None:
             return None, sc.failure
@@ -220,5 +263,7 @@ class Tracker:
                 raise InvalidInputError(f"flow is {obs.flow.forward_hw2.shape[:2]}, working size is {size}")
         if obs.depth_hw is not None and obs.depth_hw.shape != size:
             raise InvalidInputError(f"depth is {obs.depth_hw.shape}, working size is {size}")
-        if obs.translation_norm_m is not None and not (np.isfinite(obs.translation_norm_m) and obs.translation_norm_m >= 0):
+        if obs.translation_norm_m is not None and not (
+            np.isfinite(obs.translation_norm_m) and obs.translation_norm_m >= 0
+        ):
             raise InvalidInputError("translation_norm_m must be a finite non-negative number")

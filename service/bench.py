@@ -40,7 +40,9 @@ def _pairs(noise_px: float, n_pairs: int = 6, seed: int = 0) -> list[tuple[FlowP
     return out
 
 
-def _time_config(config: DfvoConfig, pairs: list[tuple[FlowPair, np.ndarray, np.ndarray]], frames: int) -> dict[str, Any]:
+def _time_config(
+    config: DfvoConfig, pairs: list[tuple[FlowPair, np.ndarray, np.ndarray]], frames: int
+) -> dict[str, Any]:
     tracker = Tracker(BENCH_CAMERA, config)
     totals, rot_errs = [], []
     stages: dict[str, list[float]] = {}

@@ -11,6 +11,7 @@ import numpy as np
 
 from dfvo_core import DfvoConfig, DfvoError, FrameResult
 from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions, evaluate_odometry
+from service.datasets import Sequence
 from service.trajectory_io import PoseEntry, TrajectoryFormat, read_trajectory
 
 __all__ = ["main"]
@@ -48,9 +49,15 @@ def _method_counts(results: list[FrameResult]) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from service.datasets import open_sequence
+
+    seq = open_sequence(args.source, args.intrinsics)
+    return _track_and_report(seq, args)
+
+
+def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from service.datasets import open_sequence
     from service.plots import plot_trajectory
     from service.runner import (
         DepthKind,
@@ -61,7 +68,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         translation_norms_from_gt,
     )
 
-    seq = open_sequence(args.source, args.intrinsics)
     vo, depth = build_odometry(seq, DepthKind(args.depth), FlowKind(args.flow), _load_config(args.config))
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
     cam = vo.camera_work
@@ -80,31 +86,34 @@ def cmd_run(args: argparse.Namespace) -> int:
     ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
     metric = any(r.metric for r in results)
     print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
-    print(f"  methods: {_method_counts(results)}; median {ms:.1f} ms/frame; scale {'metric' if metric else 'unknown (no depth)'}")
+    scale = "metric" if metric else "unknown (no depth)"
+    print(f"  methods: {_method_counts(results)}; median {ms:.1f} ms/frame; scale {scale}")
     gt = seq.ground_truth
     if args.gt:
         gt = {int(e.key): e.T_w_c for e in read_trajectory(args.gt)}
-    if gt:
-        metrics = {a: evaluate_against(gt, results, a) for a in (Alignment.NONE, Alignment.SIX_DOF, Alignment.SEVEN_DOF)}
-        for m in metrics.values():
-            print(_format_metrics(m))
-        pred = {float(r.frame_index): r.T_w_cur for r in results if r.frame_index in gt}
-        align = Alignment(args.plot_align)
-        est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in gt.items()}, pred, align)
-        plot = plot_trajectory(
-            out.with_suffix(".png"), est_xyz, gt_xyz, f"dfvo {seq.name} (depth {depth}, flow {args.flow})",
-            f"ATE ({align}) {metrics.get(align, evaluate_against(gt, results, align)).ate:.3f} m",
-        )
-        print(f"  plot → {plot}")
-        if args.json:
-            print(json.dumps({str(a): m.as_dict() for a, m in metrics.items()}))
-    else:
+    if not gt:
         xyz = np.array([r.T_w_cur[:3, 3] for r in results])
         print(f"  no ground truth; plot → {plot_trajectory(out.with_suffix('.png'), xyz, None, f'dfvo {seq.name}')}")
+        return 0
+    aligns = (Alignment.NONE, Alignment.SIX_DOF, Alignment.SEVEN_DOF)
+    metrics = {a: evaluate_against(gt, results, a) for a in aligns}
+    for m in metrics.values():
+        print(_format_metrics(m))
+    align = Alignment(args.plot_align)
+    pred = {float(r.frame_index): r.T_w_cur for r in results if r.frame_index in gt}
+    est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in gt.items()}, pred, align)
+    ate = metrics[align].ate if align in metrics else evaluate_against(gt, results, align).ate
+    title = f"dfvo {seq.name} (depth {depth}, flow {args.flow})"
+    plot = plot_trajectory(out.with_suffix(".png"), est_xyz, gt_xyz, title, f"ATE ({align}) {ate:.3f} m")
+    print(f"  plot → {plot}")
+    if args.json:
+        print(json.dumps({str(a): m.as_dict() for a, m in metrics.items()}))
     return 0
 
 
-def _pairs_for_eval(gt_entries: list[PoseEntry], pred_entries: list[PoseEntry]) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
+def _pairs_for_eval(
+    gt_entries: list[PoseEntry], pred_entries: list[PoseEntry]
+) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
     from service.datasets.tum import associate
 
     if pred_entries[0].timestamp is not None and gt_entries[0].timestamp is not None:
@@ -130,7 +139,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from service.plots import plot_trajectory
 
         est_xyz, gt_xyz = aligned_positions(gt, pred, align)
-        path = plot_trajectory(Path(args.plot), est_xyz, gt_xyz, f"{Path(args.pred).name}", f"ATE ({align}) {m.ate:.3f} m")
+        path = plot_trajectory(
+            Path(args.plot), est_xyz, gt_xyz, f"{Path(args.pred).name}", f"ATE ({align}) {m.ate:.3f} m"
+        )
         if not args.json:
             print(f"  plot → {path}")
     return 0
@@ -144,7 +155,8 @@ def cmd_bench_geometry(args: argparse.Namespace) -> int:
         print(json.dumps(report))
     else:
         print(
-            f"dfvo bench geometry: 640x192, {report['num_points']} correspondences, flow noise {report['noise_px']} px, "
+            f"dfvo bench geometry: 640x192, {report['num_points']} correspondences, "
+            f"flow noise {report['noise_px']} px, "
             f"{report['frames']} frames\n"
             f"  ours      median {report['median_ms']:.2f} ms/frame  {report['stages_ms']}\n"
             f"  reference median {report['reference_median_ms']:.2f} ms/frame  {report['reference_stages_ms']}\n"
@@ -155,9 +167,17 @@ def cmd_bench_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from service.demo import run_demo
+    from service.datasets import open_sequence
+    from service.demo import render_demo_sequence
 
-    return run_demo(Path(args.out), frames=args.frames)
+    root = Path(args.out)
+    print(
+        f"dfvo demo: rendering a {args.frames}-frame synthetic stereo drive into {root / 'sequence'}",
+        file=sys.stderr,
+    )
+    seq = open_sequence(render_demo_sequence(root / "sequence", args.frames))
+    args.out = str(root / "trajectory.txt")
+    return _track_and_report(seq, args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,7 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="trajectory file to write")
     r.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
     r.add_argument("--depth", choices=["auto", "stereo", "files", "none"], default="auto")
-    r.add_argument("--flow", choices=["dis", "dis-fine", "dis-fast"], default="dis", help="DIS presets: medium (default), fine, fast")
+    r.add_argument(
+        "--flow",
+        choices=["dis", "dis-fine", "dis-fast"],
+        default="dis",
+        help="DIS presets: medium (default), fine, fast",
+    )
     r.add_argument("--config", help="TOML or JSON file overriding any part of the configuration")
     r.add_argument("--intrinsics", type=_floats, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
     r.add_argument("--gt-scale", help="ground-truth trajectory: take each frame's translation length from it")
@@ -196,9 +221,20 @@ def build_parser() -> argparse.ArgumentParser:
     bg.set_defaults(func=cmd_bench_geometry)
 
     d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
-    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")
     d.add_argument("--frames", type=int, default=60)
-    d.set_defaults(func=cmd_demo)
+    d.set_defaults(
+        func=cmd_demo,
+        depth="stereo",
+        flow="dis",
+        config=None,
+        gt_scale=None,
+        gt=None,
+        plot_align="none",
+        json=False,
+        quiet=False,
+        format="kitti",
+    )
     return p
 
 

@@ -12,9 +12,7 @@ __all__ = ["plot_trajectory"]
 F64 = NDArray[np.float64]
 
 
-def plot_trajectory(
-    path: Path, est_n3: F64, gt_n3: F64 | None, title: str, subtitle: str = ""
-) -> Path:
+def plot_trajectory(path: Path, est_n3: F64, gt_n3: F64 | None, title: str, subtitle: str = "") -> Path:
     """Write a two-panel PNG; positions are (N,3) camera centres in the world frame (x right, z forward)."""
     import matplotlib
 

@@ -67,7 +67,9 @@ def config_for(depth: DepthKind, config: DfvoConfig) -> DfvoConfig:
     return config
 
 
-def build_odometry(seq: Sequence, depth: DepthKind, flow: FlowKind, config: DfvoConfig) -> tuple[VisualOdometry, DepthKind]:
+def build_odometry(
+    seq: Sequence, depth: DepthKind, flow: FlowKind, config: DfvoConfig
+) -> tuple[VisualOdometry, DepthKind]:
     depth = resolve_depth(seq, depth)
     depth_source: DepthSource | None = None
     if depth is DepthKind.STEREO:
@@ -99,12 +101,24 @@ def translation_norms_from_gt(seq: Sequence, gt_file: Path) -> dict[int, float]:
 
 def result_to_json(r: FrameResult) -> dict[str, Any]:
     return {
-        "frame": r.frame_index, "timestamp": r.timestamp, "method": str(r.method), "state": str(r.state),
-        "scale": r.scale, "scale_source": str(r.scale_source), "metric": r.metric,
-        "correspondences": r.num_correspondences, "essential_inliers": r.num_essential_inliers,
-        "cheirality": r.num_cheirality, "pnp_inliers": r.num_pnp_inliers, "scale_inliers": r.num_scale_inliers,
-        "median_flow_px": r.median_flow_px, "gric_e": r.gric_e, "gric_h": r.gric_h, "reason": r.reason,
-        "T_w_cur": r.T_w_cur[:3].round(9).tolist(), "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
+        "frame": r.frame_index,
+        "timestamp": r.timestamp,
+        "method": str(r.method),
+        "state": str(r.state),
+        "scale": r.scale,
+        "scale_source": str(r.scale_source),
+        "metric": r.metric,
+        "correspondences": r.num_correspondences,
+        "essential_inliers": r.num_essential_inliers,
+        "cheirality": r.num_cheirality,
+        "pnp_inliers": r.num_pnp_inliers,
+        "scale_inliers": r.num_scale_inliers,
+        "median_flow_px": r.median_flow_px,
+        "gric_e": r.gric_e,
+        "gric_h": r.gric_h,
+        "reason": r.reason,
+        "T_w_cur": r.T_w_cur[:3].round(9).tolist(),
+        "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
     }
 
 

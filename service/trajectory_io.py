@@ -56,17 +56,13 @@ def format_pose_line(T_w_c: F64, fmt: TrajectoryFormat, timestamp: float | None 
     return f"{timestamp:.6f} " + " ".join(f"{v:.9f}" for v in (*t, *q))
 
 
-def write_trajectory(
-    path_or_stream: str | Path | TextIO, entries: Iterable[PoseEntry], fmt: TrajectoryFormat
-) -> None:
-    own = isinstance(path_or_stream, str | Path)
-    stream: TextIO = open(path_or_stream, "w") if own else path_or_stream  # type: ignore[arg-type]  # noqa: SIM115
-    try:
-        for e in entries:
-            stream.write(format_pose_line(e.T_w_c, fmt, e.timestamp) + "\n")
-    finally:
-        if own:
-            stream.close()
+def write_trajectory(path_or_stream: str | Path | TextIO, entries: Iterable[PoseEntry], fmt: TrajectoryFormat) -> None:
+    if isinstance(path_or_stream, str | Path):
+        with open(path_or_stream, "w") as stream:
+            write_trajectory(stream, entries, fmt)
+        return
+    for e in entries:
+        path_or_stream.write(format_pose_line(e.T_w_c, fmt, e.timestamp) + "\n")
 
 
 def _orthonormal(R: F64) -> F64:
@@ -86,8 +82,8 @@ def _lines(path_or_text: str | Path | TextIO) -> Iterator[tuple[int, str]]:
         stream = io.StringIO(path_or_text)
     else:
         stream = path_or_text
-    for number, line in enumerate(stream, start=1):
-        line = line.strip()
+    for number, raw in enumerate(stream, start=1):
+        line = raw.strip()
         if line and not line.startswith("#"):
             yield number, line
 

@@ -32,13 +32,12 @@ class DisFlow:
             raise ValueError(f"unknown DIS preset {preset!r}; choose from {sorted(_PRESETS)}")
         self.preset = preset
         base, finest = _PRESETS[preset]
-        self._dis = cv2.DISOpticalFlow_create(base)
+        self._dis = cv2.DISOpticalFlow_create(base)  # type: ignore[attr-defined]
         if finest is not None:
             self._dis.setFinestScale(finest)
 
     def _flow(self, a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.float32]:
-        flow: NDArray[np.float32] = self._dis.calc(a, b, None)
-        return flow
+        return np.asarray(self._dis.calc(a, b, None), dtype=np.float32)
 
     def flow_pair(self, image_ref: NDArray[np.uint8], image_cur: NDArray[np.uint8]) -> FlowPair:
         ref, cur = to_gray(image_ref), to_gray(image_cur)

@@ -18,7 +18,11 @@ class StereoDepth:
     name = "stereo"
 
     def __init__(
-        self, baseline_m: float, num_disparities: int = 128, block_size: int = 5, min_disparity_px: float = 12.0
+        self,
+        baseline_m: float,
+        num_disparities: int = 128,
+        block_size: int = 5,
+        min_disparity_px: float = 12.0,
     ) -> None:
         if not baseline_m > 0:
             raise InvalidInputError(f"stereo baseline must be positive, got {baseline_m}")
@@ -26,7 +30,7 @@ class StereoDepth:
         # Small disparities are biased (sub-pixel locking): on KITTI 06, depth beyond 30 m reads ~2.7 %
         # long against ground-truth triangulation, which leaks into the scale. Keep disparities above this.
         self.min_disparity_px = min_disparity_px
-        self._sgbm = cv2.StereoSGBM_create(
+        self._sgbm = cv2.StereoSGBM_create(  # type: ignore[attr-defined]
             minDisparity=0,
             numDisparities=num_disparities,
             blockSize=block_size,
@@ -42,7 +46,8 @@ class StereoDepth:
     def depth(self, frame: PreparedFrame) -> NDArray[np.float32] | None:
         if frame.right_native is None:
             raise InvalidInputError("stereo depth needs a right image with every frame")
-        disp = self._sgbm.compute(to_gray(frame.image_native), to_gray(frame.right_native)).astype(np.float32) / 16.0
+        raw = self._sgbm.compute(to_gray(frame.image_native), to_gray(frame.right_native))
+        disp = np.asarray(raw, dtype=np.float32) / np.float32(16.0)
         depth = np.zeros_like(disp)
         ok = disp >= self.min_disparity_px
         depth[ok] = frame.camera_native.fx * self.baseline_m / disp[ok]

@@ -28,11 +28,12 @@ def read_image(path: Path) -> NDArray[np.uint8]:
     image = None if data is None or data.size == 0 else cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise DatasetError(f"cannot decode image {path}")
+    image = np.asarray(image)
     if image.dtype == np.uint16:
-        image = (image >> 8).astype(np.uint8)
+        image = np.right_shift(image, 8).astype(np.uint8)
     if image.ndim == 3 and image.shape[2] == 4:
         image = image[:, :, :3]
-    return np.ascontiguousarray(image)
+    return np.ascontiguousarray(image, dtype=np.uint8)
 
 
 def read_depth_png(path: Path, scale: float) -> NDArray[np.float32]:

@@ -53,11 +53,15 @@ def _ground_truth(root: Path) -> tuple[list[float], list[NDArray[np.float64]]] |
     csv = root / "mav0" / "state_groundtruth_estimate0" / "data.csv"
     rows: list[list[float]] = []
     if tum.is_file():
-        rows = [[float(v) for v in l.split()] for l in tum.read_text().splitlines() if l.strip() and l[0] != "#"]
+        rows = [
+            [float(v) for v in row.split()] for row in tum.read_text().splitlines() if row.strip() and row[0] != "#"
+        ]
         stamps = [r[0] for r in rows]
         quats = [r[4:8] for r in rows]  # x y z w
     elif csv.is_file():
-        rows = [[float(v) for v in l.split(",")] for l in csv.read_text().splitlines() if l.strip() and l[0] != "#"]
+        rows = [
+            [float(v) for v in row.split(",")] for row in csv.read_text().splitlines() if row.strip() and row[0] != "#"
+        ]
         stamps = [r[0] * 1e-9 for r in rows]
         quats = [[r[5], r[6], r[7], r[4]] for r in rows]  # qw qx qy qz → x y z w
     else:
@@ -75,7 +79,7 @@ def open_euroc(root: Path) -> Sequence:
     cam = _cam_dir(root)
     if cam is None:
         raise DatasetError(f"{root} is not a EuRoC folder")
-    rows = [l.split(",") for l in (cam / "data.csv").read_text().splitlines() if l.strip() and l[0] != "#"]
+    rows = [row.split(",") for row in (cam / "data.csv").read_text().splitlines() if row.strip() and row[0] != "#"]
     if not rows:
         raise DatasetError(f"{cam / 'data.csv'} lists no images")
     stamps = [int(r[0]) * 1e-9 for r in rows]

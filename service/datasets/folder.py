@@ -52,7 +52,7 @@ def open_video(path: Path, intrinsics: list[float] | None) -> Sequence:
     def frames() -> Iterator[Frame]:
         with av.open(str(path)) as container:
             for i, vf in enumerate(container.decode(video=0)):
-                image = np.ascontiguousarray(vf.to_ndarray(format="bgr24"))
+                image = np.ascontiguousarray(vf.to_ndarray(format="bgr24"), dtype=np.uint8)
                 yield Frame(i, image, None if vf.time is None else float(vf.time))
 
     specs = [FrameSpec(i, None) for i in range(count)]

@@ -23,7 +23,7 @@ def is_kitti(root: Path) -> bool:
 def read_calib(path: Path) -> dict[str, NDArray[np.float64]]:
     """Projection matrices by name (``P0``…); unlabelled rows are named P0, P1, … in order."""
     mats: dict[str, NDArray[np.float64]] = {}
-    for i, line in enumerate(l for l in path.read_text().splitlines() if l.strip()):
+    for i, line in enumerate(row for row in path.read_text().splitlines() if row.strip()):
         label, _, rest = line.partition(":")
         name, values = (label.strip(), rest) if rest else (f"P{i}", line)
         try:
@@ -72,8 +72,7 @@ def open_kitti(root: Path) -> Sequence:
     if (root / "times.txt").is_file():
         times = [float(v) for v in (root / "times.txt").read_text().split()]
     specs = [
-        FrameSpec(i, times[i] if times and i < len(times) else None, img, rights[i])
-        for i, img in enumerate(images)
+        FrameSpec(i, times[i] if times and i < len(times) else None, img, rights[i]) for i, img in enumerate(images)
     ]
     gt = read_kitti_poses(root / "poses.txt") if (root / "poses.txt").is_file() else None
     return Sequence(root.name, "kitti", camera, specs, baseline_m=baseline, ground_truth=gt)

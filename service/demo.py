@@ -1,0 +1,48 @@
+"""The main job's demo sequence: a synthetic stereo drive written as a KITTI odometry folder.
+
+The repository cannot carry KITTI or TUM frames, so ``dfvo demo`` renders its own street scene with
+exact poses (``dfvo_core.synthetic``), writes it exactly as KITTI lays a sequence out, and tracks it
+through the same path as ``dfvo run`` (stereo depth + DIS flow).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dfvo_core import Intrinsics
+from dfvo_core.synthetic import StreetScene, street_trajectory
+from service.trajectory_io import PoseEntry, TrajectoryFormat, write_trajectory
+
+__all__ = ["DEMO_BASELINE_M", "DEMO_CAMERA", "render_demo_sequence"]
+
+DEMO_CAMERA = Intrinsics(610.0, 610.0, 415.5, 127.5, 832, 256)
+DEMO_BASELINE_M = 0.54
+DEMO_FPS = 10.0
+
+
+def render_demo_sequence(root: Path, frames: int = 60, seed: int = 0) -> Path:
+    """Write ``image_0/``, ``image_1/``, ``calib.txt``, ``times.txt`` and ``poses.txt`` under ``root``."""
+    scene = StreetScene(seed)
+    poses = street_trajectory(frames, step_m=0.9, seed=seed)
+    for sub in ("image_0", "image_1"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    offset = np.eye(4)
+    offset[0, 3] = DEMO_BASELINE_M
+    for k, T_w_c in enumerate(poses):
+        left, _ = scene.render(DEMO_CAMERA, T_w_c)
+        right, _ = scene.render(DEMO_CAMERA, T_w_c @ offset)
+        cv2.imwrite(str(root / "image_0" / f"{k:06d}.png"), left)
+        cv2.imwrite(str(root / "image_1" / f"{k:06d}.png"), right)
+    K = DEMO_CAMERA.K
+    P0 = np.hstack([K, np.zeros((3, 1))])
+    P1 = P0.copy()
+    P1[0, 3] = -DEMO_CAMERA.fx * DEMO_BASELINE_M
+    (root / "calib.txt").write_text(
+        "".join(f"{name}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n" for name, P in (("P0", P0), ("P1", P1)))
+    )
+    (root / "times.txt").write_text("".join(f"{k / DEMO_FPS:.6e}\n" for k in range(frames)))
+    write_trajectory(root / "poses.txt", [PoseEntry(float(k), T) for k, T in enumerate(poses)], TrajectoryFormat.KITTI)
+    return root

@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+
+from dfvo_core.config import EssentialConfig, KeypointConfig, PnPConfig, ScaleConfig, ScaleMethod
+from dfvo_core.correspondences import select_correspondences
+from dfvo_core.essential import pose_from_essential
+from dfvo_core.pnp import pose_from_pnp
+from dfvo_core.rotation import rotation_from_bearings
+from dfvo_core.scale import depth_pairs_for_scale, sample_depth_bilinear, scale_from_depth_ratio
+from dfvo_core.se3 import relative_se3, so3_angle_deg
+from dfvo_core.types import Correspondences
+from tests.conftest import SyntheticSequence
+
+
+def corr_of(street: SyntheticSequence, k: int) -> Correspondences:
+    return select_correspondences(street.flow(k), KeypointConfig()).correspondences
+
+
+def test_essential_recovers_exact_rotation_and_direction(street: SyntheticSequence) -> None:
+    T = street.T_ref_cur(1)
+    ess = pose_from_essential(corr_of(street, 1), street.camera.K, EssentialConfig(), np.random.default_rng(0))
+    assert ess.failure is None and ess.R_ref_cur is not None and ess.t_ref_cur is not None
+    R_err = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ ess.R_ref_cur) - 1) / 2, -1, 1)))
+    assert R_err < 1e-4
+    t_dir = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    assert np.linalg.norm(ess.t_ref_cur - t_dir) < 1e-5
+    assert ess.gric_e is not None and ess.gric_h is not None and ess.gric_e < ess.gric_h
+
+
+def test_scale_from_exact_depth(street: SyntheticSequence) -> None:
+    T = street.T_ref_cur(2)
+    corr = corr_of(street, 2)
+    t_dir = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    z_tri, z_depth = depth_pairs_for_scale(corr, T[:3, :3], t_dir, street.camera.K, street.depths[2])
+    for method in ScaleMethod:
+        res = scale_from_depth_ratio(z_tri, z_depth, ScaleConfig(method=method), np.random.default_rng(0))
+        assert res.scale == pytest.approx(np.linalg.norm(T[:3, 3]), rel=1e-6)
+
+
+def test_scale_consensus_ignores_outliers_and_is_deterministic() -> None:
+    rng = np.random.default_rng(1)
+    z_tri = rng.uniform(2, 30, 400)
+    z_depth = 2.5 * z_tri * (1 + rng.normal(0, 0.02, 400))
+    z_depth[:150] *= rng.uniform(1.5, 4.0, 150)  # 37 % gross outliers
+    cfg = ScaleConfig()
+    a = scale_from_depth_ratio(z_tri, z_depth, cfg, np.random.default_rng(0))
+    b = scale_from_depth_ratio(z_tri, z_depth, cfg, np.random.default_rng(99))
+    assert a.scale == b.scale and a.scale == pytest.approx(2.5, rel=0.01)
+    assert 230 <= a.num_inliers <= 260
+
+
+def test_scale_needs_enough_points() -> None:
+    res = scale_from_depth_ratio(np.ones(5), np.ones(5), ScaleConfig(), np.random.default_rng(0))
+    assert res.scale is None and res.failure is not None and "5 points" in res.failure
+
+
+def test_bilinear_inverse_depth_is_exact_on_a_plane_and_refuses_edges() -> None:
+    h, w = 20, 30
+    ys, xs = np.mgrid[0:h, 0:w].astype(float)
+    inv = 0.1 + 0.004 * xs + 0.002 * ys  # a plane has affine inverse depth
+    depth = 1.0 / inv
+    kp = np.array([[3.3, 4.7], [10.5, 10.5], [28.9, 2.0]])
+    z = sample_depth_bilinear(depth, kp)
+    expected = 1.0 / (0.1 + 0.004 * kp[:, 0] + 0.002 * kp[:, 1])
+    assert z[:2] == pytest.approx(expected[:2], rel=1e-12)
+    depth[10:, 11:] = 50.0  # a depth edge next to (10.5, 10.5)
+    assert sample_depth_bilinear(depth, kp)[1] == 0.0
+
+
+def test_pnp_recovers_exact_metric_pose(street: SyntheticSequence) -> None:
+    T = street.T_ref_cur(3)
+    res = pose_from_pnp(corr_of(street, 3), street.depths[2], street.camera.K, PnPConfig(), np.random.default_rng(0))
+    assert res.T_ref_cur is not None
+    assert so3_angle_deg(relative_se3(T, res.T_ref_cur)) < 1e-5
+    assert np.linalg.norm(res.T_ref_cur[:3, 3] - T[:3, 3]) < 1e-5
+
+
+def test_pnp_without_depth_fails_as_a_value(street: SyntheticSequence) -> None:
+    res = pose_from_pnp(
+        corr_of(street, 1), np.zeros((192, 640)), street.camera.K, PnPConfig(), np.random.default_rng(0)
+    )
+    assert res.T_ref_cur is None and res.failure is not None
+
+
+def test_essential_with_too_few_points_is_a_value() -> None:
+    c = Correspondences(np.zeros((5, 2)), np.ones((5, 2)), np.zeros(5))
+    res = pose_from_essential(c, np.eye(3), EssentialConfig(), np.random.default_rng(0))
+    assert res.failure is not None and "too few" in res.failure
+
+
+def test_rotation_only_fit() -> None:
+    import cv2
+
+    K = np.array([[370.0, 0, 320], [0, 368, 96], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.01, -0.02, 0.005]))[0]
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-10, -3, 5], [10, 3, 40], (500, 3))
+    p_ref = X @ K.T
+    p_cur = (X @ R) @ K.T  # X_ref = R X_cur
+    c = Correspondences(p_ref[:, :2] / p_ref[:, 2:], p_cur[:, :2] / p_cur[:, 2:], np.zeros(500))
+    res = rotation_from_bearings(c, K, 1.0, np.random.default_rng(0))
+    assert res.R_ref_cur is not None and so3_angle_deg(R.T @ res.R_ref_cur) < 1e-6

@@ -1,0 +1,95 @@
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from service.datasets import DatasetError, open_sequence
+from service.demo import DEMO_CAMERA, render_demo_sequence
+from tests.conftest import shared
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return render_demo_sequence(tmp_path_factory.mktemp("demo") / "seq", frames=6)
+
+
+def test_kitti_folder_with_labelled_calib(demo_root: Path) -> None:
+    seq = open_sequence(demo_root)
+    assert seq.kind == "kitti" and len(seq) == 6 and seq.has_right
+    assert seq.baseline_m == pytest.approx(0.54) and seq.camera.fx == pytest.approx(DEMO_CAMERA.fx)
+    assert seq.ground_truth is not None and len(seq.ground_truth) == 6
+    f = next(seq.frames(right=True))
+    assert f.image.shape == (256, 832) and f.right_image is not None and f.timestamp == 0.0
+
+
+def test_unlabelled_calib_and_corrupt_images(tmp_path: Path, demo_root: Path) -> None:
+    import shutil
+
+    root = tmp_path / "k"
+    shutil.copytree(demo_root, root)
+    rows = [line.split(":", 1)[1].strip() for line in (root / "calib.txt").read_text().splitlines()]
+    (root / "calib.txt").write_text("\n".join(rows) + "\n")
+    seq = open_sequence(root)
+    assert seq.baseline_m == pytest.approx(0.54)
+    (root / "image_0" / "000002.png").write_bytes(b"not a png")
+    with pytest.raises(DatasetError, match="cannot decode"):
+        list(seq.frames())
+
+
+def test_tum_folder_with_depth_and_distortion(tmp_path: Path) -> None:
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "depth").mkdir()
+    rgb, depth = [], []
+    for i in range(3):
+        t = 10.0 + i / 30
+        cv2.imwrite(str(tmp_path / "rgb" / f"{t:.6f}.png"), np.full((48, 64, 3), 100, np.uint8))
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        if i != 1:  # frame 1 has no depth within 20 ms
+            cv2.imwrite(str(tmp_path / "depth" / f"{t:.6f}.png"), np.full((48, 64), 5000, np.uint16))
+            depth.append(f"{t + 0.005:.6f} depth/{t:.6f}.png")
+    (tmp_path / "rgb.txt").write_text("# timestamp filename\n" + "\n".join(rgb) + "\n")
+    (tmp_path / "depth.txt").write_text("\n".join(depth) + "\n")
+    (tmp_path / "camera.txt").write_text("fx 50\nfy 50\ncx 32\ncy 24\ndist 0.1 0 0 0 0\n")
+    seq = open_sequence(tmp_path)
+    assert seq.kind == "tum" and seq.camera.distortion[0] == 0.1
+    frames = list(seq.frames(depth=True))
+    assert frames[0].depth_m is not None and float(frames[0].depth_m.mean()) == pytest.approx(1.0)
+    assert frames[1].depth_m is None
+
+
+def test_image_folder_and_video_need_intrinsics(tmp_path: Path) -> None:
+    import av
+
+    for i in range(4):
+        cv2.imwrite(str(tmp_path / f"{i:03d}.png"), np.full((64, 96), 20 * i, np.uint8))
+    with pytest.raises(DatasetError, match="--intrinsics"):
+        open_sequence(tmp_path)
+    seq = open_sequence(tmp_path, [80, 80, 48, 32])
+    assert seq.kind == "folder" and len(seq) == 4
+    video = tmp_path / "clip.mp4"
+    with av.open(str(video), "w") as out:
+        stream = out.add_stream("mpeg4", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 96, 64, "yuv420p"
+        for i in range(5):
+            frame = av.VideoFrame.from_ndarray(np.full((64, 96, 3), 40 * i, np.uint8), format="bgr24")
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    seq = open_sequence(video, [80, 80, 48, 32])
+    frames = list(seq.frames())
+    assert seq.kind == "video" and len(frames) == 5 and frames[0].image.shape == (64, 96, 3)
+    assert frames[1].timestamp == pytest.approx(0.1)
+    with pytest.raises(DatasetError):
+        open_sequence(tmp_path / "missing")
+
+
+def test_shared_datasets_open() -> None:
+    tum = open_sequence(shared("tum/fr1_xyz_f000-099"))
+    assert len(tum) == 100 and tum.camera.is_distorted and tum.ground_truth and tum.has_depth
+    euroc = open_sequence(shared("euroc/v1_01_easy_static_f00-29"))
+    assert euroc.kind == "euroc" and len(euroc) == 30 and euroc.camera.fx == pytest.approx(458.654)
+    assert euroc.ground_truth is not None and len(euroc.ground_truth) == 30
+    k07 = open_sequence(shared("kitti/07_f0000-0159"))
+    assert len(k07) == 160 and not k07.has_right and k07.specs[1].timestamp == pytest.approx(0.1038752)

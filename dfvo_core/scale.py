@@ -79,13 +79,25 @@ def sample_depth_bilinear(depth_hw: NDArray[np.floating], kp_n2: F64, max_step: 
 
 
 def depth_pairs_for_scale(
-    corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64, depth_cur_hw: NDArray[np.floating]
+    corr: Correspondences,
+    R_ref_cur: F64,
+    t_ref_cur: F64,
+    K: F64,
+    depth_hw: NDArray[np.floating],
+    in_ref: bool = False,
 ) -> tuple[F64, F64]:
-    """(z_tri, z_depth) at the correspondences where both are valid (> 0 and finite)."""
+    """(z_tri, z_depth) at the correspondences where both are valid (> 0 and finite).
+
+    By default ``depth_hw`` is the cur frame's (sampled at the sub-pixel cur points); with
+    ``in_ref=True`` it is the ref frame's, read exactly at the integer ref points.
+    """
     f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
     f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
-    _, z_tri = depths_from_two_views(f_ref, f_cur, R_ref_cur, t_ref_cur)
-    z_depth = sample_depth_bilinear(depth_cur_hw, corr.kp_cur_n2)
+    z_tri_ref, z_tri_cur = depths_from_two_views(f_ref, f_cur, R_ref_cur, t_ref_cur)
+    if in_ref:
+        z_tri, z_depth = z_tri_ref, sample_depth_nearest(depth_hw, corr.kp_ref_n2)
+    else:
+        z_tri, z_depth = z_tri_cur, sample_depth_bilinear(depth_hw, corr.kp_cur_n2)
     ok = np.isfinite(z_tri) & (z_tri > 0) & (z_depth > 0)
     return z_tri[ok], z_depth[ok]
 

@@ -34,7 +34,8 @@ class TrackerState:
     T_ref_prev: F64 = field(default_factory=lambda: np.eye(4))  # (4,4) last relative motion
     t_direction: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # (3,) last unit translation
     scale: float | None = None  # last metric scale
-    depth_ref_hw: NDArray[np.float32] | None = None  # valid depth of the last frame (0 = invalid)
+    depth_ref_hw: NDArray[np.float32] | None = None  # valid metric depth of the last frame (0 = invalid)
+    mono_depth_ref_hw: NDArray[np.float32] | None = None  # triangulated depth, trajectory units (no sensor)
 
     @property
     def started(self) -> bool:
@@ -49,7 +50,11 @@ class TrackerState:
             "t_direction": self.t_direction.tolist(),
             "scale": self.scale,
         }
-        arrays = {} if self.depth_ref_hw is None else {"depth_ref_hw": self.depth_ref_hw}
+        arrays = {
+            name: value
+            for name, value in (("depth_ref_hw", self.depth_ref_hw), ("mono_depth_ref_hw", self.mono_depth_ref_hw))
+            if value is not None
+        }
         return encode_arrays(meta, arrays)
 
     @classmethod
@@ -64,6 +69,7 @@ class TrackerState:
                 t_direction=np.array(meta["t_direction"], dtype=np.float64).reshape(3),
                 scale=None if meta["scale"] is None else float(meta["scale"]),
                 depth_ref_hw=arrays.get("depth_ref_hw"),
+                mono_depth_ref_hw=arrays.get("mono_depth_ref_hw"),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise StateError(f"tracker state is incomplete: {exc}") from exc

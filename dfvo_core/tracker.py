@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from dfvo_core.camera import Intrinsics
 from dfvo_core.config import DfvoConfig, TrackingMode
-from dfvo_core.correspondences import check_flow_pair, select_correspondences
+from dfvo_core.correspondences import check_flow_pair, fb_inconsistency_px, select_correspondences
 from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
 from dfvo_core.essential import EssentialResult, pose_from_essential
@@ -22,6 +22,7 @@ from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
 from dfvo_core.se3 import se3_from_rt
 from dfvo_core.state import TrackerState
+from dfvo_core.triangulation import depth_from_backward_flow
 from dfvo_core.types import (
     Correspondences,
     FlowPair,
@@ -74,54 +75,49 @@ class Tracker:
     def step(self, state: TrackerState, obs: FrameObservation) -> tuple[TrackerState, FrameResult]:
         self._check(state, obs)
         clock = StageClock()
+        counts: dict[str, int | float | None] = {}
         depth = None if obs.depth_hw is None else valid_depth(obs.depth_hw, self.config.depth)
         if not state.started:
-            return self._finish(
-                state,
-                obs,
-                depth,
-                _Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE),
-                {},
-                clock,
-            )
+            motion = _Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE)
+            return self._finish(state, obs, depth, motion, counts, clock)
         assert obs.flow is not None
-        rng = np.random.default_rng([self.config.seed, obs.frame_index])
-        counts: dict[str, int | float | None] = {}
         # Select correspondences
         with clock.stage("select"):
             selection = select_correspondences(obs.flow, self.config.keypoints)
         corr = selection.correspondences
         counts["num_correspondences"] = len(corr)
         if selection.failure is not None:
+            motion = self._constant_motion(state, selection.failure)
+        elif (median := float(np.median(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1)))) < (
+            self.config.tracking.no_motion_flow_px
+        ):
+            counts["median_flow_px"] = median
             motion = _Motion(
-                state.T_ref_prev,
-                TrackingMethod.CONSTANT_MOTION,
-                state.scale,
-                ScaleSource.PREVIOUS,
-                selection.failure,
+                np.eye(4), TrackingMethod.NO_MOTION, None, ScaleSource.NONE, f"median flow {median:.3f} px"
             )
-            return self._finish(state, obs, depth, motion, counts, clock)
-        median_flow = float(np.median(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1)))
-        counts["median_flow_px"] = median_flow
-        if median_flow < self.config.tracking.no_motion_flow_px:
-            motion = _Motion(
-                np.eye(4),
-                TrackingMethod.NO_MOTION,
-                None,
-                ScaleSource.NONE,
-                f"median flow {median_flow:.3f} px",
-            )
-            return self._finish(state, obs, depth, motion, counts, clock)
-        # Essential matrix with model selection, then scale from depth
-        found: _Motion | None = None
-        unscaled: _Motion | None = None
+        else:
+            counts["median_flow_px"] = median
+            # Essential matrix with GRIC → scale from depth → PnP fallback → pure rotation
+            motion = self._with_hint(self._track(state, obs, corr, depth, clock, counts), obs, state)
+        return self._finish(state, obs, depth, motion, counts, clock)
+
+    def _track(
+        self,
+        state: TrackerState,
+        obs: FrameObservation,
+        corr: Correspondences,
+        depth: NDArray[np.float32] | None,
+        clock: StageClock,
+        counts: dict[str, int | float | None],
+    ) -> _Motion:
+        mode = self.config.tracking.mode
+        rng = np.random.default_rng([self.config.seed, obs.frame_index])
+        ess: EssentialResult | None = None
         reason: str | None = None
-        if self.config.tracking.mode is not TrackingMode.PNP:
+        if mode is not TrackingMode.PNP:
+            metric_pnp = mode is not TrackingMode.ESSENTIAL and state.depth_ref_hw is not None
             with clock.stage("essential"):
-                pnp_possible = (
-                    self.config.tracking.mode is not TrackingMode.ESSENTIAL and state.depth_ref_hw is not None
-                )
-                ess = pose_from_essential(corr, self.K, self.config.essential, rng, pnp_possible)
+                ess = pose_from_essential(corr, self.K, self.config.essential, rng, metric_pnp)
             counts.update(
                 num_essential_inliers=ess.num_inliers,
                 num_cheirality=ess.num_cheirality,
@@ -130,46 +126,35 @@ class Tracker:
             )
             reason = ess.failure
             if ess.failure is None:
-                assert ess.R_ref_cur is not None and ess.t_ref_cur is not None
                 with clock.stage("scale"):
-                    found, reason = self._scaled_essential(ess, corr, depth, obs, state, counts)
-                unscaled = _Motion(
-                    se3_from_rt(ess.R_ref_cur, (state.scale or 1.0) * ess.t_ref_cur),
-                    TrackingMethod.ESSENTIAL,
-                    state.scale,
-                    ScaleSource.PREVIOUS if state.scale else ScaleSource.UNKNOWN,
-                    reason,
-                )
-        # PnP on the reference depth
-        if (
-            (found is None or found.scale_source is ScaleSource.UNKNOWN)
-            and self.config.tracking.mode is not TrackingMode.ESSENTIAL
-            and state.depth_ref_hw is not None
-        ):
+                    scaled, reason = self._scaled_essential(ess, corr, depth, obs, state, counts)
+                if scaled is not None:
+                    return scaled
+        depth_ref = state.depth_ref_hw if state.depth_ref_hw is not None else state.mono_depth_ref_hw
+        if mode is not TrackingMode.ESSENTIAL and depth_ref is not None:
             with clock.stage("pnp"):
-                pnp = pose_from_pnp(corr, state.depth_ref_hw, self.K, self.config.pnp, rng)
+                pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng)
             counts["num_pnp_inliers"] = pnp.num_inliers
             if pnp.T_ref_cur is not None:
-                found = _Motion(pnp.T_ref_cur, TrackingMethod.PNP, None, ScaleSource.PNP, reason)
-            else:
-                reason = f"{reason}; {pnp.failure}" if reason else pnp.failure
-        if found is None and unscaled is not None:
-            found = unscaled
-        # Pure rotation when E is rejected and nothing metric is available
-        if found is None and self.config.tracking.rotation_fallback:
+                source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
+                return _Motion(pnp.T_ref_cur, TrackingMethod.PNP, None, source, reason)
+            reason = f"{reason}; {pnp.failure}" if reason else pnp.failure
+        if ess is not None and ess.R_ref_cur is not None and ess.t_ref_cur is not None:
+            # E without a scale of its own: keep the previous one
+            source = ScaleSource.PREVIOUS if state.scale else ScaleSource.UNKNOWN
+            T = se3_from_rt(ess.R_ref_cur, (state.scale or 1.0) * ess.t_ref_cur)
+            return _Motion(T, TrackingMethod.ESSENTIAL, state.scale, source, reason)
+        if self.config.tracking.rotation_fallback:
             with clock.stage("rotation"):
                 rot = rotation_from_bearings(corr, self.K, self.config.pnp.reprojection_px, rng)
             if rot.R_ref_cur is not None:
-                found = _Motion(
-                    se3_from_rt(rot.R_ref_cur, np.zeros(3)),
-                    TrackingMethod.ROTATION_ONLY,
-                    None,
-                    ScaleSource.NONE,
-                    reason,
-                )
-        if found is None:
-            found = _Motion(state.T_ref_prev, TrackingMethod.CONSTANT_MOTION, state.scale, ScaleSource.PREVIOUS, reason)
-        return self._finish(state, obs, depth, self._with_hint(found, obs, state), counts, clock)
+                T = se3_from_rt(rot.R_ref_cur, np.zeros(3))
+                return _Motion(T, TrackingMethod.ROTATION_ONLY, None, ScaleSource.NONE, reason)
+        return self._constant_motion(state, reason or "no tracker succeeded")
+
+    @staticmethod
+    def _constant_motion(state: TrackerState, reason: str) -> _Motion:
+        return _Motion(state.T_ref_prev, TrackingMethod.CONSTANT_MOTION, state.scale, ScaleSource.PREVIOUS, reason)
 
     def _scaled_essential(
         self,
@@ -180,24 +165,33 @@ class Tracker:
         state: TrackerState,
         counts: dict[str, int | float | None],
     ) -> tuple[_Motion | None, str | None]:
+        """E with a scale: ground truth, cur depth, or (monocular) the last frame's triangulated depth.
+
+        None means "let PnP try": metric depth exists but gave no scale this frame.
+        """
         assert ess.R_ref_cur is not None and ess.t_ref_cur is not None
         R, t = ess.R_ref_cur, ess.t_ref_cur
         if obs.translation_norm_m is not None:
-            return _Motion(
-                se3_from_rt(R, t), TrackingMethod.ESSENTIAL, obs.translation_norm_m, ScaleSource.GROUND_TRUTH
-            ), None
-        if depth is None:
-            if state.depth_ref_hw is not None:
-                return None, "no depth for this frame"
-            return _Motion(se3_from_rt(R, t), TrackingMethod.ESSENTIAL, None, ScaleSource.UNKNOWN), None
-        z_tri, z_depth = depth_pairs_for_scale(corr.subset(ess.inlier_mask_n), R, t, self.K, depth)
-        sc = scale_from_depth_ratio(
-            z_tri, z_depth, self.config.scale, np.random.default_rng([self.config.seed, obs.frame_index, 1])
-        )
+            T = se3_from_rt(R, t)
+            return _Motion(T, TrackingMethod.ESSENTIAL, obs.translation_norm_m, ScaleSource.GROUND_TRUTH), None
+        if depth is None and state.depth_ref_hw is not None:
+            return None, "no depth for this frame"
+        if depth is None and state.mono_depth_ref_hw is None:
+            # monocular and nothing triangulated yet: this translation defines the unit
+            return _Motion(se3_from_rt(R, t), TrackingMethod.ESSENTIAL, 1.0, ScaleSource.UNKNOWN), None
+        inliers = corr.subset(ess.inlier_mask_n)
+        if depth is not None:
+            z_tri, z_depth = depth_pairs_for_scale(inliers, R, t, self.K, depth)
+        else:
+            assert state.mono_depth_ref_hw is not None
+            z_tri, z_depth = depth_pairs_for_scale(inliers, R, t, self.K, state.mono_depth_ref_hw, in_ref=True)
+        rng = np.random.default_rng([self.config.seed, obs.frame_index, 1])
+        sc = scale_from_depth_ratio(z_tri, z_depth, self.config.scale, rng)
         counts["num_scale_inliers"] = sc.num_inliers
         if sc.scale is None:
             return None, sc.failure
-        return _Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, ScaleSource.DEPTH), None
+        source = ScaleSource.DEPTH if depth is not None else ScaleSource.RELATIVE
+        return _Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, source), None
 
     @staticmethod
     def _with_hint(motion: _Motion, obs: FrameObservation, state: TrackerState) -> _Motion:
@@ -232,6 +226,7 @@ class Tracker:
             t_direction=t / norm if norm > 1e-12 else state.t_direction,
             scale=motion.scale if motion.scale is not None else state.scale,
             depth_ref_hw=depth,
+            mono_depth_ref_hw=self._mono_depth(state, obs, depth, motion, clock),
         )
         status = {
             TrackingMethod.INITIAL: TrackingState.INITIALISING,
@@ -251,6 +246,26 @@ class Tracker:
             **{k: v for k, v in counts.items() if v is not None},  # type: ignore[arg-type]
         )
         return new_state, result
+
+    def _mono_depth(
+        self,
+        state: TrackerState,
+        obs: FrameObservation,
+        depth: NDArray[np.float32] | None,
+        motion: _Motion,
+        clock: StageClock,
+    ) -> NDArray[np.float32] | None:
+        """Without metric depth, triangulate this frame's depth so the next frame keeps the scale."""
+        if depth is not None or state.depth_ref_hw is not None or obs.flow is None:
+            return None
+        if motion.method is TrackingMethod.NO_MOTION:
+            return state.mono_depth_ref_hw  # same viewpoint, same depth
+        if motion.method not in (TrackingMethod.ESSENTIAL, TrackingMethod.PNP) or not motion.scale_source.in_units:
+            return None
+        with clock.stage("mono_depth"):
+            backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
+            consistent = fb_inconsistency_px(backward) < self.config.keypoints.fb_threshold_px
+            return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
 
     def _check(self, state: TrackerState, obs: FrameObservation) -> None:
         if obs.frame_index <= state.frame_index:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["bearings_from_pixels", "depths_from_two_views"]
+__all__ = ["bearings_from_pixels", "depth_from_backward_flow", "depths_from_two_views"]
 
 F64 = NDArray[np.float64]
 
@@ -43,3 +43,31 @@ def depths_from_two_views(f_ref_n3: F64, f_cur_n3: F64, R_ref_cur: F64, t_ref_cu
     z_ref[parallel] = np.inf
     z_cur[parallel] = np.inf
     return z_ref, z_cur
+
+
+def depth_from_backward_flow(
+    backward_hw2: NDArray[np.float32],
+    consistent_hw: NDArray[np.bool_],
+    K: F64,
+    T_ref_cur: F64,
+    min_parallax_deg: float = 0.3,
+) -> NDArray[np.float32]:
+    """(H,W) depth of every cur pixel whose backward flow is consistent, triangulated with ``T_ref_cur``.
+
+    Used without a depth sensor: the map carries the trajectory's (relative) scale to the next frame.
+    Pixels whose rays meet at less than ``min_parallax_deg`` are left 0 (their depth is mostly noise).
+    """
+    h, w = consistent_hw.shape
+    ys, xs = np.nonzero(consistent_hw)
+    kp_cur = np.column_stack([xs, ys]).astype(np.float64)
+    kp_ref = kp_cur + backward_hw2[ys, xs].astype(np.float64)
+    f_cur = bearings_from_pixels(kp_cur, K)
+    f_ref = bearings_from_pixels(kp_ref, K)
+    R, t = T_ref_cur[:3, :3], T_ref_cur[:3, 3]
+    z_ref, z_cur = depths_from_two_views(f_ref, f_cur, R, t)
+    rotated = f_cur @ R.T  # cur rays in the ref frame
+    cos = np.einsum("ij,ij->i", rotated, f_ref) / (np.linalg.norm(rotated, axis=1) * np.linalg.norm(f_ref, axis=1))
+    ok = (z_cur > 0) & (z_ref > 0) & np.isfinite(z_cur) & (cos < np.cos(np.radians(min_parallax_deg)))
+    out = np.zeros((h, w), dtype=np.float32)
+    out[ys[ok], xs[ok]] = z_cur[ok]
+    return out

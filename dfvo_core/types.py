@@ -50,8 +50,14 @@ class ScaleSource(StrEnum):
     PNP = "pnp"  # metric through PnP on the reference depth
     GROUND_TRUTH = "ground_truth"  # translation length given by the caller (--gt-scale)
     PREVIOUS = "previous"  # no depth this frame: previous scale kept
+    RELATIVE = "relative"  # monocular: scale carried from frame to frame by triangulated depth (not metric)
     UNKNOWN = "unknown"  # monocular without depth: unit translation per essential frame
     NONE = "none"  # no translation (no motion, pure rotation, first frame)
+
+    @property
+    def in_units(self) -> bool:
+        """The translation has a consistent length (metric, or the monocular trajectory's own unit)."""
+        return self not in (ScaleSource.NONE, ScaleSource.PREVIOUS)
 
 
 @dataclass(frozen=True)

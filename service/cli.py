@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dfvo_core import DfvoConfig, DfvoError, FrameResult
+from dfvo_core import DfvoConfig, DfvoError, FrameResult, ScaleSource
 from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions, evaluate_odometry
 from service.datasets import Sequence
 from service.trajectory_io import PoseEntry, TrajectoryFormat, read_trajectory
@@ -85,8 +85,9 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     results = summary.results
     ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
     metric = any(r.metric for r in results)
+    relative = any(r.scale_source is ScaleSource.RELATIVE for r in results)
     print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
-    scale = "metric" if metric else "unknown (no depth)"
+    scale = "metric" if metric else ("relative (monocular, one unknown factor)" if relative else "unknown (no depth)")
     print(f"  methods: {_method_counts(results)}; median {ms:.1f} ms/frame; scale {scale}")
     gt = seq.ground_truth
     if args.gt:

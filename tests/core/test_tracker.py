@@ -58,11 +58,16 @@ def test_pnp_mode_and_gt_scale_hint(street: SyntheticSequence) -> None:
     assert np.linalg.norm(hinted[-1].T_w_cur[:3, 3] - relative_se3(street.poses[0], street.poses[-1])[:3, 3]) < 1e-4
 
 
-def test_without_depth_the_scale_is_unknown(street: SyntheticSequence) -> None:
+def test_without_depth_the_scale_is_relative_and_consistent(street: SyntheticSequence) -> None:
     results = run(street, Tracker(CAMERA), depth=False)
-    r = results[2]
-    assert r.method is TrackingMethod.ESSENTIAL and r.scale_source is ScaleSource.UNKNOWN and not r.metric
-    assert np.linalg.norm(r.T_ref_cur[:3, 3]) == pytest.approx(1.0)
+    first = results[1]
+    assert first.method is TrackingMethod.ESSENTIAL and first.scale_source is ScaleSource.UNKNOWN
+    assert np.linalg.norm(first.T_ref_cur[:3, 3]) == pytest.approx(1.0) and not first.metric
+    unit = np.linalg.norm(street.T_ref_cur(1)[:3, 3])  # the first translation defines the unit
+    for k, r in enumerate(results[2:], start=2):
+        assert r.scale_source is ScaleSource.RELATIVE and not r.metric
+        ratio = np.linalg.norm(r.T_ref_cur[:3, 3]) * unit / np.linalg.norm(street.T_ref_cur(k)[:3, 3])
+        assert ratio == pytest.approx(1.0, abs=1e-4)
 
 
 def test_no_motion(street: SyntheticSequence) -> None:

@@ -62,4 +62,4 @@ def test_euroc_static_reports_no_motion(tmp_path: Path, capsys: pytest.CaptureFi
     assert main(["run", str(data), "--intrinsics", intr, "--depth", "none", "--out", str(out), "--quiet"]) == 0
     xyz = np.array([e.T_w_c[:3, 3] for e in read_trajectory(out)])
     assert len(xyz) == 30 and float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()) <= 0.05
-    assert "scale unknown" in capsys.readouterr().out
+    assert "scale unknown" in capsys.readouterr().out  # never moved: nothing to triangulate

@@ -94,7 +94,8 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         gt = {int(e.key): e.T_w_c for e in read_trajectory(args.gt)}
     if not gt:
         xyz = np.array([r.T_w_cur[:3, 3] for r in results])
-        print(f"  no ground truth; plot → {plot_trajectory(out.with_suffix('.png'), xyz, None, f'dfvo {seq.name}')}")
+        plot = plot_trajectory(out.with_suffix(".png"), xyz, None, f"dfvo {seq.name}", metric=metric)
+        print(f"  no ground truth; plot → {plot}")
         return 0
     aligns = (Alignment.NONE, Alignment.SIX_DOF, Alignment.SEVEN_DOF)
     metrics = {a: evaluate_against(gt, results, a) for a in aligns}

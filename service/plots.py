@@ -12,7 +12,9 @@ __all__ = ["plot_trajectory"]
 F64 = NDArray[np.float64]
 
 
-def plot_trajectory(path: Path, est_n3: F64, gt_n3: F64 | None, title: str, subtitle: str = "") -> Path:
+def plot_trajectory(
+    path: Path, est_n3: F64, gt_n3: F64 | None, title: str, subtitle: str = "", metric: bool = True
+) -> Path:
     """Write a two-panel PNG; positions are (N,3) camera centres in the world frame (x right, z forward)."""
     import matplotlib
 
@@ -26,8 +28,9 @@ def plot_trajectory(path: Path, est_n3: F64, gt_n3: F64 | None, title: str, subt
         ax.plot(gt_n3[:, 0], gt_n3[:, 2], "k-", lw=2, label="ground truth")
     ax.plot(est_n3[:, 0], est_n3[:, 2], "-", color="tab:red", lw=1.5, label="dfvo")
     ax.plot(est_n3[:1, 0], est_n3[:1, 2], "o", color="tab:green", label="start")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
+    unit = "m" if metric or gt_n3 is not None else "trajectory units, scale unknown"
+    ax.set_xlabel(f"x ({unit})")
+    ax.set_ylabel(f"z ({unit})")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")

@@ -1,4 +1,4 @@
-"""Open whatever SOURCE points at: a KITTI, TUM or EuRoC folder, an image folder or a video."""
+"""Open whatever SOURCE points at: a KITTI odometry or raw, TUM or EuRoC folder, an image folder or a video."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from service.datasets.base import DatasetError, Sequence
 from service.datasets.euroc import is_euroc, open_euroc
 from service.datasets.folder import VIDEO_EXTENSIONS, open_folder, open_video
 from service.datasets.kitti import is_kitti, open_kitti
+from service.datasets.kitti_raw import is_kitti_raw, open_kitti_raw
 from service.datasets.tum import is_tum, open_tum
 
 __all__ = ["open_sequence"]
@@ -26,6 +27,8 @@ def open_sequence(source: str | Path, intrinsics: list[float] | None = None) -> 
         return open_tum(root, intrinsics)
     elif is_euroc(root):
         seq = open_euroc(root)
+    elif is_kitti_raw(root):
+        seq = open_kitti_raw(root)
     else:
         return open_folder(root, intrinsics)
     if intrinsics is not None:

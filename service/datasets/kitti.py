@@ -21,15 +21,16 @@ def is_kitti(root: Path) -> bool:
 
 
 def read_calib(path: Path) -> dict[str, NDArray[np.float64]]:
-    """Projection matrices by name (``P0``…); unlabelled rows are named P0, P1, … in order."""
+    """Projection matrices (rows of 12 numbers) by name (``P0``…, ``P_rect_02``…); unlabelled rows are
+    named P0, P1, … in order; rows that are not numbers are skipped."""
     mats: dict[str, NDArray[np.float64]] = {}
     for i, line in enumerate(row for row in path.read_text().splitlines() if row.strip()):
         label, _, rest = line.partition(":")
         name, values = (label.strip(), rest) if rest else (f"P{i}", line)
         try:
             nums = [float(v) for v in values.split()]
-        except ValueError as exc:
-            raise DatasetError(f"{path}: cannot parse row {name}") from exc
+        except ValueError:
+            continue  # e.g. calib_time in KITTI raw calibration files
         if len(nums) == 12:
             mats[name] = np.array(nums).reshape(3, 4)
     if not mats:

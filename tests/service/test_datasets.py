@@ -93,3 +93,23 @@ def test_shared_datasets_open() -> None:
     assert euroc.ground_truth is not None and len(euroc.ground_truth) == 30
     k07 = open_sequence(shared("kitti/07_f0000-0159"))
     assert len(k07) == 160 and not k07.has_right and k07.specs[1].timestamp == pytest.approx(0.1038752)
+
+
+def test_kitti_raw_drive(tmp_path: Path) -> None:
+    drive = tmp_path / "2011_09_26_drive_0001_sync"
+    for cam in ("image_02", "image_03"):
+        (drive / cam / "data").mkdir(parents=True)
+        for i in range(3):
+            cv2.imwrite(str(drive / cam / "data" / f"{i:010d}.png"), np.full((40, 120), 50, np.uint8))
+    (drive / "image_02" / "timestamps.txt").write_text(
+        "2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.067700756\n2011-09-26 13:02:26.171011064\n"
+    )
+    (tmp_path / "calib_cam_to_cam.txt").write_text(
+        "calib_time: 09-Jan-2012 13:57:47\n"
+        "P_rect_02: 7.2e+02 0 6.0e+01 4.48e+01 0 7.2e+02 2.0e+01 2.16e-01 0 0 1 2.7e-03\n"
+        "P_rect_03: 7.2e+02 0 6.0e+01 -3.39e+02 0 7.2e+02 2.0e+01 2.19e+00 0 0 1 2.7e-03\n"
+    )
+    seq = open_sequence(drive)
+    assert seq.kind == "kitti_raw" and len(seq) == 3 and seq.has_right
+    assert seq.baseline_m == pytest.approx((44.8 + 339) / 720)
+    assert seq.specs[1].timestamp == pytest.approx(0.1033113)

@@ -1,0 +1,51 @@
+import numpy as np
+import pytest
+
+from dfvo_core import Frame, InvalidInputError, OdometryState, StateError, TrackingMethod, VisualOdometry
+from dfvo_core.sources import DisFlow, SensorDepth
+from tests.conftest import CAMERA, SyntheticSequence
+
+
+def frames(street: SyntheticSequence) -> list[Frame]:
+    return [
+        Frame(k, img, float(k), depth_m=d) for k, (img, d) in enumerate(zip(street.images, street.depths, strict=True))
+    ]
+
+
+def test_end_to_end_on_rendered_images(street: SyntheticSequence) -> None:
+    vo = VisualOdometry(CAMERA, DisFlow(), SensorDepth())
+    results = list(vo.run(frames(street)))
+    assert [r.method for r in results[1:]] == [TrackingMethod.ESSENTIAL] * (len(results) - 1)
+    gt = np.linalg.inv(street.poses[0]) @ street.poses[-1]
+    assert np.linalg.norm(results[-1].T_w_cur[:3, 3] - gt[:3, 3]) < 0.05  # 7 m of real DIS flow
+    assert {"prepare", "depth", "flow", "select", "essential"} <= set(results[2].timings_ms)
+
+
+def test_resume_from_serialised_state_gives_the_same_trajectory(street: SyntheticSequence) -> None:
+    vo = VisualOdometry(CAMERA, DisFlow(), SensorDepth())
+    seq = frames(street)
+    straight = list(vo.run(seq))
+    state = OdometryState()
+    resumed = []
+    for f in seq:
+        state = OdometryState.from_bytes(state.to_bytes())  # as a service would between requests
+        state, r = vo.process(state, f)
+        resumed.append(r)
+    for a, b in zip(straight, resumed, strict=True):
+        assert np.array_equal(a.T_w_cur, b.T_w_cur)
+    with pytest.raises(StateError):
+        OdometryState.from_bytes(b"DFVO-STATE" + b"\x01" + b"\xff" * 20)
+
+
+def test_frames_are_validated(street: SyntheticSequence) -> None:
+    vo = VisualOdometry(CAMERA, DisFlow())
+    state = OdometryState()
+    with pytest.raises(InvalidInputError, match="640x192"):
+        vo.process(state, Frame(0, np.zeros((100, 100), np.uint8)))
+    with pytest.raises(InvalidInputError, match="uint8"):
+        vo.process(state, Frame(0, np.zeros((192, 640), np.float32)))  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="non-empty"):
+        vo.process(state, Frame(0, np.zeros((0,), np.uint8)))
+    state, _ = vo.process(state, Frame(3, street.images[0]))
+    with pytest.raises(InvalidInputError, match="does not follow"):
+        vo.process(state, Frame(2, street.images[1]))

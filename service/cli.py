@@ -79,7 +79,15 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     out = Path(args.out)
-    bar = tqdm(total=len(seq) or None, unit="frame", disable=args.quiet or not sys.stderr.isatty(), file=sys.stderr)
+    tty = sys.stderr.isatty()
+    bar = tqdm(
+        total=len(seq) or None,
+        unit="frame",
+        disable=args.quiet,
+        file=sys.stderr,
+        mininterval=0.1 if tty else 10.0,
+        ascii=not tty,
+    )
     summary = run_sequence(seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update())
     bar.close()
     results = summary.results

@@ -43,7 +43,7 @@ def test_frames_are_validated(street: SyntheticSequence) -> None:
     with pytest.raises(InvalidInputError, match="640x192"):
         vo.process(state, Frame(0, np.zeros((100, 100), np.uint8)))
     with pytest.raises(InvalidInputError, match="uint8"):
-        vo.process(state, Frame(0, np.zeros((192, 640), np.float32)))  # type: ignore[arg-type]
+        vo.process(state, Frame(0, np.zeros((192, 640), np.float32)))
     with pytest.raises(InvalidInputError, match="non-empty"):
         vo.process(state, Frame(0, np.zeros((0,), np.uint8)))
     state, _ = vo.process(state, Frame(3, street.images[0]))

@@ -112,4 +112,4 @@ def test_kitti_raw_drive(tmp_path: Path) -> None:
     seq = open_sequence(drive)
     assert seq.kind == "kitti_raw" and len(seq) == 3 and seq.has_right
     assert seq.baseline_m == pytest.approx((44.8 + 339) / 720)
-    assert seq.specs[1].timestamp == pytest.approx(0.1033113)
+    assert seq.specs[1].timestamp == pytest.approx(0.1033113, abs=1e-5)

@@ -42,7 +42,8 @@ def check_flow_pair(flow: FlowPair) -> tuple[int, int]:
         raise InvalidInputError(f"flow must be two (H,W,2) arrays of one shape, got {fwd.shape} and {bwd.shape}")
     if fwd.shape[0] < 2 or fwd.shape[1] < 2:
         raise InvalidInputError(f"flow maps are too small: {fwd.shape}")
-    if not (np.isfinite(fwd).all() and np.isfinite(bwd).all()):
+    # one reduction per map: any NaN or inf (or an absurd magnitude) makes the sum non-finite
+    if not (np.isfinite(fwd.sum(dtype=np.float64)) and np.isfinite(bwd.sum(dtype=np.float64))):
         raise InvalidInputError("flow contains NaN or inf")
     return fwd.shape[0], fwd.shape[1]
 

@@ -68,13 +68,18 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         translation_norms_from_gt,
     )
 
-    vo, depth = build_odometry(seq, DepthKind(args.depth), FlowKind(args.flow), _load_config(args.config))
+    vo, depth = build_odometry(
+        seq, DepthKind(args.depth), FlowKind(args.flow), _load_config(args.config),
+        Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
+        args.precision,
+    )  # fmt: skip
+    flow_name = Path(args.flow_model).name if args.flow_model else args.flow
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
     cam = vo.camera_work
     print(
         f"dfvo run: {seq.kind} '{seq.name}', {len(seq)} frames, {seq.camera.width}x{seq.camera.height} → "
         f"{cam.width}x{cam.height} (fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f}"
-        f"{', undistorted' if seq.camera.is_distorted else ''}); depth {depth}, flow {args.flow}"
+        f"{', undistorted' if seq.camera.is_distorted else ''}); depth {depth}, flow {flow_name}"
         f"{', translation length from ground truth' if gt_norms is not None else ''}",
         file=sys.stderr,
     )
@@ -113,7 +118,7 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     pred = {float(r.frame_index): r.T_w_cur for r in results if r.frame_index in gt}
     est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in gt.items()}, pred, align)
     ate = metrics[align].ate if align in metrics else evaluate_against(gt, results, align).ate
-    title = f"dfvo {seq.name} (depth {depth}, flow {args.flow})"
+    title = f"dfvo {seq.name} (depth {depth}, flow {flow_name})"
     plot = plot_trajectory(out.with_suffix(".png"), est_xyz, gt_xyz, title, f"ATE ({align}) {ate:.3f} m")
     print(f"  plot → {plot}")
     if args.json:
@@ -176,6 +181,56 @@ def cmd_bench_geometry(args: argparse.Namespace) -> int:
     return 0
 
 
+def _need_torch() -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise DfvoError("this command needs PyTorch: pip install -e '.[torch]'") from exc
+
+
+def cmd_export_models(args: argparse.Namespace) -> int:
+    _need_torch()
+    from models.export.convert import export_models
+
+    if not args.flow and not args.depth:
+        raise DfvoError("give --flow, --depth or both")
+    sizes = [tuple(int(v) for v in r.lower().split("x")) for r in args.resolutions.split(",") if r]
+    report = export_models(
+        Path(args.flow) if args.flow else None, Path(args.depth) if args.depth else None, Path(args.out),
+        [(w, h) for w, h in sizes], args.depth_multiplier,
+    )  # fmt: skip
+    for path in report.files:
+        print(f"  wrote {path}")
+    for name, err in report.parity.items():
+        print(f"  parity ONNX vs PyTorch {name}: relative error {err:.2e}")
+    return 0
+
+
+def cmd_verify_reference(args: argparse.Namespace) -> int:
+    _need_torch()
+    from models.export.reference import verify_reference
+
+    report = verify_reference(Path(args.folder))
+    if args.json:
+        print(json.dumps({"liteflownet": report["liteflownet"], "monodepth2": report["monodepth2"]}))
+    else:
+        print("dfvo models verify-reference: relative error (max |Δ| / max |reference|) of the outputs DF-VO uses")
+        print(f"  liteflownet (flow level 1): {report['liteflownet']:.3e}")
+        print(f"  monodepth2 (disparity, scale 0): {report['monodepth2']:.3e}")
+        for net, errs in report["details"].items():
+            print(f"  {net} all outputs: " + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
+    return 0
+
+
+def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
+    _need_torch()
+    from models.export.convert import save_reference_checkpoints
+
+    flow, depth = save_reference_checkpoints(Path(args.folder), Path(args.out))
+    print(f"  wrote {flow} and {depth}/encoder.pth, depth.pth")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from service.datasets import open_sequence
     from service.demo import render_demo_sequence
@@ -211,6 +266,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gt", help="ground-truth trajectory for the final evaluation (else the dataset's own)")
     r.add_argument("--plot-align", choices=[a.value for a in Alignment], default="none")
     r.add_argument("--json", action="store_true", help="also print the metrics as JSON")
+    r.add_argument("--depth-model", help="ONNX depth model (a file meeting the model contract)")
+    r.add_argument("--flow-model", help="ONNX flow model: a flow_features file (its decoder beside it) or flow_pair")
+    r.add_argument(
+        "--precision",
+        choices=["exact", "fast", "auto"],
+        default="exact",
+        help="exact: FP32 ONNX Runtime; fast: BF16 OpenVINO where the CPU has it; auto: fast if possible",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 
@@ -230,6 +293,25 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--json", action="store_true")
     bg.set_defaults(func=cmd_bench_geometry)
 
+    x = sub.add_parser("export-models", help="convert DF-VO checkpoints to ONNX files with the model contract")
+    x.add_argument("--flow", help="LiteFlowNet checkpoint (network-default.pytorch)")
+    x.add_argument("--depth", help="monodepth2 folder (encoder.pth, depth.pth)")
+    x.add_argument("--out", required=True)
+    x.add_argument("--resolutions", default="640x192,1248x384", help="flow network sizes, WxH,…")
+    x.add_argument("--depth-multiplier", type=float, default=5.4, help="DF-VO: 5.4 for stereo-trained KITTI models")
+    x.set_defaults(func=cmd_export_models)
+
+    m = sub.add_parser("models", help="model utilities")
+    msub = m.add_subparsers(dest="models", required=True)
+    mv = msub.add_parser("verify-reference", help="parity of the PyTorch definitions with the reference vectors")
+    mv.add_argument("folder")
+    mv.add_argument("--json", action="store_true")
+    mv.set_defaults(func=cmd_verify_reference)
+    mc = msub.add_parser("reference-checkpoints", help="write the reference random states as DF-VO checkpoints")
+    mc.add_argument("folder")
+    mc.add_argument("--out", required=True)
+    mc.set_defaults(func=cmd_reference_checkpoints)
+
     d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
     d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")
     d.add_argument("--frames", type=int, default=60)
@@ -244,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
         json=False,
         quiet=False,
         format="kitti",
+        depth_model=None,
+        flow_model=None,
+        precision="exact",
     )
     return p
 

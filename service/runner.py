@@ -39,6 +39,7 @@ class DepthKind(StrEnum):
     STEREO = "stereo"
     FILES = "files"
     NONE = "none"
+    MODEL = "model"  # an ONNX depth network (--depth-model)
 
 
 class FlowKind(StrEnum):
@@ -68,8 +69,26 @@ def config_for(depth: DepthKind, config: DfvoConfig) -> DfvoConfig:
 
 
 def build_odometry(
-    seq: Sequence, depth: DepthKind, flow: FlowKind, config: DfvoConfig
+    seq: Sequence,
+    depth: DepthKind,
+    flow: FlowKind,
+    config: DfvoConfig,
+    depth_model: Path | None = None,
+    flow_model: Path | None = None,
+    precision: str = "exact",
 ) -> tuple[VisualOdometry, DepthKind]:
+    """Sources for a run: ``depth_model`` / ``flow_model`` (ONNX files) override ``depth`` / ``flow``."""
+    if depth_model is not None or flow_model is not None:
+        from models.runtime import Precision, RuntimeOptions
+        from models.sources import OnnxDepth, OnnxFlow
+
+        options = RuntimeOptions(precision=Precision(precision))
+        vo, kind = build_odometry(seq, DepthKind.NONE if depth_model else depth, flow, config)
+        if depth_model is not None:
+            vo.depth_source, kind = OnnxDepth(depth_model, options), DepthKind.MODEL
+        if flow_model is not None:
+            vo.flow_source = OnnxFlow(flow_model, options)
+        return vo, kind
     depth = resolve_depth(seq, depth)
     depth_source: DepthSource | None = None
     if depth is DepthKind.STEREO:

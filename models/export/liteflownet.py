@@ -65,7 +65,12 @@ class Features(nn.Module):
         super().__init__()
         self.moduleOne = nn.Sequential(nn.Conv2d(3, 32, 7, 1, 3), _lrelu())
         self.moduleTwo = nn.Sequential(
-            nn.Conv2d(32, 32, 3, 2, 1), _lrelu(), nn.Conv2d(32, 32, 3, 1, 1), _lrelu(), nn.Conv2d(32, 32, 3, 1, 1), _lrelu()
+            nn.Conv2d(32, 32, 3, 2, 1),
+            _lrelu(),
+            nn.Conv2d(32, 32, 3, 1, 1),
+            _lrelu(),
+            nn.Conv2d(32, 32, 3, 1, 1),
+            _lrelu(),
         )
         self.moduleThr = nn.Sequential(nn.Conv2d(32, 64, 3, 2, 1), _lrelu(), nn.Conv2d(64, 64, 3, 1, 1), _lrelu())
         self.moduleFou = nn.Sequential(nn.Conv2d(64, 96, 3, 2, 1), _lrelu(), nn.Conv2d(96, 96, 3, 1, 1), _lrelu())
@@ -162,6 +167,7 @@ class Regularization(nn.Module):
         self.moduleScaleX = nn.Conv2d(n, 1, 1, 1, 0)
         self.moduleScaleY = nn.Conv2d(n, 1, 1, 1, 0)
         # F.unfold as a fixed one-hot convolution (exports to a plain Conv); not part of the state dict
+        self.onehot: Tensor
         self.register_buffer("onehot", torch.eye(n).view(n, 1, k, k), persistent=False)
 
     def _unfold(self, x: Tensor) -> Tensor:
@@ -196,24 +202,24 @@ class LiteFlowNet(nn.Module):
         self.moduleRegularization = nn.ModuleList([Regularization(level) for level in self.LEVELS])
 
     def features(self, image: Tensor) -> list[Tensor]:
-        """Image pyramid (bilinear, ``align_corners=False``) interleaved with the feature pyramid:
-        ``[image_l, feat_l for l in 0..5]`` flattened as images first then features."""
+        """What the decoder needs of one image: the image pyramid (bilinear, ``align_corners=False``) and
+        the feature pyramid at levels 1…5, ``[image_1 … image_5, feat_1 … feat_5]``."""
         feats = self.moduleFeatures(image)
         images = [image]
         for level in range(1, 6):
             images.append(F.interpolate(images[-1], size=feats[level].shape[2:], mode="bilinear", align_corners=False))
-        return images + feats
+        return images[1:] + feats[1:]
 
     def decode(self, pyr1: list[Tensor], pyr2: list[Tensor]) -> list[Tensor]:
-        images1, feats1 = pyr1[:6], pyr1[6:]
-        images2, feats2 = pyr2[:6], pyr2[6:]
+        """Flows of levels 1…5 (finest first) from two ``features`` outputs (coarse-to-fine decoding)."""
+        images1, feats1 = pyr1[:5], pyr1[5:]
+        images2, feats2 = pyr2[:5], pyr2[5:]
         flow: Tensor | None = None
         outputs = []
-        for i in range(len(self.LEVELS) - 1, -1, -1):  # level 6 … level 2
-            j = i + 1  # pyramid index of this level
-            flow = self.moduleMatching[i](feats1[j], feats2[j], flow)
-            flow = self.moduleSubpixel[i](feats1[j], feats2[j], flow)
-            flow = self.moduleRegularization[i](images1[j], images2[j], feats1[j], flow)
+        for i in range(len(self.LEVELS) - 1, -1, -1):  # level 6 … level 2 of the reference numbering
+            flow = self.moduleMatching[i](feats1[i], feats2[i], flow)
+            flow = self.moduleSubpixel[i](feats1[i], feats2[i], flow)
+            flow = self.moduleRegularization[i](images1[i], images2[i], feats1[i], flow)
             outputs.append(flow * _BACKWARD_SCALE[self.LEVELS[i]])
         return outputs[::-1]
 

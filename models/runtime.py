@@ -1,0 +1,150 @@
+"""Model runners: ONNX Runtime (the exact FP32 path) and OpenVINO with BF16 (the fast path).
+
+``open_model`` loads a file, reads and checks its contract against the graph, and returns a runner.
+The fast path is used only where the CPU has native BF16 (AVX-512 BF16 or AMX); ``fast_path_support``
+says whether it is available and why not.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.contract import ContractError, ModelContract, ModelKind
+
+__all__ = ["Precision", "Runner", "RuntimeOptions", "fast_path_support", "open_model"]
+
+
+class Precision(StrEnum):
+    EXACT = "exact"  # FP32, parity with PyTorch
+    FAST = "fast"  # BF16 where the hardware has it
+    AUTO = "auto"  # fast when supported, else exact
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    precision: Precision = Precision.EXACT
+    threads: int | None = None  # intra-op threads; None = all cores
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+
+
+class Runner(Protocol):
+    contract: ModelContract
+    input_names: list[str]
+    backend: str
+
+    def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]: ...
+
+
+def fast_path_support() -> tuple[bool, str]:
+    """(available, reason): BF16 through OpenVINO needs the package and avx512_bf16 or amx_bf16."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        flags = ""
+    if "avx512_bf16" not in flags and "amx_bf16" not in flags:
+        return False, "this CPU has no native BF16 (avx512_bf16 / amx_bf16)"
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False, "the openvino package is not installed (pip install 'dfvo[fast]')"
+    return True, "BF16 via OpenVINO (" + ("AMX" if "amx_bf16" in flags else "AVX-512 BF16") + ")"
+
+
+def _check_graph(contract: ModelContract, path: Path, inputs: list[tuple[str, list[Any]]], n_outputs: int) -> None:
+    expected_inputs = {
+        ModelKind.DEPTH: 1,
+        ModelKind.FLOW_PAIR: 2,
+        ModelKind.FLOW_FEATURES: 1,
+        ModelKind.FLOW_DECODER: 2 * (contract.flow.num_feature_tensors or 0) if contract.flow else 0,
+    }[contract.kind]
+    if len(inputs) != expected_inputs:
+        raise ContractError(f"{path.name}: contract field 'kind' is wrong: a {contract.kind} graph has "
+                            f"{expected_inputs} inputs, this one has {len(inputs)}")  # fmt: skip
+    if contract.kind is ModelKind.FLOW_FEATURES:
+        assert contract.flow is not None
+        if n_outputs != contract.flow.num_feature_tensors:
+            raise ContractError(f"{path.name}: contract field 'flow.num_feature_tensors' is wrong: the graph "
+                                f"has {n_outputs} outputs")  # fmt: skip
+    elif n_outputs != 1:
+        raise ContractError(f"{path.name}: contract field 'kind' is wrong: expected one output, found {n_outputs}")
+    if contract.kind in (ModelKind.DEPTH, ModelKind.FLOW_PAIR, ModelKind.FLOW_FEATURES):
+        for name, shape in inputs:
+            if len(shape) != 4 or shape[1] != 3:
+                raise ContractError(f"{path.name}: contract field 'input.layout' is wrong: input '{name}' has "
+                                    f"shape {shape}, not N×3×H×W")  # fmt: skip
+            spec = contract.input
+            if (
+                spec.width is not None
+                and isinstance(shape[3], int)
+                and (shape[2], shape[3]) != (spec.height, spec.width)
+            ):
+                raise ContractError(f"{path.name}: contract field 'input.width' is wrong: the graph takes "
+                                    f"{shape[3]}x{shape[2]}, the contract says {spec.width}x{spec.height}")  # fmt: skip
+
+
+class _OrtRunner:
+    backend = "onnxruntime"
+
+    def __init__(self, path: Path, options: RuntimeOptions) -> None:
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.intra_op_num_threads = options.threads or (os.cpu_count() or 1)
+        available = set(ort.get_available_providers())
+        providers = [p for p in options.providers if p in available] or ["CPUExecutionProvider"]
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=providers)
+        except Exception as exc:  # ORT raises its own exception types for unreadable models
+            raise ContractError(f"{path.name}: ONNX Runtime cannot load it: {exc}") from exc
+        self.contract = ModelContract.from_metadata(self.session.get_modelmeta().custom_metadata_map, path)
+        ins = [(i.name, list(i.shape)) for i in self.session.get_inputs()]
+        _check_graph(self.contract, path, ins, len(self.session.get_outputs()))
+        self.input_names = [name for name, _ in ins]
+        self.providers = self.session.get_providers()
+
+    def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]:
+        return [np.asarray(o) for o in self.session.run(None, feeds)]
+
+
+class _OpenVinoRunner:
+    backend = "openvino-bf16"
+
+    def __init__(self, path: Path, options: RuntimeOptions, contract: ModelContract, input_names: list[str]) -> None:
+        import openvino as ov
+
+        core = ov.Core()
+        config = {"INFERENCE_PRECISION_HINT": "bf16", "PERFORMANCE_HINT": "LATENCY"}
+        if options.threads:
+            config["INFERENCE_NUM_THREADS"] = str(options.threads)
+        self.compiled = core.compile_model(str(path), "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self.contract = contract
+        self.input_names = input_names
+
+    def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]:
+        result = self.request.infer(feeds)
+        return [np.asarray(result[o]) for o in self.compiled.outputs]
+
+
+def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runner:
+    """Load and check a model file; ``precision`` picks ONNX Runtime FP32 or OpenVINO BF16."""
+    options = options or RuntimeOptions()
+    path = Path(path)
+    if not path.is_file():
+        raise ContractError(f"{path}: no such model file")
+    exact = _OrtRunner(path, options)  # always: it validates the contract against the graph
+    wants_fast = options.precision is Precision.FAST or (options.precision is Precision.AUTO and fast_path_support()[0])
+    if not wants_fast:
+        return exact
+    ok, reason = fast_path_support()
+    if not ok:
+        raise ContractError(f"fast path requested but unavailable: {reason}")
+    return _OpenVinoRunner(path, options, exact.contract, exact.input_names)

@@ -1,0 +1,167 @@
+"""ONNX depth and flow sources: the CNN side of the ``DepthSource`` / ``FlowSource`` seam.
+
+Pre- and post-processing follow each model's contract and, for the DF-VO networks, the reference
+(dfvo-reference.md §1.2–§1.3): depth input resized to the feed size (LANCZOS), disparity turned into
+depth and multiplied; flow inputs resized with ``align_corners=True`` bilinear sampling to a
+multiple-of-32 size matching the aspect ratio, the finest flow upsampled back and rescaled to
+working-resolution pixels. Each frame's flow features are computed once and reused for both
+directions and for the next frame.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.frames import PreparedFrame
+from dfvo_core.types import FlowPair
+from models.contract import ContractError, DepthOutput, DepthSpec, InputSpec, ModelKind, ResizeMode
+from models.runtime import Runner, RuntimeOptions, open_model
+
+__all__ = ["OnnxDepth", "OnnxFlow", "network_size", "resize_align_corners"]
+
+F32 = NDArray[np.float32]
+
+
+def network_size(h: int, w: int) -> tuple[int, int]:
+    """(th, tw): multiples of 32 around (h, w) whose ratio is closest to h/w (the reference's rule)."""
+    hs = (32 * (h // 32), 32 * (h // 32) + 32)
+    ws = (32 * (w // 32), 32 * (w // 32) + 32)
+    pairs = [(th, tw) for th in hs for tw in ws if th > 0 and tw > 0]
+    return min(pairs, key=lambda p: (abs(p[0] / p[1] - h / w), abs(p[0] - h) + abs(p[1] - w)))
+
+
+def resize_align_corners(image: F32, width: int, height: int) -> F32:
+    """Bilinear resize that maps corner pixel centres onto each other (``align_corners=True``)."""
+    h, w = image.shape[:2]
+    if (h, w) == (height, width):
+        return image
+    xs = np.linspace(0.0, w - 1.0, width, dtype=np.float32)
+    ys = np.linspace(0.0, h - 1.0, height, dtype=np.float32)
+    map_x, map_y = np.meshgrid(xs, ys)
+    return np.asarray(cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float32)
+
+
+def _to_tensor(image: NDArray[np.uint8], spec: InputSpec, width: int, height: int) -> F32:
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    rgb = image[:, :, ::-1] if spec.channel_order == "RGB" else image  # frames are BGR
+    x = np.ascontiguousarray(rgb, dtype=np.float32) * np.float32(spec.scale)
+    if spec.resize is ResizeMode.BILINEAR_ALIGN_CORNERS:
+        x = resize_align_corners(x, width, height)
+    elif (x.shape[1], x.shape[0]) != (width, height):
+        interp = cv2.INTER_LANCZOS4 if spec.resize is ResizeMode.LANCZOS else cv2.INTER_AREA
+        x = np.asarray(cv2.resize(x, (width, height), interpolation=interp), np.float32)
+    x = np.asarray((x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32), np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+
+class OnnxDepth:
+    """Depth from a ``depth`` model; returns depth at the feed size (the pipeline resizes it, nearest)."""
+
+    name = "onnx-depth"
+
+    def __init__(self, path: str | Path, options: RuntimeOptions | None = None) -> None:
+        self.runner: Runner = open_model(path, options)
+        if self.runner.contract.kind is not ModelKind.DEPTH:
+            raise ContractError(
+                f"{Path(path).name}: contract field 'kind' is wrong: need depth, got {self.runner.contract.kind}"
+            )
+        self.contract = self.runner.contract
+
+    def depth(self, frame: PreparedFrame) -> F32 | None:
+        spec = self.contract.input
+        h, w = frame.image_work.shape[:2]
+        width, height = (spec.width, spec.height) if spec.width and spec.height else network_size(h, w)[::-1]
+        out = self.runner.run({self.runner.input_names[0]: _to_tensor(frame.image_work, spec, width, height)})[0]
+        assert self.contract.depth is not None
+        return disparity_to_depth(out[0, 0], self.contract.depth)
+
+
+def disparity_to_depth(raw: F32, spec: DepthSpec) -> F32:
+    """Metric depth from the network output as the contract describes it (0 where undefined)."""
+    raw = raw.astype(np.float32, copy=False)
+    with np.errstate(divide="ignore"):
+        if spec.output is DepthOutput.SIGMOID_DISPARITY:
+            lo, hi = 1.0 / spec.max_depth_m, 1.0 / spec.min_depth_m
+            depth = 1.0 / (lo + (hi - lo) * raw)
+        elif spec.output is DepthOutput.INVERSE_DEPTH:
+            depth = np.where(raw > 0, 1.0 / raw, 0.0)
+        else:
+            depth = raw
+    return np.asarray(np.nan_to_num(depth * spec.multiplier, posinf=0.0), np.float32)
+
+
+class OnnxFlow:
+    """Forward and backward flow from a ``flow_features`` + ``flow_decoder`` pair (or a ``flow_pair``)."""
+
+    name = "onnx-flow"
+
+    def __init__(self, path: str | Path, options: RuntimeOptions | None = None, cache_size: int = 2) -> None:
+        path = Path(path)
+        self.runner = open_model(path, options)
+        contract = self.runner.contract
+        self.decoder: Runner | None = None
+        if contract.kind is ModelKind.FLOW_FEATURES:
+            assert contract.flow is not None and contract.flow.decoder_file
+            self.decoder = open_model(path.with_name(contract.flow.decoder_file), options)
+            if self.decoder.contract.kind is not ModelKind.FLOW_DECODER:
+                raise ContractError(f"{contract.flow.decoder_file}: contract field 'kind' is wrong: need flow_decoder")
+        elif contract.kind is not ModelKind.FLOW_PAIR:
+            raise ContractError(f"{path.name}: contract field 'kind' is wrong: need a flow model, got {contract.kind}")
+        self.contract = contract
+        self._cache: OrderedDict[bytes, list[F32]] = OrderedDict()
+        self._cache_size = cache_size
+        self.feature_runs = 0  # how often features were computed (tests and benchmarks read it)
+
+    def _size(self, h: int, w: int) -> tuple[int, int]:
+        spec = self.contract.input
+        return (spec.height, spec.width) if spec.width and spec.height else network_size(h, w)
+
+    def _features(self, image: NDArray[np.uint8], th: int, tw: int) -> list[F32]:
+        key = hashlib.blake2b(image.tobytes(), digest_size=16).digest() + bytes(f"{image.shape}", "ascii")
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        x = _to_tensor(image, self.contract.input, tw, th)
+        feats = self.runner.run({self.runner.input_names[0]: x})
+        self.feature_runs += 1
+        self._cache[key] = feats
+        while len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return feats
+
+    def flow_pair(self, image_ref: NDArray[np.uint8], image_cur: NDArray[np.uint8]) -> FlowPair:
+        h, w = image_ref.shape[:2]
+        th, tw = self._size(h, w)
+        if self.decoder is None:
+            spec = self.contract.input
+            a, b = _to_tensor(image_ref, spec, tw, th), _to_tensor(image_cur, spec, tw, th)
+            names = self.runner.input_names
+            raw = self.runner.run({names[0]: np.concatenate([a, b]), names[1]: np.concatenate([b, a])})[0]
+        else:
+            ref, cur = self._features(image_ref, th, tw), self._features(image_cur, th, tw)
+            n = len(ref)
+            names = self.decoder.input_names
+            feeds = {names[i]: np.concatenate([ref[i], cur[i]]) for i in range(n)}
+            feeds |= {names[n + i]: np.concatenate([cur[i], ref[i]]) for i in range(n)}
+            raw = self.decoder.run(feeds)[0]  # (2, 2, th/s, tw/s): forward, backward
+        flow_spec = self.contract.flow
+        assert flow_spec is not None
+        fwd = self._to_working(raw[0], w, h, flow_spec.output_scale)
+        bwd = self._to_working(raw[1], w, h, flow_spec.output_scale)
+        return FlowPair(fwd, bwd)
+
+    @staticmethod
+    def _to_working(flow_2hw: F32, w: int, h: int, scale: float) -> F32:
+        """Upsample (align_corners=True) to the working size and convert to working-resolution pixels."""
+        fh, fw = flow_2hw.shape[1:]
+        up = resize_align_corners(np.ascontiguousarray(flow_2hw.transpose(1, 2, 0), np.float32), w, h)
+        up[..., 0] *= np.float32(scale * w / fw)
+        up[..., 1] *= np.float32(scale * h / fh)
+        return np.ascontiguousarray(up)

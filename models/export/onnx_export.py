@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -55,7 +56,12 @@ class _Decoder(nn.Module):
 def _export(module: nn.Module, args: tuple[Tensor, ...], path: Path, inputs: Sequence[str], outputs: Sequence[str],
             dynamic: dict[str, dict[int, str]], contract: ModelContract) -> Path:  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad():
+    # The TorchScript exporter: its graphs are plain ONNX ops that ONNX Runtime and OpenVINO both run;
+    # it warns that it is deprecated (itself and its internals) and that strided slices are not
+    # constant-folded (there is nothing to fold). Those warnings are silenced here, and only here.
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)  # the exporter's own deprecations
+        warnings.filterwarnings("ignore", message=".*Constant folding.*", category=UserWarning)
         torch.onnx.export(
             module, args, str(path), input_names=list(inputs), output_names=list(outputs),
             dynamic_axes=dynamic, opset_version=OPSET, dynamo=False,

@@ -1,0 +1,58 @@
+from pathlib import Path
+
+import pytest
+
+from models.contract import ContractError, ModelContract, ModelKind
+from models.runtime import open_model
+from tests.models.conftest import contract_json, depth_model, flow_pair_model, save
+
+
+def test_good_models_load(tiny_models: dict[str, Path]) -> None:
+    runner = open_model(tiny_models["depth"])
+    assert (
+        runner.contract.kind is ModelKind.DEPTH and runner.input_names == ["image"] and runner.backend == "onnxruntime"
+    )
+    assert open_model(tiny_models["flow_features"]).contract.flow is not None
+
+
+def test_sidecar_contract(tmp_path: Path) -> None:
+    path = save(depth_model(), tmp_path / "d.onnx", None)
+    with pytest.raises(ContractError, match=r"no 'dfvo\.contract' metadata"):
+        open_model(path)
+    (tmp_path / "d.onnx.json").write_text(contract_json())
+    assert open_model(path).contract.name == "tiny"
+
+
+@pytest.mark.parametrize(
+    ("contract", "field"),
+    [
+        (contract_json(kind="spaghetti"), "kind"),
+        (contract_json(depth=None), "contract"),  # a depth model without its depth section
+        (contract_json(licence=""), "licence"),
+        (contract_json(depth={"output": "sigmoid_disparity", "min_depth_m": 5, "max_depth_m": 1}), "depth"),
+        (contract_json(input={"width": 64}), "input"),
+        (contract_json(input={"width": 128, "height": 32}), r"input\.width"),  # the graph takes 64x32
+        (contract_json(contract_version=7), "contract"),
+        ("{not json", "not JSON"),
+    ],
+)
+def test_broken_contracts_name_the_field(tmp_path: Path, contract: str, field: str) -> None:
+    path = save(depth_model(), tmp_path / "bad.onnx", contract)
+    with pytest.raises(ContractError, match=field):
+        open_model(path)
+
+
+def test_graph_must_match_its_kind(tmp_path: Path) -> None:
+    path = save(flow_pair_model(0, 0), tmp_path / "f.onnx", contract_json())  # a flow graph claiming depth
+    with pytest.raises(ContractError, match="'kind' is wrong"):
+        open_model(path)
+    with pytest.raises(ContractError, match="no such model"):
+        open_model(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"junk")
+    with pytest.raises(ContractError, match="cannot load"):
+        open_model(tmp_path / "junk.onnx")
+
+
+def test_contract_json_round_trip() -> None:
+    c = ModelContract.from_json(contract_json())
+    assert ModelContract.from_json(c.to_json()) == c

@@ -1,0 +1,84 @@
+"""PyTorch definitions, checkpoint conversion and ONNX parity (needs the torch extra)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="needs PyTorch: pip install -e '.[torch]'")
+
+from models.export.convert import export_models, load_liteflownet, load_monodepth2  # noqa: E402
+from models.export.liteflownet import LiteFlowNet, correlation  # noqa: E402
+from models.export.monodepth2 import Monodepth2  # noqa: E402
+from models.sources import OnnxDepth, OnnxFlow  # noqa: E402
+from tests.conftest import shared  # noqa: E402
+
+
+def manifest(name: str) -> list[tuple[str, list[int]]]:
+    import json
+
+    data = json.loads(shared("../models/checkpoint-manifests.json").read_text())
+    return [(k, v) for k, v in data[name]]
+
+
+def test_state_dicts_equal_the_published_checkpoints() -> None:
+    lfn = [(k, list(v.shape)) for k, v in LiteFlowNet().state_dict().items()]
+    assert lfn == manifest("liteflownet")
+    md = Monodepth2()
+    assert [(k, list(v.shape)) for k, v in md.encoder.state_dict().items()] == manifest("monodepth2_encoder_resnet18")
+    assert [(k, list(v.shape)) for k, v in md.decoder.state_dict().items()] == manifest("monodepth2_depth_decoder")
+
+
+def test_reference_vectors_are_reproduced() -> None:
+    from models.export.reference import verify_reference
+
+    report = verify_reference(shared("../models/reference-vectors"))
+    assert report["liteflownet"] <= 1e-4 and report["monodepth2"] <= 1e-4
+
+
+def test_correlation_semantics() -> None:
+    a = torch.randn(1, 4, 9, 11)
+    b = torch.randn(1, 4, 9, 11)
+    out = correlation(a, b, stride=1)
+    assert out.shape == (1, 49, 9, 11)
+    # displacement (dy, dx) = (1, −2) is channel (1+3)·7 + (−2+3); at (4, 5) it reads b[4+1, 5−2]
+    assert out[0, 4 * 7 + 1, 4, 5] == pytest.approx(float((a[0, :, 4, 5] * b[0, :, 5, 3]).mean()), abs=1e-6)
+    assert out[0, 3 * 7 + 3, 0, 0] == pytest.approx(float((a[0, :, 0, 0] * b[0, :, 0, 0]).mean()), abs=1e-6)
+    assert out[0, 0, 0, 0] == 0  # (−3, −3) from (0, 0) is padding
+    assert correlation(a, b, stride=2).shape == (1, 49, 5, 6)
+
+
+def test_checkpoints_convert_and_run_in_onnx_runtime(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    flow_ckpt = tmp_path / "network-default.pytorch"
+    torch.save(LiteFlowNet().state_dict(), flow_ckpt)
+    md = Monodepth2()
+    (tmp_path / "md").mkdir()
+    torch.save(
+        {**md.encoder.state_dict(), "height": 64, "width": 128, "use_stereo": True}, tmp_path / "md" / "encoder.pth"
+    )
+    torch.save(md.decoder.state_dict(), tmp_path / "md" / "depth.pth")
+    assert load_monodepth2(tmp_path / "md")[1:] == (128, 64)
+    load_liteflownet(flow_ckpt)
+
+    report = export_models(flow_ckpt, tmp_path / "md", tmp_path / "onnx", [(128, 64)])
+    names = sorted(p.name for p in report.files)
+    assert names == ["depth_128x64.onnx", "flow_decoder_128x64.onnx", "flow_features_128x64.onnx"]
+    assert all(err < 1e-3 for err in report.parity.values()), report.parity
+
+    flow = OnnxFlow(tmp_path / "onnx" / "flow_features_128x64.onnx")
+    assert flow.contract.provenance["network-default.pytorch"]
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, 255, (64, 128, 3), np.uint8), rng.integers(0, 255, (64, 128, 3), np.uint8)
+    pair = flow.flow_pair(a, b)
+    net = load_liteflownet(flow_ckpt)
+    with torch.no_grad():
+        ta = torch.from_numpy(a[:, :, ::-1].astype(np.float32).transpose(2, 0, 1)[None] / 255.0)
+        tb = torch.from_numpy(b[:, :, ::-1].astype(np.float32).transpose(2, 0, 1)[None] / 255.0)
+        expected = net(torch.cat([ta, tb]), torch.cat([tb, ta]))[0].numpy()
+    half_res = pair.forward_hw2[::2, ::2] / 2  # working 128x64 → level 1 is 64x32 in level-1 pixels
+    # align_corners upsampling puts level-1 samples at working pixels 0, 2.03…; compare at the corners
+    assert half_res[0, 0] == pytest.approx(expected[0, :, 0, 0], rel=1e-3, abs=1e-4)
+    assert pair.backward_hw2[-1, -1] / 2 == pytest.approx(expected[1, :, -1, -1], rel=1e-3, abs=1e-4)
+    depth = OnnxDepth(tmp_path / "onnx" / "depth_128x64.onnx")
+    assert depth.contract.depth is not None and depth.contract.depth.multiplier == 5.4

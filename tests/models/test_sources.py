@@ -1,0 +1,60 @@
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dfvo_core import Intrinsics
+from dfvo_core.frames import FramePreparer
+from models.sources import OnnxDepth, OnnxFlow, network_size, resize_align_corners
+
+
+def test_network_size_follows_the_reference_rule() -> None:
+    assert network_size(192, 640) == (192, 640)
+    assert network_size(370, 1226) == (384, 1248)
+
+
+def test_resize_align_corners_maps_corners_exactly() -> None:
+    img = np.arange(12, dtype=np.float32).reshape(3, 4)
+    out = resize_align_corners(img, 7, 5)
+    assert out[0, 0] == 0 and out[-1, -1] == 11 and out[0, -1] == 3 and out[-1, 0] == 8
+    assert out[2, 3] == pytest.approx(img.mean())
+
+
+def test_depth_from_sigmoid_disparity(tiny_models: dict[str, Path]) -> None:
+    prep = FramePreparer(Intrinsics(50, 50, 31.5, 15.5, 64, 32), (64, 32))
+    frame = prep.prepare(__import__("dfvo_core").Frame(0, np.full((32, 64), 0, np.uint8)))
+    depth = OnnxDepth(tiny_models["depth"]).depth(frame)
+    assert depth is not None and depth.shape == (32, 64)
+    # σ(0) = 0.5 → 1 / (0.01 + 9.99·0.5)
+    assert np.allclose(depth, 1.0 / (0.01 + 9.99 * 0.5), rtol=1e-5)
+
+
+def test_flow_pair_scales_to_working_pixels(tiny_models: dict[str, Path]) -> None:
+    flow = OnnxFlow(tiny_models["flow_pair"])
+    img = np.zeros((64, 96, 3), np.uint8)
+    pair = flow.flow_pair(img, img)
+    assert pair.forward_hw2.shape == (64, 96, 2)
+    # half-resolution (1.5, −0.5) is (3, −1) working pixels
+    assert np.allclose(pair.forward_hw2[..., 0], 3.0) and np.allclose(pair.forward_hw2[..., 1], -1.0)
+
+
+def test_features_are_computed_once_per_frame(tiny_models: dict[str, Path]) -> None:
+    flow = OnnxFlow(tiny_models["flow_features"])
+    frames = [np.full((64, 96), 10 * k, np.uint8) for k in range(4)]
+    for a, b in itertools.pairwise(frames):
+        pair = flow.flow_pair(a, b)
+        # decoder: mean(first) − mean(second) in [0,1] units, ×2 to working pixels; backward has the other sign
+        expected = 2 * (float(a[0, 0]) - float(b[0, 0])) / 255.0
+        assert np.allclose(pair.forward_hw2[..., 0], expected, atol=1e-6)
+        assert np.allclose(pair.backward_hw2[..., 0], -expected, atol=1e-6)
+    assert flow.feature_runs == 4  # not 6 (or 12 for a batch-2 pair network)
+
+
+def test_wrong_kinds_are_refused(tiny_models: dict[str, Path]) -> None:
+    from models.contract import ContractError
+
+    with pytest.raises(ContractError, match="need depth"):
+        OnnxDepth(tiny_models["flow_pair"])
+    with pytest.raises(ContractError, match="need a flow model"):
+        OnnxFlow(tiny_models["depth"])

@@ -115,23 +115,36 @@ class _OrtRunner:
 
 
 class _OpenVinoRunner:
+    """OpenVINO CPU with BF16 inference precision; each input-shape signature is compiled once with
+    static shapes (a dynamic batch costs ~25 % on the flow decoder)."""
+
     backend = "openvino-bf16"
 
     def __init__(self, path: Path, options: RuntimeOptions, contract: ModelContract, input_names: list[str]) -> None:
         import openvino as ov
 
-        core = ov.Core()
-        config = {"INFERENCE_PRECISION_HINT": "bf16", "PERFORMANCE_HINT": "LATENCY"}
+        self.core = ov.Core()
+        self.path = path
+        self.config = {"INFERENCE_PRECISION_HINT": "bf16", "PERFORMANCE_HINT": "LATENCY"}
         if options.threads:
-            config["INFERENCE_NUM_THREADS"] = str(options.threads)
-        self.compiled = core.compile_model(str(path), "CPU", config)
-        self.request = self.compiled.create_infer_request()
+            self.config["INFERENCE_NUM_THREADS"] = str(options.threads)
         self.contract = contract
         self.input_names = input_names
+        self._compiled: dict[tuple[tuple[int, ...], ...], tuple[Any, Any]] = {}
+
+    def _request(self, feeds: dict[str, NDArray[np.float32]]) -> tuple[Any, Any]:
+        key = tuple(tuple(feeds[name].shape) for name in self.input_names)
+        if key not in self._compiled:
+            model = self.core.read_model(str(self.path))
+            model.reshape({name: list(shape) for name, shape in zip(self.input_names, key, strict=True)})
+            compiled = self.core.compile_model(model, "CPU", self.config)
+            self._compiled[key] = (compiled, compiled.create_infer_request())
+        return self._compiled[key]
 
     def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]:
-        result = self.request.infer(feeds)
-        return [np.asarray(result[o]) for o in self.compiled.outputs]
+        compiled, request = self._request(feeds)
+        result = request.infer(feeds)
+        return [np.asarray(result[o]) for o in compiled.outputs]
 
 
 def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runner:

@@ -1,0 +1,173 @@
+"""``dfvo bench inference``: ms per frame for depth, flow and both, exact and fast paths and PyTorch
+eager side by side in one run, interleaved frame by frame so machine noise hits all alike.
+
+A "frame" is what the tracker needs per new image: the depth of the current frame and the forward and
+backward flow of the (previous, current) pair. Ours computes the current image's flow features once
+(the previous image's come from the cache) and decodes both directions in one batch; PyTorch eager runs
+the reference's way, LiteFlowNet on a batch of two pairs, so each image's features are computed twice
+per frame and again on the next frame.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dfvo_core import Intrinsics
+from dfvo_core.frames import FramePreparer, PreparedFrame
+from dfvo_core.synthetic import StreetScene, street_trajectory
+from models.runtime import Precision, RuntimeOptions, fast_path_support
+from models.sources import OnnxDepth, OnnxFlow
+
+__all__ = ["bench_inference"]
+
+
+def _frames(width: int, height: int, n: int) -> list[PreparedFrame]:
+    cam = Intrinsics(0.58 * width, 0.58 * width, width / 2 - 0.5, height / 2 - 0.5, width, height)
+    scene = StreetScene(seed=2)
+    prep = FramePreparer(cam, (width, height))
+    from dfvo_core import Frame
+
+    out = []
+    for k, T in enumerate(street_trajectory(n, seed=2)):
+        grey, _ = scene.render(cam, T)
+        out.append(prep.prepare(Frame(k, np.repeat(grey[:, :, None], 3, axis=2))))
+    return out
+
+
+def _time(fn: Any) -> float:
+    start = time.perf_counter()
+    fn()
+    return (time.perf_counter() - start) * 1e3
+
+
+def _random_models(folder: Path, width: int, height: int) -> tuple[Path, Path, Any, Any]:
+    import torch
+
+    from models.export.liteflownet import LiteFlowNet
+    from models.export.monodepth2 import Monodepth2
+    from models.export.onnx_export import export_depth, export_flow
+
+    torch.manual_seed(0)
+    flow_net, depth_net = LiteFlowNet().eval(), Monodepth2().eval()
+    depth = export_depth(depth_net, folder, 640, 192, 5.4, "random weights (benchmark)", {})
+    flow, _ = export_flow(flow_net, folder, width, height, "random weights (benchmark)", {})
+    return depth, flow, flow_net, depth_net
+
+
+def bench_inference(
+    resolutions: list[tuple[int, int]] | None = None,
+    frames: int = 6,
+    depth_model: Path | None = None,
+    flow_model: Path | None = None,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    resolutions = resolutions or [(640, 192)]
+    fast_ok, fast_reason = fast_path_support()
+    try:
+        import torch
+
+        torch.set_num_threads(threads or torch.get_num_threads())
+        have_torch = True
+    except ImportError:
+        have_torch = False
+    report: dict[str, Any] = {"fast_path": fast_reason if fast_ok else f"unavailable: {fast_reason}", "resolutions": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for width, height in resolutions:
+            flow_net = depth_net = None
+            if flow_model is None or depth_model is None:
+                if not have_torch:
+                    raise RuntimeError("random-weight DF-VO networks need PyTorch; pass --depth-model and --flow-model")
+                d_path, f_path, flow_net, depth_net = _random_models(Path(tmp) / f"{width}x{height}", width, height)
+            d_path = depth_model or d_path
+            f_path = flow_model or f_path
+            report["resolutions"][f"{width}x{height}"] = _bench_resolution(
+                width, height, frames, d_path, f_path, threads, fast_ok, flow_net if have_torch else None, depth_net
+            )
+    main = report["resolutions"].get("640x192") or next(iter(report["resolutions"].values()))
+    report |= {k: main[k] for k in ("depth_ms", "flow_ms", "total_ms", "fast_total_ms", "torch_total_ms")}
+    return report
+
+
+def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_path: Path, threads: int | None,
+                      fast_ok: bool, flow_net: Any, depth_net: Any) -> dict[str, Any]:  # fmt: skip
+    frames = _frames(width, height, n + 1)
+    paths: dict[str, tuple[OnnxDepth, OnnxFlow]] = {
+        "exact": (OnnxDepth(depth_path, RuntimeOptions(Precision.EXACT, threads)),
+                  OnnxFlow(flow_path, RuntimeOptions(Precision.EXACT, threads))),
+    }  # fmt: skip
+    if fast_ok:
+        paths["fast"] = (
+            OnnxDepth(depth_path, RuntimeOptions(Precision.FAST, threads)),
+            OnnxFlow(flow_path, RuntimeOptions(Precision.FAST, threads)),
+        )
+    times: dict[str, dict[str, list[float]]] = {p: {"depth": [], "flow": []} for p in [*paths, "torch"]}
+    flows: dict[str, list[np.ndarray]] = {p: [] for p in paths}
+    for name, (depth, flow) in paths.items():  # warm-up: first runs allocate and, for OpenVINO, compile
+        depth.depth(frames[0])
+        flow.flow_pair(frames[0].image_work, frames[1].image_work)
+    torch_inputs = _torch_inputs(frames) if flow_net is not None else None
+    for k in range(1, n + 1):
+        prev, cur = frames[k - 1], frames[k]
+        for name, (depth, flow) in paths.items():
+            times[name]["depth"].append(_time(lambda: depth.depth(cur)))  # noqa: B023
+            result: list[Any] = []
+            times[name]["flow"].append(_time(lambda: result.append(flow.flow_pair(prev.image_work, cur.image_work))))  # noqa: B023
+            flows[name].append(result[0].forward_hw2)
+        if torch_inputs is not None:
+            t_flow, t_depth = _torch_frame(flow_net, depth_net, torch_inputs, k)
+            times["torch"]["flow"].append(t_flow)
+            times["torch"]["depth"].append(t_depth)
+
+    def med(path: str, what: str) -> float | None:
+        values = times[path][what]
+        return statistics.median(values) if values else None
+
+    def total(path: str) -> float | None:
+        values = [a + b for a, b in zip(times[path]["depth"], times[path]["flow"], strict=True)]
+        return statistics.median(values) if values else None
+
+    out: dict[str, Any] = {
+        "depth_ms": med("exact", "depth"), "flow_ms": med("exact", "flow"), "total_ms": total("exact"),
+        "fast_depth_ms": med("fast", "depth") if "fast" in paths else None,
+        "fast_flow_ms": med("fast", "flow") if "fast" in paths else None,
+        "fast_total_ms": total("fast") if "fast" in paths else None,
+        "torch_depth_ms": med("torch", "depth"), "torch_flow_ms": med("torch", "flow"), "torch_total_ms": total("torch"),
+        "frames": n,
+    }  # fmt: skip
+    if "fast" in paths:
+        diffs = [np.linalg.norm(a - b, axis=2).mean() for a, b in zip(flows["exact"], flows["fast"], strict=True)]
+        out["fast_vs_exact_flow_epe_px"] = float(np.mean(diffs))
+    for key in ("total_ms", "fast_total_ms"):
+        if out[key] and out["torch_total_ms"]:
+            out[key.replace("total_ms", "speedup_vs_torch").lstrip("_")] = out["torch_total_ms"] / out[key]
+    return out
+
+
+def _torch_inputs(frames: list[PreparedFrame]) -> list[Any]:
+    import torch
+
+    from models.sources import _to_tensor
+    from models.contract import InputSpec
+
+    spec = InputSpec()
+    h, w = frames[0].image_work.shape[:2]
+    return [torch.from_numpy(_to_tensor(f.image_work, spec, w, h)) for f in frames]
+
+
+def _torch_frame(flow_net: Any, depth_net: Any, images: list[Any], k: int) -> tuple[float, float]:
+    """The reference's way: LiteFlowNet on the batch ([ref, cur], [cur, ref]); monodepth2 on cur."""
+    import torch
+    import torch.nn.functional as F
+
+    ref, cur = images[k - 1], images[k]
+    with torch.no_grad():
+        t_flow = _time(lambda: flow_net(torch.cat([ref, cur]), torch.cat([cur, ref])))
+        feed = F.interpolate(cur, size=(192, 640), mode="bilinear", align_corners=False)
+        t_depth = _time(lambda: depth_net(feed))
+    return t_flow, t_depth

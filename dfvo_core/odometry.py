@@ -15,11 +15,11 @@ from numpy.typing import NDArray
 from dfvo_core.camera import Intrinsics
 from dfvo_core.config import DfvoConfig
 from dfvo_core.errors import StateError
-from dfvo_core.frames import Frame, FramePreparer
+from dfvo_core.frames import Frame, FramePreparer, PreparedFrame
 from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
 from dfvo_core.tracker import FrameObservation, Tracker
-from dfvo_core.types import FrameResult, StageClock
+from dfvo_core.types import FlowPair, FrameResult, StageClock
 
 __all__ = ["OdometryState", "VisualOdometry"]
 
@@ -64,24 +64,41 @@ class VisualOdometry:
         return self.preparer.camera_work
 
     def process(self, state: OdometryState, frame: Frame) -> tuple[OdometryState, FrameResult]:
+        """Prepare → measure depth and flow → track, for one frame."""
+        self.check_order(state, frame.index)
         clock = StageClock()
-        if frame.index <= state.tracker.frame_index:
-            # let the tracker raise its ordering error before any expensive work
-            self.tracker.step(state.tracker, FrameObservation(frame.index))
         with clock.stage("prepare"):
             prepared = self.preparer.prepare(frame)
         depth = None
         if self.depth_source is not None:
             with clock.stage("depth"):
-                raw = self.depth_source.depth(prepared)
-                depth = None if raw is None else self.preparer.depth_to_work(raw)
+                depth = self.depth_source.depth(prepared)
         flow = None
         if state.image_ref_work is not None:
             with clock.stage("flow"):
                 flow = self.flow_source.flow_pair(state.image_ref_work, prepared.image_work)
-        obs = FrameObservation(frame.index, frame.timestamp, flow, depth, frame.translation_norm_m)
+        return self.track(state, prepared, depth, flow, frame.translation_norm_m, clock.ms)
+
+    def check_order(self, state: OdometryState, index: int) -> None:
+        """Raise the tracker's ordering error before any expensive work."""
+        if index <= state.tracker.frame_index:
+            self.tracker.step(state.tracker, FrameObservation(index))
+
+    def track(
+        self,
+        state: OdometryState,
+        prepared: PreparedFrame,
+        depth_hw: NDArray[np.floating] | None,
+        flow: FlowPair | None,
+        translation_norm_m: float | None = None,
+        timings_ms: dict[str, float] | None = None,
+    ) -> tuple[OdometryState, FrameResult]:
+        """The geometry of one frame, from depth (at any resolution) and flow measured elsewhere
+        (e.g. in an inference pool, possibly ahead of time)."""
+        depth = None if depth_hw is None else self.preparer.depth_to_work(depth_hw)
+        obs = FrameObservation(prepared.index, prepared.timestamp, flow, depth, translation_norm_m)
         tracker_state, result = self.tracker.step(state.tracker, obs)
-        result = replace(result, timings_ms={**clock.ms, **result.timings_ms})
+        result = replace(result, timings_ms={**(timings_ms or {}), **result.timings_ms})
         return OdometryState(tracker_state, prepared.image_work), result
 
     def run(self, frames: Iterable[Frame], state: OdometryState | None = None) -> Iterator[FrameResult]:

@@ -108,7 +108,7 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
         )
     times: dict[str, dict[str, list[float]]] = {p: {"depth": [], "flow": []} for p in [*paths, "torch"]}
     flows: dict[str, list[np.ndarray]] = {p: [] for p in paths}
-    for name, (depth, flow) in paths.items():  # warm-up: first runs allocate and, for OpenVINO, compile
+    for depth, flow in paths.values():  # warm-up: first runs allocate and, for OpenVINO, compile
         depth.depth(frames[0])
         flow.flow_pair(frames[0].image_work, frames[1].image_work)
     torch_inputs = _torch_inputs(frames) if flow_net is not None else None
@@ -137,7 +137,8 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
         "fast_depth_ms": med("fast", "depth") if "fast" in paths else None,
         "fast_flow_ms": med("fast", "flow") if "fast" in paths else None,
         "fast_total_ms": total("fast") if "fast" in paths else None,
-        "torch_depth_ms": med("torch", "depth"), "torch_flow_ms": med("torch", "flow"), "torch_total_ms": total("torch"),
+        "torch_depth_ms": med("torch", "depth"), "torch_flow_ms": med("torch", "flow"),
+        "torch_total_ms": total("torch"),
         "frames": n,
     }  # fmt: skip
     if "fast" in paths:
@@ -152,8 +153,8 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
 def _torch_inputs(frames: list[PreparedFrame]) -> list[Any]:
     import torch
 
-    from models.sources import _to_tensor
     from models.contract import InputSpec
+    from models.sources import _to_tensor
 
     spec = InputSpec()
     h, w = frames[0].image_work.shape[:2]

@@ -84,6 +84,16 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     out = Path(args.out)
+    pool = None
+    if args.workers:
+        from models.pool import InferencePool
+        from service.runner import pool_spec
+
+        spec = pool_spec(seq, depth if depth is not DepthKind.MODEL else DepthKind.NONE, FlowKind(args.flow),
+                         Path(args.depth_model) if args.depth_model else None,
+                         Path(args.flow_model) if args.flow_model else None, args.precision)  # fmt: skip
+        pool = InferencePool(spec, workers=args.workers, max_pending=4 * args.workers)
+        print(f"  inference in {args.workers} worker process(es), {pool.threads} thread(s) each", file=sys.stderr)
     tty = sys.stderr.isatty()
     bar = tqdm(
         total=len(seq) or None,
@@ -93,8 +103,14 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         mininterval=0.1 if tty else 10.0,
         ascii=not tty,
     )
-    summary = run_sequence(seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update())
-    bar.close()
+    try:
+        summary = run_sequence(
+            seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update(), pool
+        )
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
     results = summary.results
     ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
     metric = any(r.metric for r in results)
@@ -231,6 +247,34 @@ def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_inference(args: argparse.Namespace) -> int:
+    from models.bench import bench_inference
+
+    sizes = [tuple(int(v) for v in r.lower().split("x")) for r in args.resolutions.split(",") if r]
+    report = bench_inference(
+        [(w, h) for w, h in sizes], args.frames,
+        Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
+        args.threads,
+    )  # fmt: skip
+    if args.json:
+        print(json.dumps(report))
+        return 0
+
+    def ms(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:7.1f}"
+
+    print(f"dfvo bench inference: {args.frames} frames per path, medians; fast path: {report['fast_path']}")
+    for res, r in report["resolutions"].items():
+        print(f"  {res}        depth ms  flow ms  total ms  vs eager")
+        for label, key in (("exact FP32 ", ""), ("fast BF16  ", "fast_"), ("torch eager", "torch_")):
+            speed = r.get(f"{key}speedup_vs_torch") if key != "torch_" else 1.0
+            print(f"    {label}  {ms(r[f'{key}depth_ms'])}  {ms(r[f'{key}flow_ms'])}  {ms(r[f'{key}total_ms'])}"
+                  f"  {'' if speed is None else f'{speed:.2f}x'}")  # fmt: skip
+        if r.get("fast_vs_exact_flow_epe_px") is not None:
+            print(f"    fast vs exact flow: mean end-point difference {r['fast_vs_exact_flow_epe_px']:.4f} px")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from service.datasets import open_sequence
     from service.demo import render_demo_sequence
@@ -268,6 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="also print the metrics as JSON")
     r.add_argument("--depth-model", help="ONNX depth model (a file meeting the model contract)")
     r.add_argument("--flow-model", help="ONNX flow model: a flow_features file (its decoder beside it) or flow_pair")
+    r.add_argument(
+        "--workers", type=int, default=0,
+        help="measure depth and flow in N worker processes, ahead of the geometry (0: in-process)",
+    )  # fmt: skip
     r.add_argument(
         "--precision",
         choices=["exact", "fast", "auto"],
@@ -312,6 +360,15 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", required=True)
     mc.set_defaults(func=cmd_reference_checkpoints)
 
+    bi = bsub.add_parser("inference", help="ms per frame of depth + flow: exact, fast and PyTorch eager, same run")
+    bi.add_argument("--resolutions", default="640x192", help="flow network sizes WxH,… (e.g. 640x192,1248x384)")
+    bi.add_argument("--frames", type=int, default=6)
+    bi.add_argument("--depth-model", help="ONNX depth model (default: DF-VO architecture, random weights)")
+    bi.add_argument("--flow-model", help="ONNX flow model (default: DF-VO architecture, random weights)")
+    bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
+    bi.add_argument("--json", action="store_true")
+    bi.set_defaults(func=cmd_bench_inference)
+
     d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
     d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")
     d.add_argument("--frames", type=int, default=60)
@@ -329,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
         depth_model=None,
         flow_model=None,
         precision="exact",
+        workers=0,
     )
     return p
 

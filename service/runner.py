@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import json
+import time
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core import DfvoConfig, Frame, FrameResult, VisualOdometry
+from dfvo_core import DfvoConfig, Frame, FrameResult, OdometryState, PreparedFrame, VisualOdometry
 from dfvo_core.evaluation import Alignment, OdometryMetrics, evaluate_odometry
 from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
 from dfvo_core.sources.base import DepthSource, FlowSource
@@ -20,12 +23,17 @@ from service.datasets import DatasetError, Sequence
 from service.datasets.tum import associate
 from service.trajectory_io import PoseEntry, TrajectoryFormat, format_pose_line, read_trajectory
 
+if TYPE_CHECKING:
+    from models.pool import InferencePool, InferenceResult, SourceSpec
+
 __all__ = [
     "DepthKind",
     "FlowKind",
     "RunSummary",
     "build_odometry",
     "evaluate_against",
+    "pool_spec",
+    "pooled_results",
     "result_to_json",
     "run_sequence",
     "translation_norms_from_gt",
@@ -102,6 +110,52 @@ def build_odometry(
     return vo, depth
 
 
+def pool_spec(seq: Sequence, depth: DepthKind, flow: FlowKind, depth_model: Path | None, flow_model: Path | None,
+              precision: str) -> SourceSpec:  # fmt: skip
+    """The same sources as ``build_odometry``, as a recipe for inference workers."""
+    from models.pool import SourceSpec
+
+    preset = {FlowKind.DIS: "medium", FlowKind.DIS_FINE: "fine", FlowKind.DIS_FAST: "fast"}[flow]
+    flow_spec: tuple[object, ...] = ("onnx", str(flow_model)) if flow_model else ("dis", preset)
+    depth_spec: tuple[object, ...] | None = None
+    if depth_model is not None:
+        depth_spec = ("onnx", str(depth_model))
+    elif depth is DepthKind.STEREO:
+        depth_spec = ("stereo", seq.baseline_m)
+    elif depth is DepthKind.FILES:
+        depth_spec = ("files",)
+    return SourceSpec(flow=flow_spec, depth=depth_spec, precision=precision)
+
+
+def pooled_results(vo: VisualOdometry, frames: Iterator[Frame], pool: InferencePool, stream: str = "run",
+                   lookahead: int = 2) -> Iterator[FrameResult]:  # fmt: skip
+    """Track with depth and flow measured in the pool, ``lookahead`` frames ahead of the geometry
+    (inference of frame k+1 overlaps the tracking of frame k)."""
+    queue: deque[tuple[Frame, PreparedFrame, Future[InferenceResult], float]] = deque()
+    ref: list[NDArray[np.uint8] | None] = [None]
+
+    def submit_next() -> None:
+        frame = next(frames, None)
+        if frame is None:
+            return
+        start = time.perf_counter()
+        prepared = vo.preparer.prepare(frame)
+        prep_ms = (time.perf_counter() - start) * 1e3
+        queue.append((frame, prepared, pool.submit(stream, prepared, ref[0]), prep_ms))
+        ref[0] = prepared.image_work
+
+    for _ in range(lookahead):
+        submit_next()
+    state = OdometryState()
+    while queue:
+        frame, prepared, future, prep_ms = queue.popleft()
+        submit_next()
+        measured = future.result(timeout=600)
+        timings = {"prepare": prep_ms, **measured.timings_ms}
+        state, result = vo.track(state, prepared, measured.depth_hw, measured.flow, frame.translation_norm_m, timings)
+        yield result
+
+
 def translation_norms_from_gt(seq: Sequence, gt_file: Path) -> dict[int, float]:
     """Per frame index, ‖translation‖ between the previous frame's and this frame's ground truth."""
     entries = read_trajectory(gt_file)
@@ -157,6 +211,7 @@ def run_sequence(
     fmt: TrajectoryFormat = TrajectoryFormat.KITTI,
     gt_norms: dict[int, float] | None = None,
     on_frame: Callable[[FrameResult], None] | None = None,
+    pool: InferencePool | None = None,
 ) -> RunSummary:
     """Track every frame; each pose line is flushed as soon as it is computed."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -166,7 +221,7 @@ def run_sequence(
         frames = (replace(f, translation_norm_m=gt_norms.get(f.index)) for f in frames)
     results: list[FrameResult] = []
     with out.open("w") as traj, diag.open("w") as dj:
-        for result in vo.run(frames):
+        for result in vo.run(frames) if pool is None else pooled_results(vo, frames, pool):
             stamp = result.timestamp if result.timestamp is not None else float(result.frame_index)
             traj.write(format_pose_line(result.T_w_cur, fmt, stamp) + "\n")
             traj.flush()

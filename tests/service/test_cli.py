@@ -67,3 +67,10 @@ def test_eval_reproduces_expected_json(capsys: pytest.CaptureFixture[str]) -> No
             got = json.loads(capsys.readouterr().out)
             for key, value in expected[example][seq].items():
                 assert got[key] == pytest.approx(value, rel=1e-6)
+
+
+def test_pooled_run_gives_the_same_trajectory(demo_root: Path, tmp_path: Path) -> None:
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    assert main(["run", str(demo_root), "--out", str(a), "--quiet"]) == 0
+    assert main(["run", str(demo_root), "--out", str(b), "--quiet", "--workers", "2"]) == 0
+    assert a.read_text() == b.read_text()

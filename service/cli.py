@@ -275,6 +275,26 @@ def cmd_bench_inference(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.main import create_app
+
+    uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info")
+    return 0
+
+
+def cmd_openapi(args: argparse.Namespace) -> int:
+    from service.main import create_app
+    from service.settings import Settings
+    from service.store import MemoryStore
+
+    doc = create_app(Settings(), MemoryStore()).openapi()
+    Path(args.out).write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    print(f"  wrote {args.out} ({len(doc['paths'])} paths)")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from service.datasets import open_sequence
     from service.demo import render_demo_sequence
@@ -368,6 +388,14 @@ def build_parser() -> argparse.ArgumentParser:
     bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
     bi.add_argument("--json", action="store_true")
     bi.set_defaults(func=cmd_bench_inference)
+
+    sv = sub.add_parser("serve", help="run the HTTP service (configured by DFVO_* environment variables)")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.set_defaults(func=cmd_serve)
+    oa = sub.add_parser("openapi", help="write the service's OpenAPI document")
+    oa.add_argument("--out", default="openapi.json")
+    oa.set_defaults(func=cmd_openapi)
 
     d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
     d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")

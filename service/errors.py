@@ -1,0 +1,71 @@
+"""Service errors and their HTTP mapping, in one place.
+
+ServiceError                 status  code
+├── SessionNotFound          404     session_not_found
+├── FrameOutOfOrder          409     frame_out_of_order
+├── PayloadTooLarge          413     payload_too_large
+├── UnsupportedMedia         415     unsupported_media_type
+├── InvalidFrame             422     invalid_frame        (corrupt image, wrong size, bad parameters)
+├── TooManySessions          429     too_many_sessions    (Retry-After)
+├── SessionBusy              503     session_busy         (Retry-After)
+└── StoreUnavailable         503     store_unavailable    (Retry-After)
+"""
+
+from __future__ import annotations
+
+# Names follow the HTTP problem they stand for (SessionNotFound → 404), hence no "Error" suffix.
+# ruff: noqa: N818
+
+__all__ = [
+    "FrameOutOfOrder",
+    "InvalidFrame",
+    "PayloadTooLarge",
+    "ServiceError",
+    "SessionBusy",
+    "SessionNotFound",
+    "StoreUnavailable",
+    "TooManySessions",
+    "UnsupportedMedia",
+]
+
+
+class ServiceError(Exception):
+    status = 500
+    code = "internal_error"
+    retry_after_s: int | None = None
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class SessionNotFound(ServiceError):
+    status, code = 404, "session_not_found"
+
+
+class FrameOutOfOrder(ServiceError):
+    status, code = 409, "frame_out_of_order"
+
+
+class PayloadTooLarge(ServiceError):
+    status, code = 413, "payload_too_large"
+
+
+class UnsupportedMedia(ServiceError):
+    status, code = 415, "unsupported_media_type"
+
+
+class InvalidFrame(ServiceError):
+    status, code = 422, "invalid_frame"
+
+
+class TooManySessions(ServiceError):
+    status, code, retry_after_s = 429, "too_many_sessions", 30
+
+
+class SessionBusy(ServiceError):
+    status, code, retry_after_s = 503, "session_busy", 1
+
+
+class StoreUnavailable(ServiceError):
+    status, code, retry_after_s = 503, "store_unavailable", 5

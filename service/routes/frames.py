@@ -1,0 +1,87 @@
+"""``POST /sessions/{id}/frames``: one image (raw JPEG/PNG body, or multipart with a right or depth image)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from anyio import to_thread
+from fastapi import APIRouter, Query, Request
+
+from service.deps import ManagerDep, SettingsDep
+from service.errors import InvalidFrame, PayloadTooLarge, UnsupportedMedia
+from service.schemas import FramePublic
+from service.sessions import FrameUpload
+
+router = APIRouter(prefix="/sessions", tags=["frames"])
+
+_IMAGE_TYPES = ("image/jpeg", "image/png")
+_BODY_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+            "image/png": {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image"],
+                    "properties": {
+                        "image": {"type": "string", "format": "binary"},
+                        "right": {"type": "string", "format": "binary"},
+                        "depth": {"type": "string", "format": "binary"},
+                    },
+                }
+            },
+        },
+    }
+}
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise PayloadTooLarge(f"the body has {declared} bytes, the limit is {limit}")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise PayloadTooLarge(f"the body exceeds the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+@router.post("/{session_id}/frames", operation_id="post_frame", openapi_extra=_BODY_DOC)
+async def post_frame(
+    session_id: str,
+    request: Request,
+    manager: ManagerDep,
+    settings: SettingsDep,
+    frame_index: Annotated[int, Query(ge=0, le=2**53, description="strictly increasing per session")],
+    timestamp: Annotated[float | None, Query(allow_inf_nan=False, description="seconds")] = None,
+) -> FramePublic:
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    right = depth = None
+    if media in _IMAGE_TYPES:
+        image = await _read_body(request, settings.max_body_bytes)
+    elif media == "multipart/form-data":
+        body = await _read_body(request, settings.max_body_bytes)  # the limit holds before parsing
+
+        async def replay() -> dict[str, object]:
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        parts: dict[str, bytes] = {}
+        try:
+            async with Request(request.scope, replay).form(max_files=3, max_fields=3) as form:
+                for name in ("image", "right", "depth"):
+                    part = form.get(name)
+                    if part is not None and not isinstance(part, str):
+                        parts[name] = await part.read()
+        except Exception as exc:  # malformed multipart framing
+            raise InvalidFrame(f"malformed multipart body: {exc}") from exc
+        if "image" not in parts:
+            raise InvalidFrame("the multipart body needs a file part 'image'")
+        image, right, depth = parts["image"], parts.get("right"), parts.get("depth")
+    else:
+        raise UnsupportedMedia(f"content type {media or 'none'} is not image/jpeg, image/png or multipart/form-data")
+    upload = FrameUpload(frame_index, timestamp, image, right, depth)
+    return await to_thread.run_sync(manager.process, session_id, upload)

@@ -1,0 +1,23 @@
+"""Liveness and readiness."""
+
+from __future__ import annotations
+
+from anyio import to_thread
+from fastapi import APIRouter, Response
+
+from service.deps import ManagerDep
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", operation_id="healthz")
+async def healthz() -> dict[str, str]:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", operation_id="readyz")
+async def readyz(manager: ManagerDep, response: Response) -> dict[str, str]:
+    ok = await to_thread.run_sync(manager.store.ping)
+    if not ok:
+        response.status_code = 503
+    return {"status": "ready" if ok else "unavailable", "store": manager.store.backend}

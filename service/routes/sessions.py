@@ -1,0 +1,104 @@
+"""``/sessions``: create, inspect, reset, delete; the trajectory in JSON, KITTI or TUM."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from enum import StrEnum
+
+import numpy as np
+from anyio import to_thread
+from fastapi import APIRouter, Response, status
+from fastapi.responses import StreamingResponse
+
+from service.deps import ManagerDep
+from service.schemas import Links, SessionCreate, SessionPublic, pose_public
+from service.store import PoseRecord
+from service.trajectory_io import TrajectoryFormat, format_pose_line
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+
+def _links(session_id: str) -> Links:
+    base = f"/sessions/{session_id}"
+    return Links(self=base, frames=f"{base}/frames", stream=f"{base}/stream", trajectory=f"{base}/trajectory")
+
+
+def _public(manager: ManagerDep, session_id: str) -> SessionPublic:
+    request, _ = manager.request_of(session_id)
+    last = manager.store.last(session_id)
+    count = sum(1 for _ in manager.store.trajectory(session_id)) if last else 0
+    pose = None
+    if last is not None:
+        T = np.eye(4)
+        T[:3, :4] = np.array(last.pose_3x4).reshape(3, 4)
+        pose = pose_public(T)
+    return SessionPublic(
+        id=session_id,
+        state=str(last.result["tracking_state"]) if last else "initialising",
+        frame_count=count,
+        last_frame_index=last.frame_index if last else None,
+        last_pose=pose,
+        camera=request.camera,
+        depth=request.depth,
+        flow=request.flow,
+        links=_links(session_id),
+    )
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, operation_id="create_session")
+async def create_session(body: SessionCreate, manager: ManagerDep, response: Response) -> SessionPublic:
+    session_id = await to_thread.run_sync(manager.create, body)
+    response.headers["Location"] = f"/sessions/{session_id}"
+    return await to_thread.run_sync(_public, manager, session_id)
+
+
+@router.get("/{session_id}", operation_id="get_session")
+async def get_session(session_id: str, manager: ManagerDep) -> SessionPublic:
+    return await to_thread.run_sync(_public, manager, session_id)
+
+
+@router.post("/{session_id}/reset", operation_id="reset_session")
+async def reset_session(session_id: str, manager: ManagerDep) -> SessionPublic:
+    await to_thread.run_sync(manager.reset, session_id)
+    return await to_thread.run_sync(_public, manager, session_id)
+
+
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_session")
+async def delete_session(session_id: str, manager: ManagerDep) -> Response:
+    await to_thread.run_sync(manager.delete, session_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+class TrajectoryQueryFormat(StrEnum):
+    JSON = "json"
+    KITTI = "kitti"
+    TUM = "tum"
+
+
+def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterator[str]:
+    if fmt is TrajectoryQueryFormat.JSON:
+        yield "["
+        for n, rec in enumerate(records):
+            yield ("," if n else "") + json.dumps(rec.result)
+        yield "]\n"
+        return
+    for rec in records:
+        T = np.eye(4)
+        T[:3, :4] = np.array(rec.pose_3x4).reshape(3, 4)
+        stamp = rec.timestamp if rec.timestamp is not None else float(rec.frame_index)
+        yield format_pose_line(T, TrajectoryFormat(str(fmt)), stamp) + "\n"
+
+
+@router.get(
+    "/{session_id}/trajectory",
+    operation_id="get_trajectory",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/plain": {}, "application/json": {}}}},
+)
+async def get_trajectory(
+    session_id: str, manager: ManagerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON
+) -> StreamingResponse:
+    await to_thread.run_sync(manager.request_of, session_id)
+    media = "application/json" if format is TrajectoryQueryFormat.JSON else "text/plain"
+    return StreamingResponse(_lines(manager.store.trajectory(session_id), format), media_type=media)

@@ -1,0 +1,130 @@
+"""Request and response bodies, named by role; converted from core results in one place."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.spatial.transform import Rotation
+
+from dfvo_core import FrameResult
+
+__all__ = ["CameraIn", "FramePublic", "PosePublic", "SessionCreate", "SessionPublic", "result_to_public"]
+
+
+class DepthMode(StrEnum):
+    NONE = "none"
+    STEREO = "stereo"  # a right image comes with every frame (multipart), with stereo_baseline_m
+    IMAGE = "image"  # a depth image comes with every frame (multipart), with depth_scale
+
+
+class FlowMode(StrEnum):
+    DIS = "dis"
+    DIS_FINE = "dis-fine"
+    DIS_FAST = "dis-fast"
+
+
+class CameraIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    width: int = Field(ge=32, le=8192)
+    height: int = Field(ge=32, le=8192)
+    distortion: list[float] = Field(default_factory=list, max_length=5, description="OpenCV k1 k2 p1 p2 k3")
+
+
+class SessionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    camera: CameraIn
+    depth: DepthMode = DepthMode.NONE
+    flow: FlowMode = FlowMode.DIS
+    stereo_baseline_m: float | None = Field(None, gt=0)
+    depth_scale: float = Field(5000.0, gt=0, description="depth image value per metre (TUM: 5000)")
+    working_width: int = Field(640, ge=64, le=4096)
+    working_height: int | None = Field(None, ge=32, le=4096)
+    tracker: dict[str, Any] = Field(default_factory=dict, description="overrides of the DfvoConfig tree")
+
+    @model_validator(mode="after")
+    def _check(self) -> SessionCreate:
+        if self.depth is DepthMode.STEREO and self.stereo_baseline_m is None:
+            raise ValueError("depth 'stereo' needs stereo_baseline_m")
+        return self
+
+
+class Links(BaseModel):
+    self: str
+    frames: str
+    stream: str
+    trajectory: str
+
+
+class PosePublic(BaseModel):
+    T_w_c: list[list[float]] = Field(description="4x4 camera-to-world, row-major")
+    translation: list[float]
+    quaternion_xyzw: list[float]
+
+
+class FramePublic(BaseModel):
+    session_id: str
+    frame_index: int
+    timestamp: float | None
+    pose: PosePublic
+    relative_pose: PosePublic = Field(description="T_ref_cur: previous frame ← this frame")
+    tracking_state: str
+    method: str
+    scale: float | None
+    scale_source: str
+    metric: bool
+    diagnostics: dict[str, Any]
+    timings_ms: dict[str, float]
+    replayed: bool = Field(False, description="true when this frame index was answered before (idempotent)")
+
+
+class SessionPublic(BaseModel):
+    id: str
+    state: str
+    frame_count: int
+    last_frame_index: int | None
+    last_pose: PosePublic | None
+    camera: CameraIn
+    depth: DepthMode
+    flow: FlowMode
+    links: Links
+
+
+def pose_public(T: np.ndarray) -> PosePublic:
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return PosePublic(T_w_c=T.round(12).tolist(), translation=T[:3, 3].tolist(), quaternion_xyzw=q.tolist())
+
+
+def result_to_public(session_id: str, r: FrameResult) -> FramePublic:
+    return FramePublic(
+        session_id=session_id,
+        frame_index=r.frame_index,
+        timestamp=r.timestamp,
+        pose=pose_public(r.T_w_cur),
+        relative_pose=pose_public(r.T_ref_cur),
+        tracking_state=str(r.state),
+        method=str(r.method),
+        scale=r.scale,
+        scale_source=str(r.scale_source),
+        metric=r.metric,
+        diagnostics={
+            "correspondences": r.num_correspondences,
+            "essential_inliers": r.num_essential_inliers,
+            "cheirality": r.num_cheirality,
+            "pnp_inliers": r.num_pnp_inliers,
+            "scale_inliers": r.num_scale_inliers,
+            "median_flow_px": r.median_flow_px,
+            "gric_e": r.gric_e,
+            "gric_h": r.gric_h,
+            "reason": r.reason,
+        },
+        timings_ms={k: round(v, 3) for k, v in r.timings_ms.items()},
+    )

@@ -1,0 +1,200 @@
+"""Sessions: per-session tracker state kept in the store, frames processed in order, one at a time.
+
+This is the one door from the web layer to blocking work: routes call ``SessionManager`` through a
+thread, and the manager holds the session's lock (in Redis across replicas) while it loads the
+checkpoint, measures depth and flow, tracks, and commits the pose with the new checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core import DfvoConfig, DfvoError, Frame, Intrinsics, OdometryState, VisualOdometry
+from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
+from dfvo_core.sources.base import DepthSource
+from service.errors import (
+    FrameOutOfOrder,
+    InvalidFrame,
+    SessionBusy,
+    SessionNotFound,
+    StoreUnavailable,
+    TooManySessions,
+)
+from service.schemas import DepthMode, FramePublic, SessionCreate, result_to_public
+from service.settings import Settings
+from service.store import PoseRecord, SessionStore, StoreUnavailableError
+
+__all__ = ["FrameUpload", "SessionManager", "decode_image"]
+
+_PRESETS = {"dis": "medium", "dis-fine": "fine", "dis-fast": "fast"}
+
+
+@dataclass(frozen=True)
+class FrameUpload:
+    frame_index: int
+    timestamp: float | None
+    image: bytes
+    right: bytes | None = None
+    depth: bytes | None = None
+
+
+def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -> NDArray[Any]:
+    """Decode JPEG/PNG bytes; a clear error for empty, corrupt, truncated or oversized images."""
+    if not data:
+        raise InvalidFrame(f"{what} is empty")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InvalidFrame(f"{what} cannot be decoded (corrupt, truncated or not JPEG/PNG)")
+    image = np.asarray(image)
+    if image.shape[0] * image.shape[1] > max_pixels:
+        raise InvalidFrame(f"{what} has {image.shape[1]}x{image.shape[0]} pixels, more than the limit {max_pixels}")
+    if depth:
+        if image.ndim != 2:
+            raise InvalidFrame(f"{what} must be a single-channel depth image")
+        return image
+    if image.dtype == np.uint16:
+        image = np.right_shift(image, 8).astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[:, :, :3]
+    return np.ascontiguousarray(image, dtype=np.uint8)
+
+
+class SessionManager:
+    def __init__(self, store: SessionStore, settings: Settings) -> None:
+        self.store = store
+        self.settings = settings
+        self._pipelines: dict[str, VisualOdometry] = {}
+
+    # -- sessions
+    def create(self, request: SessionCreate, owner: str | None = None) -> str:
+        try:
+            if self.store.count() >= self.settings.max_sessions:
+                raise TooManySessions(f"the service holds {self.settings.max_sessions} sessions, its limit")
+            session_id = uuid.uuid4().hex
+            self._build(session_id, request)  # validates camera and tracker options now, not at the first frame
+            meta = {"request": request.model_dump(mode="json"), "owner": owner, "created": time.time()}
+            self.store.create(session_id, meta, self.settings.session_ttl_s)
+        except StoreUnavailableError as exc:
+            raise StoreUnavailable(str(exc)) from exc
+        return session_id
+
+    def request_of(self, session_id: str) -> tuple[SessionCreate, dict[str, Any]]:
+        meta = self._call(self.store.meta, session_id)
+        if meta is None:
+            raise SessionNotFound(f"no session {session_id} (never created, deleted or expired)")
+        return SessionCreate.model_validate(meta["request"]), meta
+
+    def _build(self, session_id: str, request: SessionCreate) -> VisualOdometry:
+        cam = request.camera
+        try:
+            camera = Intrinsics.from_values([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion], cam.width, cam.height)
+            config = DfvoConfig().merged({"image": {"width": request.working_width, "height": request.working_height}})
+            if request.depth is not DepthMode.NONE:  # sensor depth: no CNN crop
+                config = config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
+            config = config.merged(request.tracker)
+        except DfvoError as exc:
+            raise InvalidFrame(f"invalid session options: {exc}") from exc
+        depth: DepthSource | None = None
+        if request.depth is DepthMode.STEREO:
+            assert request.stereo_baseline_m is not None
+            depth = StereoDepth(request.stereo_baseline_m)
+        elif request.depth is DepthMode.IMAGE:
+            depth = SensorDepth()
+        vo = VisualOdometry(camera, DisFlow(_PRESETS[str(request.flow)]), depth, config)
+        self._pipelines[session_id] = vo
+        return vo
+
+    def _pipeline(self, session_id: str, request: SessionCreate) -> VisualOdometry:
+        return self._pipelines.get(session_id) or self._build(session_id, request)
+
+    def _call(self, fn: Any, *args: Any) -> Any:
+        try:
+            return fn(*args)
+        except StoreUnavailableError as exc:
+            raise StoreUnavailable(str(exc)) from exc
+
+    def reset(self, session_id: str) -> None:
+        self.request_of(session_id)
+        with self._locked(session_id):
+            self._call(self.store.reset, session_id)
+
+    def delete(self, session_id: str) -> None:
+        if not self._call(self.store.delete, session_id):
+            raise SessionNotFound(f"no session {session_id}")
+        self._pipelines.pop(session_id, None)
+
+    @contextmanager
+    def _locked(self, session_id: str) -> Iterator[None]:
+        """The session's lock (Redis-backed across replicas); busy and store failures become HTTP errors."""
+        try:
+            held = self.store.lock(session_id, self.settings.lock_timeout_s)
+            held.__enter__()
+        except TimeoutError as exc:
+            raise SessionBusy(str(exc)) from exc
+        except StoreUnavailableError as exc:
+            raise StoreUnavailable(str(exc)) from exc
+        try:
+            yield
+        finally:
+            held.__exit__(None, None, None)
+
+    # -- frames
+    def process(self, session_id: str, upload: FrameUpload) -> FramePublic:
+        request, _ = self.request_of(session_id)
+        with self._locked(session_id):
+            last = self._call(self.store.last, session_id)
+            if last is not None and upload.frame_index <= last.frame_index:
+                seen = self._call(self.store.find, session_id, upload.frame_index)
+                if seen is None:
+                    raise FrameOutOfOrder(
+                        f"frame {upload.frame_index} arrived after frame {last.frame_index} and was never processed"
+                    )
+                return FramePublic.model_validate({**seen.result, "replayed": True})
+            vo = self._pipeline(session_id, request)
+            frame = self._frame(request, upload)
+            blob = self._call(self.store.state, session_id)
+            state = OdometryState.from_bytes(blob) if blob else OdometryState()
+            try:
+                state, result = vo.process(state, frame)
+            except DfvoError as exc:
+                raise InvalidFrame(str(exc)) from exc
+            public = result_to_public(session_id, result)
+            record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
+                                public.model_dump(mode="json"))  # fmt: skip
+            self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
+            return public
+
+    def _frame(self, request: SessionCreate, upload: FrameUpload) -> Frame:
+        limit = self.settings.max_pixels
+        image = decode_image(upload.image, "image", limit)
+        right = None
+        depth = None
+        if request.depth is DepthMode.STEREO:
+            if upload.right is None:
+                raise InvalidFrame("this session has depth 'stereo': send the right image as multipart part 'right'")
+            right = decode_image(upload.right, "right image", limit)
+            if right.shape[:2] != image.shape[:2]:
+                raise InvalidFrame(
+                    f"right image is {right.shape[1]}x{right.shape[0]}, left is {image.shape[1]}x{image.shape[0]}"
+                )
+        elif request.depth is DepthMode.IMAGE:
+            if upload.depth is None:
+                raise InvalidFrame("this session has depth 'image': send the depth image as multipart part 'depth'")
+            depth = (
+                decode_image(upload.depth, "depth image", limit, depth=True).astype(np.float32) / request.depth_scale
+            )
+        cam = request.camera
+        if image.shape[:2] != (cam.height, cam.width):
+            raise InvalidFrame(
+                f"image is {image.shape[1]}x{image.shape[0]}, the session's camera is {cam.width}x{cam.height}"
+            )
+        return Frame(upload.frame_index, image, upload.timestamp, right, depth)

@@ -1,0 +1,191 @@
+"""The HTTP API through the test client, on the in-process store and on a real Redis server."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from dfvo_core.synthetic import StreetScene, street_trajectory
+from service.demo import DEMO_BASELINE_M, DEMO_CAMERA
+from service.main import create_app
+from service.settings import Settings
+from service.store import MemoryStore, SessionStore
+from service.trajectory_io import read_trajectory
+
+CAMERA = {"fx": DEMO_CAMERA.fx, "fy": DEMO_CAMERA.fy, "cx": DEMO_CAMERA.cx, "cy": DEMO_CAMERA.cy,
+          "width": DEMO_CAMERA.width, "height": DEMO_CAMERA.height}  # fmt: skip
+REDIS_URL = "redis://127.0.0.1:6379/15"
+
+
+@pytest.fixture(scope="module")
+def stereo_frames() -> list[tuple[bytes, bytes]]:
+    scene = StreetScene(seed=4)
+    offset = np.eye(4)
+    offset[0, 3] = DEMO_BASELINE_M
+    out = []
+    for T in street_trajectory(8, step_m=0.9, seed=4):
+        left = cv2.imencode(".png", scene.render(DEMO_CAMERA, T)[0])[1].tobytes()
+        right = cv2.imencode(".png", scene.render(DEMO_CAMERA, T @ offset)[0])[1].tobytes()
+        out.append((left, right))
+    return out
+
+
+def redis_store() -> SessionStore:
+    from service.store.redis_store import RedisStore
+
+    store = RedisStore(REDIS_URL)
+    if not store.ping():
+        pytest.skip("needs a Redis server on 127.0.0.1:6379 (.ci/run starts one)")
+    store.r.flushdb()
+    return store
+
+
+@pytest.fixture(params=["memory", "redis"])
+def store(request: pytest.FixtureRequest) -> SessionStore:
+    return MemoryStore() if request.param == "memory" else redis_store()
+
+
+def client_for(store: SessionStore, **settings: int) -> TestClient:
+    return TestClient(create_app(Settings(**settings), store))
+
+
+def post_png(c: TestClient, sid: str, k: int, png: bytes) -> dict:
+    r = c.post(f"/sessions/{sid}/frames", params={"frame_index": k, "timestamp": 0.1 * k}, content=png,
+               headers={"content-type": "image/png"})  # fmt: skip
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def post_stereo(c: TestClient, sid: str, k: int, pair: tuple[bytes, bytes]) -> dict:
+    files = {"image": ("l.png", pair[0], "image/png"), "right": ("r.png", pair[1], "image/png")}
+    r = c.post(f"/sessions/{sid}/frames", params={"frame_index": k, "timestamp": 0.1 * k}, files=files)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    with client_for(store) as c:
+        r = c.post("/sessions", json={"camera": CAMERA})
+        assert r.status_code == 201 and r.headers["location"] == f"/sessions/{r.json()['id']}"
+        sid = r.json()["id"]
+        results = [post_png(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames[:4])]
+        assert results[0]["method"] == "initial" and results[0]["tracking_state"] == "initialising"
+        assert all(r["method"] == "essential" and r["tracking_state"] == "tracking" for r in results[1:])
+        assert results[2]["scale_source"] == "relative" and not results[2]["metric"]
+        again = post_png(c, sid, 2, stereo_frames[2][0])
+        assert again["replayed"] and again["pose"] == results[2]["pose"]
+        info = c.get(f"/sessions/{sid}").json()
+        assert info["frame_count"] == 4 and info["last_frame_index"] == 3 and info["state"] == "tracking"
+        kitti = c.get(f"/sessions/{sid}/trajectory", params={"format": "kitti"}).text
+        assert len(read_trajectory(kitti)) == 4
+        tum = read_trajectory(c.get(f"/sessions/{sid}/trajectory", params={"format": "tum"}).text)
+        assert tum[3].timestamp == pytest.approx(0.3)
+        assert len(c.get(f"/sessions/{sid}/trajectory").json()) == 4
+        assert c.post(f"/sessions/{sid}/reset").json()["frame_count"] == 0
+        assert post_png(c, sid, 0, stereo_frames[0][0])["method"] == "initial"
+        assert c.delete(f"/sessions/{sid}").status_code == 204
+        assert c.get(f"/sessions/{sid}").status_code == 404
+
+
+def test_stereo_session_is_metric(store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    with client_for(store) as c:
+        sid = c.post(
+            "/sessions", json={"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M}
+        ).json()["id"]
+        results = [post_stereo(c, sid, k, pair) for k, pair in enumerate(stereo_frames)]
+        truth = street_trajectory(8, step_m=0.9, seed=4)
+        est = np.array(results[-1]["pose"]["translation"])
+        gt = (np.linalg.inv(truth[0]) @ truth[-1])[:3, 3]
+        assert results[-1]["metric"] and np.linalg.norm(est - gt) < 0.05
+
+
+def test_bad_input_gets_clear_errors(store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    png = stereo_frames[0][0]
+    with client_for(store, max_body_bytes=200_000) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        url = f"/sessions/{sid}/frames"
+
+        def post(content: bytes, media: str = "image/png", **params: float) -> tuple[int, dict]:
+            r = c.post(url, params={"frame_index": 5, **params}, content=content, headers={"content-type": media})
+            return r.status_code, r.json()
+
+        assert post(b"\x89PNG broken")[0] == 422
+        assert post(png[: len(png) // 3])[0] == 422  # truncated
+        assert post(b"")[0] == 422
+        assert post(b"text", "text/plain") == (415, post(b"text", "text/plain")[1])
+        assert post(b"0" * 300_000)[0] == 413
+        small = cv2.imencode(".png", np.zeros((20, 30), np.uint8))[1].tobytes()
+        code, body = post(small)
+        assert code == 422 and "30x20" in body["detail"]
+        assert (
+            c.post(url, params={"frame_index": -1}, content=png, headers={"content-type": "image/png"}).status_code
+            == 422
+        )
+        assert c.post(url, content=png, headers={"content-type": "image/png"}).status_code == 422  # no frame_index
+        assert post_png(c, sid, 5, png)["method"] == "initial"
+        r = c.post(url, params={"frame_index": 4}, content=png, headers={"content-type": "image/png"})
+        assert r.status_code == 409 and r.json()["error"] == "frame_out_of_order"
+        assert c.post("/sessions/missing/frames", params={"frame_index": 0}, content=png,
+                      headers={"content-type": "image/png"}).status_code == 404  # fmt: skip
+        assert c.post("/sessions", json={"camera": {**CAMERA, "fx": -1}}).status_code == 422
+        assert c.post("/sessions", json={"camera": CAMERA, "depth": "stereo"}).status_code == 422
+        assert (
+            c.post("/sessions", json={"camera": CAMERA, "tracker": {"keypoints": {"num_points": 0}}}).status_code == 422
+        )
+        stereo = c.post("/sessions", json={"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": 0.5}).json()["id"]
+        r = c.post(
+            f"/sessions/{stereo}/frames", params={"frame_index": 0}, content=png, headers={"content-type": "image/png"}
+        )
+        assert r.status_code == 422 and "right" in r.json()["detail"]
+
+
+def test_session_limit(store: SessionStore) -> None:
+    with client_for(store, max_sessions=1) as c:
+        assert c.post("/sessions", json={"camera": CAMERA}).status_code == 201
+        r = c.post("/sessions", json={"camera": CAMERA})
+        assert r.status_code == 429 and r.headers["retry-after"]
+
+
+def test_restart_and_replicas_continue_the_same_trajectory(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    store = redis_store()
+    body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M}
+    with client_for(store) as c:
+        sid = c.post("/sessions", json=body).json()["id"]
+        straight = [post_stereo(c, sid, k, p) for k, p in enumerate(stereo_frames)]
+    from service.store.redis_store import RedisStore
+
+    with client_for(RedisStore(REDIS_URL)) as first:
+        sid2 = first.post("/sessions", json=body).json()["id"]
+        for k in range(4):
+            post_stereo(first, sid2, k, stereo_frames[k])
+    # the first process is gone; a new one (and a second replica) take turns on the same session
+    with client_for(RedisStore(REDIS_URL)) as a, client_for(RedisStore(REDIS_URL)) as b:
+        resumed = [post_stereo(a if k % 2 else b, sid2, k, stereo_frames[k]) for k in range(4, 8)]
+        traj = read_trajectory(a.get(f"/sessions/{sid2}/trajectory", params={"format": "kitti"}).text)
+    for s, r in zip(straight[4:], resumed, strict=True):
+        assert np.allclose(s["pose"]["T_w_c"], r["pose"]["T_w_c"], atol=1e-9)
+    assert len(traj) == 8
+
+
+def test_dead_redis_is_a_503_and_readyz_says_so(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    from service.store.redis_store import RedisStore
+
+    with client_for(RedisStore("redis://127.0.0.1:1/0")) as c:  # nothing listens on port 1
+        assert c.get("/readyz").status_code == 503
+        r = c.post("/sessions", json={"camera": CAMERA})
+        assert r.status_code == 503 and r.json()["error"] == "store_unavailable" and r.headers["retry-after"]
+
+
+def test_openapi_json_is_current() -> None:
+    import json
+
+    committed = Path(__file__).resolve().parents[2] / "openapi.json"
+    current = create_app(Settings(), MemoryStore()).openapi()
+    assert committed.is_file(), "run: dfvo openapi --out openapi.json"
+    assert json.loads(committed.read_text()) == current, "openapi.json is stale: run dfvo openapi --out openapi.json"
+    ids = [op["operationId"] for path in current["paths"].values() for op in path.values()]
+    assert len(ids) == len(set(ids)) and "post_frame" in ids

@@ -37,6 +37,13 @@ class Intrinsics:
     distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        # plain Python numbers whatever the caller passed (NumPy scalars change the precision of
+        # mixed arithmetic with float32 arrays under NumPy 2's promotion rules)
+        for name in ("fx", "fy", "cx", "cy"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "distortion", tuple(float(v) for v in self.distortion))
         values = (self.fx, self.fy, self.cx, self.cy, *self.distortion)
         if not all(np.isfinite(v) for v in values):
             raise ConfigError("intrinsics must be finite numbers")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -112,6 +113,9 @@ class Tracker:
     ) -> _Motion:
         mode = self.config.tracking.mode
         rng = np.random.default_rng([self.config.seed, obs.frame_index])
+        # OpenCV's RANSAC samplers draw from a per-thread RNG: seed it per frame so that results do not
+        # depend on which thread (or process, or replica) runs the frame, nor on what ran there before
+        cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
         ess: EssentialResult | None = None
         reason: str | None = None
         if mode is not TrackingMode.PNP:

@@ -5,14 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dfvo_core import DfvoConfig, DfvoError, FrameResult, ScaleSource
 from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions, evaluate_odometry
 from service.datasets import Sequence
-from service.trajectory_io import PoseEntry, TrajectoryFormat, read_trajectory
+from service.trajectory_io import PoseEntry, TrajectoryFormat, format_pose_line, read_trajectory
+
+if TYPE_CHECKING:
+    from service.protocol import StreamMessage
 
 __all__ = ["main"]
 
@@ -275,6 +280,71 @@ def cmd_bench_inference(args: argparse.Namespace) -> int:
     return 0
 
 
+def _messages(seq: Sequence, depth: str) -> Iterator[StreamMessage]:
+    """Frames of a dataset as protocol messages: the files' own bytes (no re-encoding); video frames as PNG."""
+    import cv2
+
+    from service.protocol import StreamMessage
+
+    if seq.frame_iter is not None:
+        for f in seq.frames():
+            yield StreamMessage(f.index, f.timestamp, cv2.imencode(".png", f.image)[1].tobytes())
+        return
+    for spec in seq.specs:
+        assert spec.image is not None
+        right = spec.right_image.read_bytes() if depth == "stereo" and spec.right_image else None
+        depth_bytes = spec.depth.read_bytes() if depth == "image" and spec.depth else None
+        yield StreamMessage(spec.index, spec.timestamp, spec.image.read_bytes(), right, depth_bytes)
+
+
+def cmd_stream(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from service.client import DfvoClient
+    from service.datasets import open_sequence
+    from service.runner import DepthKind, resolve_depth
+
+    seq = open_sequence(args.source, args.intrinsics)
+    kind = resolve_depth(seq, DepthKind(args.depth))
+    mode = {DepthKind.STEREO: "stereo", DepthKind.FILES: "image"}.get(kind, "none")
+    cam = seq.camera
+    body: dict[str, object] = {
+        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height,
+                   "distortion": list(cam.distortion) if cam.is_distorted else []},
+        "depth": mode, "flow": args.flow,
+    }  # fmt: skip
+    if mode == "stereo":
+        body["stereo_baseline_m"] = seq.baseline_m
+    if mode == "image":
+        body["depth_scale"] = seq.depth_scale
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with DfvoClient(args.url, api_key=args.api_key) as client:
+        sid = client.create_session(body)
+        print(f"dfvo stream: {seq.kind} '{seq.name}' → {args.url} session {sid} ({args.transport}, depth {mode})",
+              file=sys.stderr)  # fmt: skip
+        messages = _messages(seq, mode)
+        results = (
+            client.stream(sid, messages) if args.transport == "ws" else (client.post_frame(sid, m) for m in messages)
+        )
+        errors = 0
+        with (
+            out.open("w") as fh,
+            tqdm(total=len(seq) or None, unit="frame", disable=args.quiet, file=sys.stderr) as bar,
+        ):
+            for r in results:
+                bar.update()
+                if "error" in r:
+                    errors += 1
+                    print(f"  frame {r.get('frame_index')}: {r['error']}: {r['detail']}", file=sys.stderr)
+                    continue
+                T = np.array(r["pose"]["T_w_c"])
+                stamp = r["timestamp"] if r["timestamp"] is not None else float(r["frame_index"])
+                fh.write(format_pose_line(T, TrajectoryFormat(args.format), stamp) + "\n")
+        print(f"  {len(seq) - errors} poses → {out}; the session's trajectory: {args.url}/sessions/{sid}/trajectory")
+    return 0 if errors == 0 else 1
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -388,6 +458,19 @@ def build_parser() -> argparse.ArgumentParser:
     bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
     bi.add_argument("--json", action="store_true")
     bi.set_defaults(func=cmd_bench_inference)
+
+    st = sub.add_parser("stream", help="stream a sequence to a running service and write the trajectory")
+    st.add_argument("source", help="KITTI / TUM / EuRoC folder, image folder or video file")
+    st.add_argument("--url", default="http://127.0.0.1:8000")
+    st.add_argument("--out", required=True)
+    st.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
+    st.add_argument("--transport", choices=["ws", "http"], default="ws")
+    st.add_argument("--depth", choices=["auto", "stereo", "files", "none"], default="auto")
+    st.add_argument("--flow", choices=["dis", "dis-fine", "dis-fast"], default="dis")
+    st.add_argument("--intrinsics", type=_floats)
+    st.add_argument("--api-key")
+    st.add_argument("--quiet", action="store_true")
+    st.set_defaults(func=cmd_stream)
 
     sv = sub.add_parser("serve", help="run the HTTP service (configured by DFVO_* environment variables)")
     sv.add_argument("--host", default="127.0.0.1")

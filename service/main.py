@@ -11,7 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from service.errors import ServiceError
-from service.routes import frames, health, sessions
+from service.routes import frames, health, sessions, stream
 from service.sessions import SessionManager
 from service.settings import Settings
 from service.store import MemoryStore, SessionStore
@@ -54,5 +54,6 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
 
     app.include_router(sessions.router)
     app.include_router(frames.router)
+    app.include_router(stream.router)
     app.include_router(health.router)
     return app

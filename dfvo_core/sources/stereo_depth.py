@@ -50,5 +50,5 @@ class StereoDepth:
         disp = np.asarray(raw, dtype=np.float32) / np.float32(16.0)
         depth = np.zeros_like(disp)
         ok = disp >= self.min_disparity_px
-        depth[ok] = frame.camera_native.fx * self.baseline_m / disp[ok]
+        depth[ok] = (float(frame.camera_native.fx) * float(self.baseline_m)) / disp[ok].astype(np.float64)
         return depth

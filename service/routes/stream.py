@@ -1,0 +1,65 @@
+"""``WS /sessions/{id}/stream``: frames in, one pose message per frame out, in order (service/protocol.py)."""
+
+from __future__ import annotations
+
+import json
+
+from anyio import to_thread
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from service.deps import get_manager, get_settings
+from service.errors import ServiceError, SessionNotFound, StoreUnavailable
+from service.protocol import CLOSE, ProtocolError, decode_message
+from service.sessions import FrameUpload
+
+router = APIRouter(tags=["stream"])
+
+
+@router.websocket("/sessions/{session_id}/stream")
+async def stream(websocket: WebSocket, session_id: str) -> None:
+    manager = get_manager(websocket)
+    settings = get_settings(websocket)
+    await websocket.accept()
+    try:
+        await to_thread.run_sync(manager.request_of, session_id)
+    except SessionNotFound as exc:
+        await websocket.close(CLOSE["session_not_found"], exc.message[:120])
+        return
+    except StoreUnavailable as exc:
+        await websocket.close(CLOSE["store_unavailable"], exc.message[:120])
+        return
+    while True:
+        try:
+            message = await websocket.receive()
+        except WebSocketDisconnect:
+            return
+        if message["type"] == "websocket.disconnect":
+            return
+        data = message.get("bytes")
+        if data is None:
+            await websocket.close(CLOSE["unsupported"], "send binary DFV1 messages")
+            return
+        if len(data) > settings.max_body_bytes:
+            await websocket.close(CLOSE["too_big"], f"messages are limited to {settings.max_body_bytes} bytes")
+            return
+        try:
+            msg = decode_message(data)
+        except ProtocolError as exc:
+            await websocket.close(CLOSE["unsupported"], str(exc)[:120])
+            return
+        upload = FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth)
+        try:
+            result = await to_thread.run_sync(manager.process, session_id, upload)
+        except (SessionNotFound, StoreUnavailable) as exc:
+            await websocket.send_text(
+                json.dumps({"error": exc.code, "detail": exc.message, "frame_index": msg.frame_index})
+            )
+            code = CLOSE["session_not_found"] if isinstance(exc, SessionNotFound) else CLOSE["store_unavailable"]
+            await websocket.close(code, exc.message[:120])
+            return
+        except ServiceError as exc:
+            await websocket.send_text(
+                json.dumps({"error": exc.code, "detail": exc.message, "frame_index": msg.frame_index})
+            )
+            continue
+        await websocket.send_text(result.model_dump_json())

@@ -1,0 +1,131 @@
+"""The WebSocket protocol, the client and a real service process killed and restarted mid-stream."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.client import DfvoClient
+from service.demo import DEMO_BASELINE_M, DEMO_CAMERA, render_demo_sequence
+from service.main import create_app
+from service.protocol import CLOSE, ProtocolError, StreamMessage, decode_message, encode_message
+from service.settings import Settings
+from service.store import MemoryStore
+from service.trajectory_io import read_trajectory
+
+BODY = {
+    "camera": {"fx": DEMO_CAMERA.fx, "fy": DEMO_CAMERA.fy, "cx": DEMO_CAMERA.cx, "cy": DEMO_CAMERA.cy,
+               "width": DEMO_CAMERA.width, "height": DEMO_CAMERA.height},
+    "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M,
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> list[StreamMessage]:
+    root = render_demo_sequence(tmp_path_factory.mktemp("stream") / "seq", frames=10)
+    return [
+        StreamMessage(k, 0.1 * k, (root / "image_0" / f"{k:06d}.png").read_bytes(),
+                      (root / "image_1" / f"{k:06d}.png").read_bytes())
+        for k in range(10)
+    ]  # fmt: skip
+
+
+def test_protocol_round_trip_and_errors() -> None:
+    msg = StreamMessage(7, None, b"abc", b"right", None)
+    assert decode_message(encode_message(msg)) == msg
+    data = encode_message(StreamMessage(1, 2.5, b"x", None, b"dd"))
+    assert decode_message(data).depth == b"dd" and decode_message(data).timestamp == 2.5
+    for bad in (b"", b"XXXX" + data[4:], data[:-1], data + b"!"):
+        with pytest.raises(ProtocolError):
+            decode_message(bad)
+
+
+def test_websocket_answers_every_frame_in_order(demo: list[StreamMessage]) -> None:
+    with TestClient(create_app(Settings(), MemoryStore())) as c:
+        sid = c.post("/sessions", json=BODY).json()["id"]
+        with c.websocket_connect(f"/sessions/{sid}/stream") as ws:
+            for msg in demo[:5]:
+                ws.send_bytes(encode_message(msg))
+            answers = [json.loads(ws.receive_text()) for _ in range(5)]
+            assert [a["frame_index"] for a in answers] == list(range(5))
+            assert answers[3]["metric"] and answers[3]["method"] == "essential"
+            ws.send_bytes(encode_message(StreamMessage(2, None, demo[2].image, demo[2].right)))
+            assert json.loads(ws.receive_text())["replayed"]  # idempotent
+            ws.send_bytes(encode_message(StreamMessage(9, None, b"not an image", demo[2].right)))
+            err = json.loads(ws.receive_text())
+            assert err["error"] == "invalid_frame" and err["frame_index"] == 9  # the connection stays open
+            ws.send_bytes(encode_message(demo[5]))
+            assert json.loads(ws.receive_text())["frame_index"] == 5
+            ws.send_text("hello")
+            closed = ws.receive()
+            assert closed["type"] == "websocket.close" and closed["code"] == CLOSE["unsupported"]
+        assert demo[6].right is not None
+        files = {"image": ("l.png", demo[6].image, "image/png"), "right": ("r.png", demo[6].right, "image/png")}
+        http = c.post(f"/sessions/{sid}/frames", params={"frame_index": 6}, files=files)
+        assert http.json()["frame_index"] == 6
+        with c.websocket_connect("/sessions/unknown/stream") as ws:
+            assert ws.receive()["code"] == CLOSE["session_not_found"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _serve(port: int, redis_url: str) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "DFVO_REDIS_URL": redis_url}
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        try:
+            with DfvoClient(f"http://127.0.0.1:{port}") as c:
+                if c.http.get("/readyz").status_code == 200:
+                    return proc
+        except Exception:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the service did not start")
+
+
+def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_path: Path) -> None:
+    from tests.service.test_api import redis_store
+
+    redis_store()  # skips without a Redis server; flushes db 15
+    url = "redis://127.0.0.1:6379/15"
+    port = _free_port()
+    proc = _serve(port, url)
+    try:
+        with DfvoClient(f"http://127.0.0.1:{port}") as c:
+            straight_id = c.create_session(BODY)
+            straight = list(c.stream(straight_id, demo))
+            sid = c.create_session(BODY)
+            first = list(c.stream(sid, demo[:6]))
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    proc = _serve(port, url)
+    try:
+        with DfvoClient(f"http://127.0.0.1:{port}") as c:
+            assert c.session(sid)["last_frame_index"] == 5
+            rest = list(c.stream(sid, demo[6:]))
+            traj = read_trajectory(c.trajectory(sid, "kitti"))
+            ref = read_trajectory(c.trajectory(straight_id, "kitti"))
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    assert [r["frame_index"] for r in first + rest] == list(range(10))
+    for a, b in zip(straight, first + rest, strict=True):
+        assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)
+    assert len(traj) == 10 and all(np.allclose(x.T_w_c, y.T_w_c) for x, y in zip(traj, ref, strict=True))

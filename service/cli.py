@@ -7,7 +7,7 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -61,7 +61,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
-    from tqdm import tqdm
 
     from service.plots import plot_trajectory
     from service.runner import (
@@ -99,15 +98,7 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
                          Path(args.flow_model) if args.flow_model else None, args.precision)  # fmt: skip
         pool = InferencePool(spec, workers=args.workers, max_pending=4 * args.workers)
         print(f"  inference in {args.workers} worker process(es), {pool.threads} thread(s) each", file=sys.stderr)
-    tty = sys.stderr.isatty()
-    bar = tqdm(
-        total=len(seq) or None,
-        unit="frame",
-        disable=args.quiet,
-        file=sys.stderr,
-        mininterval=0.1 if tty else 10.0,
-        ascii=not tty,
-    )
+    bar = _progress(len(seq), args.quiet)
     try:
         summary = run_sequence(
             seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update(), pool
@@ -280,6 +271,15 @@ def cmd_bench_inference(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress(total: int, quiet: bool) -> Any:
+    """A progress bar on stderr; in logs (no terminal) an update every 10 s at most."""
+    from tqdm import tqdm
+
+    tty = sys.stderr.isatty()
+    return tqdm(total=total or None, unit="frame", disable=quiet, file=sys.stderr,
+                mininterval=0.1 if tty else 10.0, ascii=not tty)  # fmt: skip
+
+
 def _messages(seq: Sequence, depth: str) -> Iterator[StreamMessage]:
     """Frames of a dataset as protocol messages: the files' own bytes (no re-encoding); video frames as PNG."""
     import cv2
@@ -298,13 +298,19 @@ def _messages(seq: Sequence, depth: str) -> Iterator[StreamMessage]:
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from service.client import DfvoClient
     from service.datasets import open_sequence
-    from service.runner import DepthKind, resolve_depth
 
     seq = open_sequence(args.source, args.intrinsics)
+    results = _stream(seq, args)
+    return 0 if all("error" not in r for r in results) else 1
+
+
+def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
+    """Create a session for ``seq`` on the service at ``args.url``, stream every frame, write the poses."""
+
+    from service.client import DfvoClient
+    from service.runner import DepthKind, resolve_depth
+
     kind = resolve_depth(seq, DepthKind(args.depth))
     mode = {DepthKind.STEREO: "stereo", DepthKind.FILES: "image"}.get(kind, "none")
     cam = seq.camera
@@ -319,6 +325,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         body["depth_scale"] = seq.depth_scale
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    answers: list[dict[str, object]] = []
     with DfvoClient(args.url, api_key=args.api_key) as client:
         sid = client.create_session(body)
         print(f"dfvo stream: {seq.kind} '{seq.name}' → {args.url} session {sid} ({args.transport}, depth {mode})",
@@ -327,22 +334,22 @@ def cmd_stream(args: argparse.Namespace) -> int:
         results = (
             client.stream(sid, messages) if args.transport == "ws" else (client.post_frame(sid, m) for m in messages)
         )
-        errors = 0
         with (
             out.open("w") as fh,
-            tqdm(total=len(seq) or None, unit="frame", disable=args.quiet, file=sys.stderr) as bar,
+            _progress(len(seq), args.quiet) as bar,
         ):
             for r in results:
                 bar.update()
+                answers.append(r)
                 if "error" in r:
-                    errors += 1
                     print(f"  frame {r.get('frame_index')}: {r['error']}: {r['detail']}", file=sys.stderr)
                     continue
                 T = np.array(r["pose"]["T_w_c"])
                 stamp = r["timestamp"] if r["timestamp"] is not None else float(r["frame_index"])
                 fh.write(format_pose_line(T, TrajectoryFormat(args.format), stamp) + "\n")
-        print(f"  {len(seq) - errors} poses → {out}; the session's trajectory: {args.url}/sessions/{sid}/trajectory")
-    return 0 if errors == 0 else 1
+        good = sum("error" not in r for r in answers)
+        print(f"  {good} poses → {out} (session {sid})")
+    return answers
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -366,17 +373,40 @@ def cmd_openapi(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    """The main job: render the demo drive, bring the service up, stream it through, report accuracy."""
     from service.datasets import open_sequence
-    from service.demo import render_demo_sequence
+    from service.demo import local_service, render_demo_sequence
 
     root = Path(args.out)
-    print(
-        f"dfvo demo: rendering a {args.frames}-frame synthetic stereo drive into {root / 'sequence'}",
-        file=sys.stderr,
-    )
+    print(f"dfvo demo: rendering a {args.frames}-frame synthetic stereo drive into {root / 'sequence'}",
+          file=sys.stderr)  # fmt: skip
     seq = open_sequence(render_demo_sequence(root / "sequence", args.frames))
     args.out = str(root / "trajectory.txt")
-    return _track_and_report(seq, args)
+    if args.offline:
+        return _track_and_report(seq, args)
+    from service.plots import plot_trajectory
+    from service.runner import evaluate_against
+
+    with local_service() as (url, store):
+        print(f"  service up at {url} (store: {store}); streaming over the WebSocket", file=sys.stderr)
+        args.url, args.transport, args.api_key = url, "ws", None
+        answers = _stream(seq, args)
+    entries = read_trajectory(Path(args.out))
+    assert seq.ground_truth is not None
+    metrics = {a: evaluate_against(seq.ground_truth, entries, a) for a in (Alignment.NONE, Alignment.SEVEN_DOF)}
+    methods: dict[str, int] = {}
+    for r in answers:
+        methods[str(r.get("method"))] = methods.get(str(r.get("method")), 0) + 1
+    print(f"  methods: {', '.join(f'{k} {v}' for k, v in sorted(methods.items()))}")
+    for m in metrics.values():
+        print(_format_metrics(m))
+    pred = {float(e.key): e.T_w_c for e in entries}
+    est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in seq.ground_truth.items()}, pred, Alignment.NONE)
+    plot = plot_trajectory(Path(args.out).with_suffix(".png"), est_xyz, gt_xyz,
+                           "dfvo demo through the service (stereo depth, DIS flow)",
+                           f"ATE (none) {metrics[Alignment.NONE].ate:.3f} m")  # fmt: skip
+    print(f"  trajectory → {args.out}; plot → {plot}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -483,6 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
     d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")
     d.add_argument("--frames", type=int, default=60)
+    d.add_argument("--offline", action="store_true", help="track in-process instead of through the service")
     d.set_defaults(
         func=cmd_demo,
         depth="stereo",

@@ -2,11 +2,14 @@
 
 The repository cannot carry KITTI or TUM frames, so ``dfvo demo`` renders its own street scene with
 exact poses (``dfvo_core.synthetic``), writes it exactly as KITTI lays a sequence out, and tracks it
-through the same path as ``dfvo run`` (stereo depth + DIS flow).
+through the service (``local_service``: the app on a loopback port) or, offline, through the same path as
+``dfvo run`` (stereo depth + DIS flow).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -16,7 +19,7 @@ from dfvo_core import Intrinsics
 from dfvo_core.synthetic import StreetScene, street_trajectory
 from service.trajectory_io import PoseEntry, TrajectoryFormat, write_trajectory
 
-__all__ = ["DEMO_BASELINE_M", "DEMO_CAMERA", "render_demo_sequence"]
+__all__ = ["DEMO_BASELINE_M", "DEMO_CAMERA", "local_service", "render_demo_sequence"]
 
 DEMO_CAMERA = Intrinsics(610.0, 610.0, 415.5, 127.5, 832, 256)
 DEMO_BASELINE_M = 0.54
@@ -46,3 +49,37 @@ def render_demo_sequence(root: Path, frames: int = 60, seed: int = 0) -> Path:
     (root / "times.txt").write_text("".join(f"{k / DEMO_FPS:.6e}\n" for k in range(frames)))
     write_trajectory(root / "poses.txt", [PoseEntry(float(k), T) for k, T in enumerate(poses)], TrajectoryFormat.KITTI)
     return root
+
+
+@contextmanager
+def local_service(host: str = "127.0.0.1") -> Iterator[tuple[str, str]]:
+    """Run the service on a free loopback port in a background thread: ``(url, store backend)``.
+
+    Uses Redis when ``DFVO_REDIS_URL`` is set, else the in-process store.
+    """
+    import socket
+    import threading
+    import time
+
+    import uvicorn
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    settings = Settings()
+    with socket.socket() as s:
+        s.bind((host, 0))
+        port = int(s.getsockname()[1])
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True, name="dfvo-demo-service")
+    thread.start()
+    deadline = time.time() + 30
+    while not server.started:
+        if time.time() > deadline or not thread.is_alive():
+            raise RuntimeError("the demo service did not start")
+        time.sleep(0.05)
+    try:
+        yield f"http://{host}:{port}", "redis" if settings.redis_url else "memory"
+    finally:
+        server.should_exit = True
+        thread.join(10)

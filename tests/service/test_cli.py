@@ -74,3 +74,10 @@ def test_pooled_run_gives_the_same_trajectory(demo_root: Path, tmp_path: Path) -
     assert main(["run", str(demo_root), "--out", str(a), "--quiet"]) == 0
     assert main(["run", str(demo_root), "--out", str(b), "--quiet", "--workers", "2"]) == 0
     assert a.read_text() == b.read_text()
+
+
+def test_demo_runs_through_the_service(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--out", str(tmp_path), "--frames", "8", "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert "service up at http://127.0.0.1:" in out.err and "align none: ATE" in out.out
+    assert len(read_trajectory(tmp_path / "trajectory.txt")) == 8 and (tmp_path / "trajectory.png").is_file()

@@ -514,6 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")
     d.add_argument("--frames", type=int, default=60)
     d.add_argument("--offline", action="store_true", help="track in-process instead of through the service")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(
         func=cmd_demo,
         depth="stereo",
@@ -523,7 +524,6 @@ def build_parser() -> argparse.ArgumentParser:
         gt=None,
         plot_align="none",
         json=False,
-        quiet=False,
         format="kitti",
         depth_model=None,
         flow_model=None,

@@ -243,6 +243,14 @@ def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_service(args: argparse.Namespace) -> int:
+    from service.bench_service import bench_service
+
+    report = bench_service(args.source, args.kill_after)
+    print(json.dumps(report) if args.json else json.dumps(report, indent=2))
+    return 0
+
+
 def cmd_bench_inference(args: argparse.Namespace) -> int:
     from models.bench import bench_inference
 
@@ -480,6 +488,11 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", required=True)
     mc.set_defaults(func=cmd_reference_checkpoints)
 
+    bs = bsub.add_parser("service", help="service vs in-process pipeline: trajectories, overhead, restart, memory")
+    bs.add_argument("source", help="a sequence (KITTI with stereo for metric depth)")
+    bs.add_argument("--kill-after", type=int, default=25)
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_bench_service)
     bi = bsub.add_parser("inference", help="ms per frame of depth + flow: exact, fast and PyTorch eager, same run")
     bi.add_argument("--resolutions", default="640x192", help="flow network sizes WxH,… (e.g. 640x192,1248x384)")
     bi.add_argument("--frames", type=int, default=6)

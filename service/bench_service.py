@@ -1,0 +1,160 @@
+"""``dfvo bench service``: the service against the in-process pipeline on one sequence, in one run.
+
+Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-process store), then:
+* tracks the sequence in-process (the reference trajectory and per-frame pipeline time);
+* streams it over the WebSocket and over POST: max position difference to the reference, and the
+  service overhead per frame (client-observed latency minus the in-process pipeline time, p50);
+* streams it again, kills the service (SIGKILL) after frame ``kill_after``, restarts it, streams the
+  rest: the resumed trajectory against the uninterrupted one;
+* memory: the service's resident set, and per session the Redis bytes of the state and per frame.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dfvo_core import DfvoConfig, OdometryState
+from service.client import DfvoClient
+from service.datasets import open_sequence
+from service.protocol import StreamMessage
+from service.runner import DepthKind, FlowKind, build_odometry
+
+__all__ = ["bench_service"]
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _serve(port: int, redis_url: str | None) -> subprocess.Popen[bytes]:
+    env = dict(os.environ)
+    env.pop("DFVO_REDIS_URL", None)
+    if redis_url:
+        env["DFVO_REDIS_URL"] = redis_url
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            with DfvoClient(f"http://127.0.0.1:{port}") as c:
+                if c.http.get("/readyz").status_code == 200:
+                    return proc
+        except Exception:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the service did not start")
+
+
+def _redis_url() -> str | None:
+    try:
+        import redis
+
+        url = os.environ.get("DFVO_REDIS_URL", "redis://127.0.0.1:6379/13")
+        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
+        return url
+    except Exception:
+        return None
+
+
+def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
+    seq = open_sequence(source)
+    depth = DepthKind.STEREO if seq.has_right and seq.baseline_m else DepthKind.NONE
+    vo, _ = build_odometry(seq, depth, FlowKind.DIS, DfvoConfig())
+    frames = list(seq.frames(right=depth is DepthKind.STEREO))
+    state, ref_xyz, pipeline_ms = OdometryState(), [], []
+    for f in frames:
+        start = time.perf_counter()
+        state, r = vo.process(state, f)
+        pipeline_ms.append((time.perf_counter() - start) * 1e3)
+        ref_xyz.append(r.T_w_cur[:3, 3])
+    ref = np.array(ref_xyz)
+    mode = "stereo" if depth is DepthKind.STEREO else "none"
+    cam = seq.camera
+    body: dict[str, Any] = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
+                                       "height": cam.height}, "depth": mode}  # fmt: skip
+    if mode == "stereo":
+        body["stereo_baseline_m"] = seq.baseline_m
+    messages = [
+        StreamMessage(s.index, s.timestamp, s.image.read_bytes(),  # type: ignore[union-attr]
+                      s.right_image.read_bytes() if mode == "stereo" and s.right_image else None)
+        for s in seq.specs
+    ]  # fmt: skip
+    redis_url = _redis_url()
+    if redis_url:
+        import redis
+
+        redis.Redis.from_url(redis_url).flushdb()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    url = f"http://127.0.0.1:{port}"
+    report: dict[str, Any] = {"source": source, "frames": len(frames), "store": "redis" if redis_url else "memory",
+                              "pipeline_ms_p50": statistics.median(pipeline_ms[1:])}  # fmt: skip
+    proc = _serve(port, redis_url)
+    try:
+        with DfvoClient(url) as c:
+            for transport in ("ws", "http"):
+                sid = c.create_session(body)
+                latencies, xyz = [], []
+                if transport == "ws":
+                    # one connection, one frame in flight: the time between answers is one round trip
+                    start = time.perf_counter()
+                    for answer in c.stream(sid, messages, window=1):
+                        now = time.perf_counter()
+                        latencies.append((now - start) * 1e3)
+                        start = now
+                        xyz.append(answer["pose"]["translation"])
+                else:
+                    for msg in messages:
+                        start = time.perf_counter()
+                        answer = c.post_frame(sid, msg)
+                        latencies.append((time.perf_counter() - start) * 1e3)
+                        xyz.append(answer["pose"]["translation"])
+                overhead = [lat - p for lat, p in zip(latencies[1:], pipeline_ms[1:], strict=True)]
+                report[transport] = {
+                    "max_position_diff_m": float(np.abs(np.array(xyz) - ref).max()),
+                    "latency_ms_p50": statistics.median(latencies[1:]),
+                    "overhead_ms_p50": statistics.median(overhead),
+                }
+            straight = c.create_session(body)
+            straight_xyz = [a["pose"]["translation"] for a in c.stream(straight, messages)]
+            sid = c.create_session(body)
+            first = [a["pose"]["translation"] for a in c.stream(sid, messages[: kill_after + 1])]
+            report["service_rss_mb"] = _rss_mb(proc.pid)
+            if redis_url:
+                import redis
+
+                rc = redis.Redis.from_url(redis_url)
+                state_bytes = rc.memory_usage(f"dfvo:{sid}:state") or 0
+                traj_bytes = rc.memory_usage(f"dfvo:{sid}:traj") or 0
+                report["redis_state_bytes"] = int(state_bytes)
+                report["redis_bytes_per_frame"] = traj_bytes / (kill_after + 1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        proc = _serve(port, redis_url)
+        with DfvoClient(url) as c:
+            resumed_from = c.session(sid)["last_frame_index"] if redis_url else None
+            rest = [a["pose"]["translation"] for a in c.stream(sid, messages[kill_after + 1 :])] if redis_url else []
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    if redis_url:
+        diff = float(np.abs(np.array(first + rest) - np.array(straight_xyz)).max())
+        report["kill_restart"] = {"killed_after_frame": kill_after, "resumed_from": (resumed_from or 0) + 1,
+                                  "max_position_diff_vs_uninterrupted_m": diff}  # fmt: skip
+    else:
+        report["kill_restart"] = "skipped: no Redis server (the in-process store does not survive a restart)"
+    return report

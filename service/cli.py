@@ -365,7 +365,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from service.main import create_app
 
-    uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info")
+    # per-message deflate would spend ~10 ms per frame compressing already-compressed PNG/JPEG bytes
+    uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info", ws_per_message_deflate=False)
     return 0
 
 

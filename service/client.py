@@ -87,7 +87,9 @@ class DfvoClient:
 
         ws_url = self.base_url.replace("http://", "ws://").replace("https://", "wss://")
         headers = {"Authorization": f"Bearer {self.api_key}"} if self.api_key else None
-        with connect(f"{ws_url}/sessions/{session_id}/stream", additional_headers=headers, max_size=None) as ws:
+        # no per-message deflate: frames are JPEG/PNG already
+        with connect(f"{ws_url}/sessions/{session_id}/stream", additional_headers=headers, max_size=None,
+                     compression=None) as ws:  # fmt: skip
             in_flight: deque[int] = deque()
             for msg in messages:
                 ws.send(encode_message(msg))

@@ -70,7 +70,10 @@ def local_service(host: str = "127.0.0.1") -> Iterator[tuple[str, str]]:
     with socket.socket() as s:
         s.bind((host, 0))
         port = int(s.getsockname()[1])
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning"))
+    config = uvicorn.Config(
+        create_app(settings), host=host, port=port, log_level="warning", ws_per_message_deflate=False
+    )
+    server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True, name="dfvo-demo-service")
     thread.start()
     deadline = time.time() + 30

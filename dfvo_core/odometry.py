@@ -30,17 +30,18 @@ class OdometryState:
     image_ref_work: NDArray[np.uint8] | None = None  # working-size image of the last frame
 
     def to_bytes(self) -> bytes:
-        arrays = {} if self.image_ref_work is None else {"image_ref_work": self.image_ref_work}
-        return encode_arrays({"tracker": self.tracker.to_bytes().hex()}, arrays)
+        meta, arrays = self.tracker.to_parts()
+        if self.image_ref_work is not None:
+            arrays = {**arrays, "image_ref_work": self.image_ref_work}
+        return encode_arrays({"tracker": meta}, arrays)
 
     @classmethod
     def from_bytes(cls, data: bytes) -> OdometryState:
         meta, arrays = decode_arrays(data)
-        try:
-            tracker = TrackerState.from_bytes(bytes.fromhex(meta["tracker"]))
-        except (KeyError, ValueError, TypeError) as exc:
-            raise StateError(f"odometry state is incomplete: {exc}") from exc
-        return cls(tracker, arrays.get("image_ref_work"))
+        if "tracker" not in meta:
+            raise StateError("odometry state is incomplete: no tracker part")
+        image = arrays.pop("image_ref_work", None)
+        return cls(TrackerState.from_parts(meta["tracker"], arrays), image)
 
 
 class VisualOdometry:

@@ -42,6 +42,15 @@ class TrackerState:
         return self.frame_index >= 0
 
     def to_bytes(self) -> bytes:
+        meta, arrays = self.to_parts()
+        return encode_arrays(meta, arrays)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> TrackerState:
+        return cls.from_parts(*decode_arrays(data))
+
+    def to_parts(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
+        """(JSON-able meta, named arrays): for embedding in a larger encoded value."""
         meta = {
             "frame_index": self.frame_index,
             "timestamp": self.timestamp,
@@ -55,11 +64,10 @@ class TrackerState:
             for name, value in (("depth_ref_hw", self.depth_ref_hw), ("mono_depth_ref_hw", self.mono_depth_ref_hw))
             if value is not None
         }
-        return encode_arrays(meta, arrays)
+        return meta, arrays
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> TrackerState:
-        meta, arrays = decode_arrays(data)
+    def from_parts(cls, meta: dict[str, Any], arrays: dict[str, NDArray[Any]]) -> TrackerState:
         try:
             return cls(
                 frame_index=int(meta["frame_index"]),

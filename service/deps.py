@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
 from typing import Annotated
 
 from fastapi import Depends
 from starlette.requests import HTTPConnection
 
+from service.errors import Unauthorized
 from service.sessions import SessionManager
 from service.settings import Settings
 
@@ -21,5 +23,18 @@ def get_settings(request: HTTPConnection) -> Settings:
     return settings
 
 
+def get_owner(request: HTTPConnection) -> str | None:
+    """The caller's identity: a digest of its bearer token (None when the service has no API keys)."""
+    keys = get_settings(request).key_set()
+    if not keys:
+        return None
+    header = request.headers.get("authorization", "")
+    token = header[7:].strip() if header.lower().startswith("bearer ") else ""
+    if token not in keys:
+        raise Unauthorized("send a valid API key as 'Authorization: Bearer <key>'")
+    return hashlib.sha256(token.encode()).hexdigest()[:16]
+
+
 ManagerDep = Annotated[SessionManager, Depends(get_manager)]
+OwnerDep = Annotated[str | None, Depends(get_owner)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]

@@ -1,6 +1,7 @@
 """Service errors and their HTTP mapping, in one place.
 
 ServiceError                 status  code
+├── Unauthorized             401     unauthorized         (API keys configured, none or a wrong one sent)
 ├── SessionNotFound          404     session_not_found
 ├── FrameOutOfOrder          409     frame_out_of_order
 ├── PayloadTooLarge          413     payload_too_large
@@ -25,6 +26,7 @@ __all__ = [
     "SessionNotFound",
     "StoreUnavailable",
     "TooManySessions",
+    "Unauthorized",
     "UnsupportedMedia",
 ]
 
@@ -37,6 +39,10 @@ class ServiceError(Exception):
     def __init__(self, message: str) -> None:
         super().__init__(message)
         self.message = message
+
+
+class Unauthorized(ServiceError):
+    status, code = 401, "unauthorized"
 
 
 class SessionNotFound(ServiceError):

@@ -15,8 +15,8 @@ as ``POST /sessions/{id}/frames``) or ``{"error": code, "detail": …, "frame_in
 it rejected (the connection stays open). It reads the next message only after answering, so a fast
 sender is held back by TCP flow control and the server's bounded receive queue.
 
-Close codes: 1000 normal, 1003 not a v1 binary message, 1009 message too big, 1011 internal error,
-4404 unknown session, 4503 store unavailable (reconnect and resume later).
+Close codes: 1000 normal, 1003 not a v1 binary message, 1008 missing or wrong API key, 1009 message too
+big, 1011 internal error, 4404 unknown session, 4503 store unavailable (reconnect and resume later).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ _KINDS = {0: "image", 1: "right", 2: "depth"}
 
 CLOSE = {
     "normal": 1000,
+    "unauthorized": 1008,
     "unsupported": 1003,
     "too_big": 1009,
     "internal": 1011,

@@ -24,11 +24,13 @@ from dfvo_core.sources.base import DepthSource
 from service.errors import (
     FrameOutOfOrder,
     InvalidFrame,
+    ServiceError,
     SessionBusy,
     SessionNotFound,
     StoreUnavailable,
     TooManySessions,
 )
+from service.metrics import ServiceMetrics
 from service.schemas import DepthMode, FramePublic, SessionCreate, result_to_public
 from service.settings import Settings
 from service.store import PoseRecord, SessionStore, StoreUnavailableError
@@ -69,10 +71,14 @@ def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -
 
 
 class SessionManager:
-    def __init__(self, store: SessionStore, settings: Settings) -> None:
+    def __init__(self, store: SessionStore, settings: Settings, metrics: ServiceMetrics | None = None) -> None:
         self.store = store
         self.settings = settings
+        self.metrics = metrics or ServiceMetrics()
         self._pipelines: dict[str, VisualOdometry] = {}
+        # the last state this process committed per session: skips decoding the checkpoint when this
+        # process served the previous frame too (the store stays the truth: the frame index must match)
+        self._states: dict[str, OdometryState] = {}
 
     # -- sessions
     def create(self, request: SessionCreate, owner: str | None = None) -> str:
@@ -87,9 +93,10 @@ class SessionManager:
             raise StoreUnavailable(str(exc)) from exc
         return session_id
 
-    def request_of(self, session_id: str) -> tuple[SessionCreate, dict[str, Any]]:
+    def request_of(self, session_id: str, owner: str | None = None) -> tuple[SessionCreate, dict[str, Any]]:
+        """The session's options; another key's session is reported as unknown (no existence leak)."""
         meta = self._call(self.store.meta, session_id)
-        if meta is None:
+        if meta is None or (meta.get("owner") is not None and meta.get("owner") != owner):
             raise SessionNotFound(f"no session {session_id} (never created, deleted or expired)")
         return SessionCreate.model_validate(meta["request"]), meta
 
@@ -122,15 +129,18 @@ class SessionManager:
         except StoreUnavailableError as exc:
             raise StoreUnavailable(str(exc)) from exc
 
-    def reset(self, session_id: str) -> None:
-        self.request_of(session_id)
+    def reset(self, session_id: str, owner: str | None = None) -> None:
+        self.request_of(session_id, owner)
         with self._locked(session_id):
             self._call(self.store.reset, session_id)
+            self._states.pop(session_id, None)
 
-    def delete(self, session_id: str) -> None:
+    def delete(self, session_id: str, owner: str | None = None) -> None:
+        self.request_of(session_id, owner)
         if not self._call(self.store.delete, session_id):
             raise SessionNotFound(f"no session {session_id}")
         self._pipelines.pop(session_id, None)
+        self._states.pop(session_id, None)
 
     @contextmanager
     def _locked(self, session_id: str) -> Iterator[None]:
@@ -148,8 +158,24 @@ class SessionManager:
             held.__exit__(None, None, None)
 
     # -- frames
-    def process(self, session_id: str, upload: FrameUpload) -> FramePublic:
-        request, _ = self.request_of(session_id)
+    def process(self, session_id: str, upload: FrameUpload, owner: str | None = None) -> FramePublic:
+        start = time.perf_counter()
+        try:
+            public = self._process(session_id, upload, owner)
+        except ServiceError as exc:
+            self.metrics.rejected.labels(exc.code).inc()
+            raise
+        if public.replayed:
+            self.metrics.replayed.inc()
+        else:
+            self.metrics.frames.labels(public.method, public.tracking_state).inc()
+            for stage, ms in public.timings_ms.items():
+                self.metrics.stage.labels(stage).observe(ms / 1e3)
+            self.metrics.frame.observe(time.perf_counter() - start)
+        return public
+
+    def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
+        request, _ = self.request_of(session_id, owner)
         with self._locked(session_id):
             last = self._call(self.store.last, session_id)
             if last is not None and upload.frame_index <= last.frame_index:
@@ -161,8 +187,17 @@ class SessionManager:
                 return FramePublic.model_validate({**seen.result, "replayed": True})
             vo = self._pipeline(session_id, request)
             frame = self._frame(request, upload)
-            blob = self._call(self.store.state, session_id)
-            state = OdometryState.from_bytes(blob) if blob else OdometryState()
+            cached = self._states.get(session_id)
+            if (
+                cached is not None
+                and last is not None
+                and cached.tracker.frame_index == last.frame_index
+                and cached.tracker.T_w_ref[:3].ravel().tolist() == last.pose_3x4  # same history (no reset elsewhere)
+            ):
+                state = cached
+            else:
+                blob = self._call(self.store.state, session_id)
+                state = OdometryState.from_bytes(blob) if blob else OdometryState()
             try:
                 state, result = vo.process(state, frame)
             except DfvoError as exc:
@@ -171,6 +206,7 @@ class SessionManager:
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
                                 public.model_dump(mode="json"))  # fmt: skip
             self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
+            self._states[session_id] = state
             return public
 
     def _frame(self, request: SessionCreate, upload: FrameUpload) -> Frame:

@@ -17,3 +17,7 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     max_pixels: int = Field(4096 * 4096, ge=64 * 64)
     lock_timeout_s: float = Field(30.0, gt=0, description="per-session lock across replicas")
+    api_keys: str | None = Field(None, description="comma-separated bearer tokens; unset = no authentication")
+
+    def key_set(self) -> frozenset[str]:
+        return frozenset(k.strip() for k in (self.api_keys or "").split(",") if k.strip())

@@ -7,7 +7,7 @@ from typing import Annotated
 from anyio import to_thread
 from fastapi import APIRouter, Query, Request
 
-from service.deps import ManagerDep, SettingsDep
+from service.deps import ManagerDep, OwnerDep, SettingsDep
 from service.errors import InvalidFrame, PayloadTooLarge, UnsupportedMedia
 from service.schemas import FramePublic
 from service.sessions import FrameUpload
@@ -56,6 +56,7 @@ async def post_frame(
     request: Request,
     manager: ManagerDep,
     settings: SettingsDep,
+    owner: OwnerDep,
     frame_index: Annotated[int, Query(ge=0, le=2**53, description="strictly increasing per session")],
     timestamp: Annotated[float | None, Query(allow_inf_nan=False, description="seconds")] = None,
 ) -> FramePublic:
@@ -84,4 +85,4 @@ async def post_frame(
     else:
         raise UnsupportedMedia(f"content type {media or 'none'} is not image/jpeg, image/png or multipart/form-data")
     upload = FrameUpload(frame_index, timestamp, image, right, depth)
-    return await to_thread.run_sync(manager.process, session_id, upload)
+    return await to_thread.run_sync(manager.process, session_id, upload, owner)

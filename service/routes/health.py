@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from anyio import to_thread
 from fastapi import APIRouter, Response
+from fastapi.responses import PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.deps import ManagerDep
 
@@ -13,6 +15,13 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz", operation_id="healthz")
 async def healthz() -> dict[str, str]:
     return {"status": "ok"}
+
+
+@router.get("/metrics", operation_id="metrics", response_class=PlainTextResponse)
+async def metrics(manager: ManagerDep) -> PlainTextResponse:
+    """Prometheus text format."""
+    manager.metrics.sessions.set(await to_thread.run_sync(manager.store.count))
+    return PlainTextResponse(generate_latest(manager.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
 @router.get("/readyz", operation_id="readyz")

@@ -11,7 +11,7 @@ from anyio import to_thread
 from fastapi import APIRouter, Response, status
 from fastapi.responses import StreamingResponse
 
-from service.deps import ManagerDep
+from service.deps import ManagerDep, OwnerDep
 from service.schemas import Links, SessionCreate, SessionPublic, pose_public
 from service.store import PoseRecord
 from service.trajectory_io import TrajectoryFormat, format_pose_line
@@ -24,8 +24,8 @@ def _links(session_id: str) -> Links:
     return Links(self=base, frames=f"{base}/frames", stream=f"{base}/stream", trajectory=f"{base}/trajectory")
 
 
-def _public(manager: ManagerDep, session_id: str) -> SessionPublic:
-    request, _ = manager.request_of(session_id)
+def _public(manager: ManagerDep, session_id: str, owner: str | None = None) -> SessionPublic:
+    request, _ = manager.request_of(session_id, owner)
     last = manager.store.last(session_id)
     count = sum(1 for _ in manager.store.trajectory(session_id)) if last else 0
     pose = None
@@ -47,26 +47,28 @@ def _public(manager: ManagerDep, session_id: str) -> SessionPublic:
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, operation_id="create_session")
-async def create_session(body: SessionCreate, manager: ManagerDep, response: Response) -> SessionPublic:
-    session_id = await to_thread.run_sync(manager.create, body)
+async def create_session(
+    body: SessionCreate, manager: ManagerDep, owner: OwnerDep, response: Response
+) -> SessionPublic:
+    session_id = await to_thread.run_sync(manager.create, body, owner)
     response.headers["Location"] = f"/sessions/{session_id}"
-    return await to_thread.run_sync(_public, manager, session_id)
+    return await to_thread.run_sync(_public, manager, session_id, owner)
 
 
 @router.get("/{session_id}", operation_id="get_session")
-async def get_session(session_id: str, manager: ManagerDep) -> SessionPublic:
-    return await to_thread.run_sync(_public, manager, session_id)
+async def get_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> SessionPublic:
+    return await to_thread.run_sync(_public, manager, session_id, owner)
 
 
 @router.post("/{session_id}/reset", operation_id="reset_session")
-async def reset_session(session_id: str, manager: ManagerDep) -> SessionPublic:
-    await to_thread.run_sync(manager.reset, session_id)
-    return await to_thread.run_sync(_public, manager, session_id)
+async def reset_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> SessionPublic:
+    await to_thread.run_sync(manager.reset, session_id, owner)
+    return await to_thread.run_sync(_public, manager, session_id, owner)
 
 
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_session")
-async def delete_session(session_id: str, manager: ManagerDep) -> Response:
-    await to_thread.run_sync(manager.delete, session_id)
+async def delete_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> Response:
+    await to_thread.run_sync(manager.delete, session_id, owner)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -97,8 +99,8 @@ def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterato
     responses={200: {"content": {"text/plain": {}, "application/json": {}}}},
 )
 async def get_trajectory(
-    session_id: str, manager: ManagerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON
+    session_id: str, manager: ManagerDep, owner: OwnerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON
 ) -> StreamingResponse:
-    await to_thread.run_sync(manager.request_of, session_id)
+    await to_thread.run_sync(manager.request_of, session_id, owner)
     media = "application/json" if format is TrajectoryQueryFormat.JSON else "text/plain"
     return StreamingResponse(_lines(manager.store.trajectory(session_id), format), media_type=media)

@@ -7,8 +7,8 @@ import json
 from anyio import to_thread
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from service.deps import get_manager, get_settings
-from service.errors import ServiceError, SessionNotFound, StoreUnavailable
+from service.deps import get_manager, get_owner, get_settings
+from service.errors import ServiceError, SessionNotFound, StoreUnavailable, Unauthorized
 from service.protocol import CLOSE, ProtocolError, decode_message
 from service.sessions import FrameUpload
 
@@ -21,7 +21,12 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
     settings = get_settings(websocket)
     await websocket.accept()
     try:
-        await to_thread.run_sync(manager.request_of, session_id)
+        owner = get_owner(websocket)
+    except Unauthorized as exc:
+        await websocket.close(CLOSE["unauthorized"], exc.message[:120])
+        return
+    try:
+        await to_thread.run_sync(manager.request_of, session_id, owner)
     except SessionNotFound as exc:
         await websocket.close(CLOSE["session_not_found"], exc.message[:120])
         return
@@ -49,7 +54,7 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
             return
         upload = FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth)
         try:
-            result = await to_thread.run_sync(manager.process, session_id, upload)
+            result = await to_thread.run_sync(manager.process, session_id, upload, owner)
         except (SessionNotFound, StoreUnavailable) as exc:
             await websocket.send_text(
                 json.dumps({"error": exc.code, "detail": exc.message, "frame_index": msg.frame_index})

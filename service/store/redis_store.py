@@ -72,14 +72,14 @@ class RedisStore:
 
     def commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int) -> None:
         pipe = self.r.pipeline(transaction=True)
-        pipe.xadd(_k(session_id, "traj"), {"r": record.to_json(), "i": record.frame_index})
+        pipe.xadd(_k(session_id, "traj"), {"r": record.to_compact()})
         pipe.set(_k(session_id, "state"), state)
         self._touch(pipe, session_id, ttl_s)
         self._call(pipe.execute)
 
     def last(self, session_id: str) -> PoseRecord | None:
         entries = self._call(self.r.xrevrange, _k(session_id, "traj"), count=1)
-        return PoseRecord.from_json(entries[0][1][b"r"]) if entries else None
+        return PoseRecord.from_compact(session_id, entries[0][1][b"r"]) if entries else None
 
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None:
         for record in self.trajectory(session_id):
@@ -95,7 +95,7 @@ class RedisStore:
             if not chunk:
                 return
             for _, fields in chunk:
-                yield PoseRecord.from_json(fields[b"r"])
+                yield PoseRecord.from_compact(session_id, fields[b"r"])
             last_id = chunk[-1][0].decode()
             start = "(" + last_id
 

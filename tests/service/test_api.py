@@ -189,3 +189,36 @@ def test_openapi_json_is_current() -> None:
     assert json.loads(committed.read_text()) == current, "openapi.json is stale: run dfvo openapi --out openapi.json"
     ids = [op["operationId"] for path in current["paths"].values() for op in path.values()]
     assert len(ids) == len(set(ids)) and "post_frame" in ids
+
+
+def test_metrics(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    with client_for(MemoryStore()) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        for k in range(3):
+            post_png(c, sid, k, stereo_frames[k][0])
+        post_png(c, sid, 1, stereo_frames[1][0])
+        c.post(
+            f"/sessions/{sid}/frames", params={"frame_index": 9}, content=b"x", headers={"content-type": "image/png"}
+        )
+        text = c.get("/metrics").text
+    assert 'dfvo_frames_total{method="essential",state="tracking"} 2.0' in text
+    assert "dfvo_frames_replayed_total 1.0" in text and 'dfvo_frames_rejected_total{code="invalid_frame"} 1.0' in text
+    assert 'dfvo_stage_seconds_count{stage="essential"} 2.0' in text and "dfvo_active_sessions 1.0" in text
+
+
+def test_api_keys_own_their_sessions(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    with TestClient(create_app(Settings(api_keys="alpha,beta"), MemoryStore())) as c:
+        assert c.post("/sessions", json={"camera": CAMERA}).status_code == 401
+        bad = {"Authorization": "Bearer nope"}
+        assert c.post("/sessions", json={"camera": CAMERA}, headers=bad).json()["error"] == "unauthorized"
+        alpha, beta = {"Authorization": "Bearer alpha"}, {"Authorization": "Bearer beta"}
+        sid = c.post("/sessions", json={"camera": CAMERA}, headers=alpha).json()["id"]
+        assert c.get(f"/sessions/{sid}", headers=alpha).status_code == 200
+        assert c.get(f"/sessions/{sid}", headers=beta).status_code == 404  # not "forbidden": no existence leak
+        r = c.post(f"/sessions/{sid}/frames", params={"frame_index": 0}, content=stereo_frames[0][0],
+                   headers={**beta, "content-type": "image/png"})  # fmt: skip
+        assert r.status_code == 404
+        assert c.delete(f"/sessions/{sid}", headers=beta).status_code == 404
+        with c.websocket_connect(f"/sessions/{sid}/stream") as ws:
+            assert ws.receive()["code"] == 1008
+        assert c.get("/healthz").status_code == 200  # probes stay open

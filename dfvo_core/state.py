@@ -1,7 +1,7 @@
 """Tracker state as an explicit value with a versioned bytes encoding (no pickle).
 
 Layout: ``b"DFVO-STATE"``, a format byte, a 4-byte little-endian header length, a JSON header,
-then the arrays named in the header as zlib-compressed raw bytes in header order.
+then the arrays named in the header, raw or zlib-compressed (per array), in header order.
 """
 
 from __future__ import annotations
@@ -83,14 +83,16 @@ class TrackerState:
             raise StateError(f"tracker state is incomplete: {exc}") from exc
 
 
-def encode_arrays(meta: dict[str, Any], arrays: dict[str, NDArray[Any]]) -> bytes:
-    """Encode a JSON-able dict and named arrays."""
+def encode_arrays(meta: dict[str, Any], arrays: dict[str, NDArray[Any]], compress: bool = False) -> bytes:
+    """Encode a JSON-able dict and named arrays; ``compress`` trades ~3 ms per depth map for ~½ the size."""
     blobs = []
     specs = []
     for name, value in arrays.items():
         arr = np.ascontiguousarray(value)
-        blob = zlib.compress(arr.tobytes(), 1)
-        specs.append({"name": name, "dtype": arr.dtype.str, "shape": list(arr.shape), "nbytes": len(blob)})
+        raw = arr.tobytes()
+        blob = zlib.compress(raw, 1) if compress else raw
+        specs.append({"name": name, "dtype": arr.dtype.str, "shape": list(arr.shape), "nbytes": len(blob),
+                      "codec": "zlib" if compress else "raw"})  # fmt: skip
         blobs.append(blob)
     header = json.dumps({"version": _VERSION, "meta": meta, "arrays": specs}).encode()
     return _MAGIC + struct.pack("<BI", _VERSION, len(header)) + header + b"".join(blobs)
@@ -111,7 +113,8 @@ def decode_arrays(data: bytes) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]
         for spec in header["arrays"]:
             blob = data[offset : offset + spec["nbytes"]]
             offset += spec["nbytes"]
-            arr = np.frombuffer(zlib.decompress(blob), dtype=np.dtype(spec["dtype"]))
+            payload = zlib.decompress(blob) if spec.get("codec", "zlib") == "zlib" else blob
+            arr = np.frombuffer(payload, dtype=np.dtype(spec["dtype"]))
             arrays[spec["name"]] = arr.reshape(spec["shape"]).copy()
     except (ValueError, KeyError, TypeError, zlib.error) as exc:
         raise StateError(f"corrupt dfvo state: {exc}") from exc

@@ -6,7 +6,8 @@ ServiceError                 status  code
 ├── FrameOutOfOrder          409     frame_out_of_order
 ├── PayloadTooLarge          413     payload_too_large
 ├── UnsupportedMedia         415     unsupported_media_type
-├── InvalidFrame             422     invalid_frame        (corrupt image, wrong size, bad parameters)
+├── InvalidFrame             422     invalid_frame        (corrupt or truncated image, wrong size)
+├── InvalidParameters        422     invalid_parameters   (session options the camera or tracker refuse)
 ├── TooManySessions          429     too_many_sessions    (Retry-After)
 ├── SessionBusy              503     session_busy         (Retry-After)
 └── StoreUnavailable         503     store_unavailable    (Retry-After)
@@ -20,6 +21,7 @@ from __future__ import annotations
 __all__ = [
     "FrameOutOfOrder",
     "InvalidFrame",
+    "InvalidParameters",
     "PayloadTooLarge",
     "ServiceError",
     "SessionBusy",
@@ -63,6 +65,10 @@ class UnsupportedMedia(ServiceError):
 
 class InvalidFrame(ServiceError):
     status, code = 422, "invalid_frame"
+
+
+class InvalidParameters(ServiceError):
+    status, code = 422, "invalid_parameters"
 
 
 class TooManySessions(ServiceError):

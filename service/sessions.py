@@ -24,6 +24,7 @@ from dfvo_core.sources.base import DepthSource
 from service.errors import (
     FrameOutOfOrder,
     InvalidFrame,
+    InvalidParameters,
     ServiceError,
     SessionBusy,
     SessionNotFound,
@@ -108,15 +109,15 @@ class SessionManager:
             if request.depth is not DepthMode.NONE:  # sensor depth: no CNN crop
                 config = config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
             config = config.merged(request.tracker)
+            depth: DepthSource | None = None
+            if request.depth is DepthMode.STEREO:
+                assert request.stereo_baseline_m is not None
+                depth = StereoDepth(request.stereo_baseline_m)
+            elif request.depth is DepthMode.IMAGE:
+                depth = SensorDepth()
+            vo = VisualOdometry(camera, DisFlow(_PRESETS[str(request.flow)]), depth, config)
         except DfvoError as exc:
-            raise InvalidFrame(f"invalid session options: {exc}") from exc
-        depth: DepthSource | None = None
-        if request.depth is DepthMode.STEREO:
-            assert request.stereo_baseline_m is not None
-            depth = StereoDepth(request.stereo_baseline_m)
-        elif request.depth is DepthMode.IMAGE:
-            depth = SensorDepth()
-        vo = VisualOdometry(camera, DisFlow(_PRESETS[str(request.flow)]), depth, config)
+            raise InvalidParameters(f"invalid session options: {exc}") from exc
         self._pipelines[session_id] = vo
         return vo
 

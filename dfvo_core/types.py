@@ -111,6 +111,20 @@ class FrameResult:
     reason: str | None = None  # why a fallback was taken
     timings_ms: dict[str, float] = field(default_factory=dict)
 
+    def diagnostics(self) -> dict[str, int | float | str | None]:
+        """Counts, scores and the fallback reason, by name (what a per-frame log or response carries)."""
+        return {
+            "correspondences": self.num_correspondences,
+            "essential_inliers": self.num_essential_inliers,
+            "cheirality": self.num_cheirality,
+            "pnp_inliers": self.num_pnp_inliers,
+            "scale_inliers": self.num_scale_inliers,
+            "median_flow_px": self.median_flow_px,
+            "gric_e": self.gric_e,
+            "gric_h": self.gric_h,
+            "reason": self.reason,
+        }
+
     @property
     def metric(self) -> bool:
         """True when the translation is in metres (depth, PnP or ground-truth scale)."""

@@ -29,7 +29,7 @@ from service.datasets import open_sequence
 from service.protocol import StreamMessage
 from service.runner import DepthKind, FlowKind, build_odometry
 
-__all__ = ["bench_service"]
+__all__ = ["bench_service", "start_service"]
 
 
 def _rss_mb(pid: int) -> float:
@@ -39,7 +39,8 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _serve(port: int, redis_url: str | None) -> subprocess.Popen[bytes]:
+def start_service(port: int, redis_url: str | None) -> subprocess.Popen[bytes]:
+    """``dfvo serve`` as a real process on ``port``; returns once ``/readyz`` answers 200."""
     env = dict(os.environ)
     env.pop("DFVO_REDIS_URL", None)
     if redis_url:
@@ -103,7 +104,7 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
     url = f"http://127.0.0.1:{port}"
     report: dict[str, Any] = {"source": source, "frames": len(frames), "store": "redis" if redis_url else "memory",
                               "pipeline_ms_p50": statistics.median(pipeline_ms[1:])}  # fmt: skip
-    proc = _serve(port, redis_url)
+    proc = start_service(port, redis_url)
     try:
         with DfvoClient(url) as c:
             for transport in ("ws", "http"):
@@ -144,7 +145,7 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
                 report["redis_bytes_per_frame"] = traj_bytes / (kill_after + 1)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-        proc = _serve(port, redis_url)
+        proc = start_service(port, redis_url)
         with DfvoClient(url) as c:
             resumed_from = c.session(sid)["last_frame_index"] if redis_url else None
             rest = [a["pose"]["translation"] for a in c.stream(sid, messages[kill_after + 1 :])] if redis_url else []

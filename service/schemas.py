@@ -115,16 +115,6 @@ def result_to_public(session_id: str, r: FrameResult) -> FramePublic:
         scale=r.scale,
         scale_source=str(r.scale_source),
         metric=r.metric,
-        diagnostics={
-            "correspondences": r.num_correspondences,
-            "essential_inliers": r.num_essential_inliers,
-            "cheirality": r.num_cheirality,
-            "pnp_inliers": r.num_pnp_inliers,
-            "scale_inliers": r.num_scale_inliers,
-            "median_flow_px": r.median_flow_px,
-            "gric_e": r.gric_e,
-            "gric_h": r.gric_h,
-            "reason": r.reason,
-        },
+        diagnostics=r.diagnostics(),
         timings_ms={k: round(v, 3) for k, v in r.timings_ms.items()},
     )

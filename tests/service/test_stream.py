@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from service.bench_service import start_service
 from service.client import DfvoClient
 from service.demo import DEMO_BASELINE_M, DEMO_CAMERA, render_demo_sequence
 from service.main import create_app
@@ -83,29 +80,13 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _serve(port: int, redis_url: str) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "DFVO_REDIS_URL": redis_url}
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        try:
-            with DfvoClient(f"http://127.0.0.1:{port}") as c:
-                if c.http.get("/readyz").status_code == 200:
-                    return proc
-        except Exception:
-            time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("the service did not start")
-
-
 def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_path: Path) -> None:
     from tests.service.test_api import redis_store
 
     redis_store()  # skips without a Redis server; flushes db 15
     url = "redis://127.0.0.1:6379/15"
     port = _free_port()
-    proc = _serve(port, url)
+    proc = start_service(port, url)
     try:
         with DfvoClient(f"http://127.0.0.1:{port}") as c:
             straight_id = c.create_session(BODY)
@@ -115,7 +96,7 @@ def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-    proc = _serve(port, url)
+    proc = start_service(port, url)
     try:
         with DfvoClient(f"http://127.0.0.1:{port}") as c:
             assert c.session(sid)["last_frame_index"] == 5

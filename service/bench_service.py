@@ -6,6 +6,8 @@ Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-pro
   service overhead per frame (client-observed latency minus the in-process pipeline time, p50);
 * streams it again, kills the service (SIGKILL) after frame ``kill_after``, restarts it, streams the
   rest: the resumed trajectory against the uninterrupted one;
+* throughput of one WebSocket stream with two frames in flight (with ``DFVO_WORKERS`` > 0 the next
+  frame's inference overlaps the current frame's geometry);
 * memory: the service's resident set, and per session the Redis bytes of the state and per frame.
 """
 
@@ -131,7 +133,9 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
                     "overhead_ms_p50": statistics.median(overhead),
                 }
             straight = c.create_session(body)
-            straight_xyz = [a["pose"]["translation"] for a in c.stream(straight, messages)]
+            start = time.perf_counter()
+            straight_xyz = [a["pose"]["translation"] for a in c.stream(straight, messages, window=2)]
+            report["ws_stream_fps"] = len(messages) / (time.perf_counter() - start)  # two frames in flight
             sid = c.create_session(body)
             first = [a["pose"]["translation"] for a in c.stream(sid, messages[: kill_after + 1])]
             report["service_rss_mb"] = _rss_mb(proc.pid)

@@ -39,6 +39,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         app.state.settings = settings
         app.state.manager = SessionManager(store or open_store(settings), settings)
         yield
+        app.state.manager.close()
 
     app = FastAPI(title="dfvo", version="0.1.0", summary="DF-VO visual odometry as a service", lifespan=lifespan)
 

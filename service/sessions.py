@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -18,9 +19,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core import DfvoConfig, DfvoError, Frame, Intrinsics, OdometryState, VisualOdometry
+from dfvo_core import DfvoConfig, DfvoError, Frame, FrameResult, Intrinsics, OdometryState, VisualOdometry
 from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
 from dfvo_core.sources.base import DepthSource
+from models.pool import InferenceError, InferencePool, InferenceResult, PoolBusyError
 from service.errors import (
     FrameOutOfOrder,
     InvalidFrame,
@@ -80,6 +82,10 @@ class SessionManager:
         # the last state this process committed per session: skips decoding the checkpoint when this
         # process served the previous frame too (the store stays the truth: the frame index must match)
         self._states: dict[str, OdometryState] = {}
+        self._pools: dict[Any, InferencePool] = {}
+        # per session: the last prepared frame (index, working image) and a frame measured ahead
+        self._prepared: dict[str, tuple[int, NDArray[np.uint8]]] = {}
+        self._ahead: dict[str, tuple[int, int, Any, Future[InferenceResult]]] = {}
 
     # -- sessions
     def create(self, request: SessionCreate, owner: str | None = None) -> str:
@@ -200,7 +206,10 @@ class SessionManager:
                 blob = self._call(self.store.state, session_id)
                 state = OdometryState.from_bytes(blob) if blob else OdometryState()
             try:
-                state, result = vo.process(state, frame)
+                if self.settings.workers:
+                    state, result = self._track_pooled(session_id, request, vo, state, frame)
+                else:
+                    state, result = vo.process(state, frame)
             except DfvoError as exc:
                 raise InvalidFrame(str(exc)) from exc
             public = result_to_public(session_id, result)
@@ -208,7 +217,73 @@ class SessionManager:
                                 public.model_dump(mode="json"))  # fmt: skip
             self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
             self._states[session_id] = state
+            if state.image_ref_work is not None:
+                self._prepared[session_id] = (result.frame_index, state.image_ref_work)
             return public
+
+    # -- inference in worker processes (DFVO_WORKERS > 0)
+    def _pool(self, request: SessionCreate) -> InferencePool:
+        from models.pool import InferencePool, SourceSpec
+
+        depth: tuple[Any, ...] | None = None
+        if request.depth is DepthMode.STEREO:
+            depth = ("stereo", request.stereo_baseline_m)
+        elif request.depth is DepthMode.IMAGE:
+            depth = ("files",)
+        spec = SourceSpec(flow=("dis", _PRESETS[str(request.flow)]), depth=depth)
+        if spec not in self._pools:
+            self._pools[spec] = InferencePool(spec, self.settings.workers, self.settings.worker_queue)
+        return self._pools[spec]
+
+    def prefetch(self, session_id: str, upload: FrameUpload, owner: str | None = None) -> None:
+        """Start inference of a frame that will be tracked next (WebSocket lookahead): it runs in a
+        worker while the geometry of the previous frame runs here. Best effort: on any problem the
+        frame is simply measured when it is processed."""
+        if not self.settings.workers:
+            return
+        try:
+            request, _ = self.request_of(session_id, owner)
+            previous = self._prepared.get(session_id)
+            if previous is None and self.store.last(session_id) is not None:
+                return  # history this process has not seen: measure when processing
+            if previous is not None and upload.frame_index <= previous[0]:
+                return
+            vo = self._pipeline(session_id, request)
+            prepared = vo.preparer.prepare(self._frame(request, upload))
+            ref_index, ref_image = previous if previous is not None else (-1, None)
+            future = self._pool(request).submit(session_id, prepared, ref_image)
+        except (ServiceError, DfvoError, InferenceError, StoreUnavailableError):
+            return
+        self._ahead[session_id] = (upload.frame_index, ref_index, prepared, future)
+        self._prepared[session_id] = (upload.frame_index, prepared.image_work)
+
+    def _track_pooled(self, session_id: str, request: SessionCreate, vo: VisualOdometry, state: OdometryState,
+                      frame: Frame) -> tuple[OdometryState, FrameResult]:  # fmt: skip
+        vo.check_order(state, frame.index)
+        ahead = self._ahead.pop(session_id, None)
+        ref_index = state.tracker.frame_index
+        try:
+            if ahead is not None and ahead[0] == frame.index and ahead[1] == ref_index:
+                _, _, prepared, future = ahead
+            else:
+                start = time.perf_counter()
+                prepared = vo.preparer.prepare(frame)
+                future = self._pool(request).submit(session_id, prepared, state.image_ref_work)
+                self.metrics.stage.labels("prepare").observe(time.perf_counter() - start)
+            self.metrics.pool_queue.set(sum(p.pending for p in self._pools.values()))
+            measured = future.result(timeout=120)
+        except PoolBusyError as exc:
+            raise SessionBusy(f"inference is saturated: {exc}") from exc
+        except InferenceError as exc:
+            raise SessionBusy(f"inference failed ({exc}); the frame was not committed, send it again") from exc
+        self._prepared[session_id] = (frame.index, prepared.image_work)
+        return vo.track(state, prepared, measured.depth_hw, measured.flow, frame.translation_norm_m,
+                        measured.timings_ms)  # fmt: skip
+
+    def close(self) -> None:
+        for pool in self._pools.values():
+            pool.close()
+        self._pools.clear()
 
     def _frame(self, request: SessionCreate, upload: FrameUpload) -> Frame:
         limit = self.settings.max_pixels

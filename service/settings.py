@@ -18,6 +18,8 @@ class Settings(BaseSettings):
     max_pixels: int = Field(4096 * 4096, ge=64 * 64)
     lock_timeout_s: float = Field(30.0, gt=0, description="per-session lock across replicas")
     api_keys: str | None = Field(None, description="comma-separated bearer tokens; unset = no authentication")
+    workers: int = Field(0, ge=0, le=64, description="inference worker processes; 0 = in the request threads")
+    worker_queue: int = Field(16, ge=1, description="inference requests in flight across sessions (backpressure)")
 
     def key_set(self) -> frozenset[str]:
         return frozenset(k.strip() for k in (self.api_keys or "").split(",") if k.strip())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 from anyio import to_thread
@@ -33,38 +34,57 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
     except StoreUnavailable as exc:
         await websocket.close(CLOSE["store_unavailable"], exc.message[:120])
         return
-    while True:
-        try:
-            message = await websocket.receive()
-        except WebSocketDisconnect:
-            return
-        if message["type"] == "websocket.disconnect":
-            return
-        data = message.get("bytes")
-        if data is None:
-            await websocket.close(CLOSE["unsupported"], "send binary DFV1 messages")
-            return
-        if len(data) > settings.max_body_bytes:
-            await websocket.close(CLOSE["too_big"], f"messages are limited to {settings.max_body_bytes} bytes")
-            return
-        try:
-            msg = decode_message(data)
-        except ProtocolError as exc:
-            await websocket.close(CLOSE["unsupported"], str(exc)[:120])
-            return
-        upload = FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth)
-        try:
-            result = await to_thread.run_sync(manager.process, session_id, upload, owner)
-        except (SessionNotFound, StoreUnavailable) as exc:
-            await websocket.send_text(
-                json.dumps({"error": exc.code, "detail": exc.message, "frame_index": msg.frame_index})
-            )
-            code = CLOSE["session_not_found"] if isinstance(exc, SessionNotFound) else CLOSE["store_unavailable"]
-            await websocket.close(code, exc.message[:120])
-            return
-        except ServiceError as exc:
-            await websocket.send_text(
-                json.dumps({"error": exc.code, "detail": exc.message, "frame_index": msg.frame_index})
-            )
-            continue
-        await websocket.send_text(result.model_dump_json())
+    # a reader measures each frame ahead (inference in a worker while the previous frame's geometry
+    # runs) and queues it; the loop below answers in order. The bounded queue holds the sender back.
+    queue: asyncio.Queue[FrameUpload | tuple[int, str] | None] = asyncio.Queue(maxsize=2)
+
+    async def reader() -> None:
+        while True:
+            try:
+                message = await websocket.receive()
+            except (WebSocketDisconnect, RuntimeError):
+                await queue.put(None)
+                return
+            if message["type"] == "websocket.disconnect":
+                await queue.put(None)
+                return
+            data = message.get("bytes")
+            if data is None:
+                await queue.put((CLOSE["unsupported"], "send binary DFV1 messages"))
+                return
+            if len(data) > settings.max_body_bytes:
+                await queue.put((CLOSE["too_big"], f"messages are limited to {settings.max_body_bytes} bytes"))
+                return
+            try:
+                msg = decode_message(data)
+            except ProtocolError as exc:
+                await queue.put((CLOSE["unsupported"], str(exc)[:120]))
+                return
+            upload = FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth)
+            await to_thread.run_sync(manager.prefetch, session_id, upload, owner)
+            await queue.put(upload)
+
+    reading = asyncio.create_task(reader())
+    try:
+        while True:
+            item = await queue.get()
+            if item is None:
+                return
+            if isinstance(item, tuple):
+                await websocket.close(item[0], item[1])
+                return
+            try:
+                result = await to_thread.run_sync(manager.process, session_id, item, owner)
+            except (SessionNotFound, StoreUnavailable) as exc:
+                await websocket.send_text(json.dumps({"error": exc.code, "detail": exc.message,
+                                                      "frame_index": item.frame_index}))  # fmt: skip
+                code = CLOSE["session_not_found"] if isinstance(exc, SessionNotFound) else CLOSE["store_unavailable"]
+                await websocket.close(code, exc.message[:120])
+                return
+            except ServiceError as exc:
+                await websocket.send_text(json.dumps({"error": exc.code, "detail": exc.message,
+                                                      "frame_index": item.frame_index}))  # fmt: skip
+                continue
+            await websocket.send_text(result.model_dump_json())
+    finally:
+        reading.cancel()

@@ -110,3 +110,24 @@ def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_
     for a, b in zip(straight, first + rest, strict=True):
         assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)
     assert len(traj) == 10 and all(np.allclose(x.T_w_c, y.T_w_c) for x, y in zip(traj, ref, strict=True))
+
+
+def test_inference_workers_with_lookahead_give_the_same_trajectory(demo: list[StreamMessage]) -> None:
+    def run(workers: int) -> list[dict]:
+        with TestClient(create_app(Settings(workers=workers), MemoryStore())) as c:
+            sid = c.post("/sessions", json=BODY).json()["id"]
+            with c.websocket_connect(f"/sessions/{sid}/stream") as ws:
+                for msg in demo[:2]:  # two frames in flight: the second is measured ahead
+                    ws.send_bytes(encode_message(msg))
+                answers = [json.loads(ws.receive_text())]
+                for msg in demo[2:6]:
+                    ws.send_bytes(encode_message(msg))
+                    answers.append(json.loads(ws.receive_text()))
+                answers.append(json.loads(ws.receive_text()))
+        return answers
+
+    inline, pooled = run(0), run(1)
+    assert [a["frame_index"] for a in pooled] == list(range(6))
+    for a, b in zip(inline, pooled, strict=True):
+        assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)
+    assert "depth" in pooled[3]["timings_ms"] and "flow" in pooled[3]["timings_ms"]

@@ -51,6 +51,7 @@ class OdometryMetrics:
     ate: float
     rpe_m: float | None
     rpe_deg: float | None
+    rpe_deg_max: float | None  # the worst consecutive-pair rotation error
     num_segments: int
     num_frames: int
     path_length_m: float
@@ -64,6 +65,7 @@ class OdometryMetrics:
             "ate": self.ate,
             "rpe_m": self.rpe_m,
             "rpe_deg": self.rpe_deg,
+            "rpe_deg_max": self.rpe_deg_max,
             "num_segments": self.num_segments,
             "num_frames": self.num_frames,
             "path_length_m": self.path_length_m,
@@ -191,6 +193,7 @@ def evaluate_odometry(gt: Poses, pred: Poses, alignment: Alignment = Alignment.N
         ate=ate,
         rpe_m=float(np.mean(trans)),
         rpe_deg=float(np.degrees(np.mean(rots))),
+        rpe_deg_max=float(np.degrees(np.max(rots))),
         num_segments=len(seg),
         num_frames=len(pred),
         path_length_m=path,

@@ -38,7 +38,7 @@ def _format_metrics(m: OdometryMetrics) -> str:
     return (
         f"  align {m.alignment}: ATE {m.ate:.4f} m over {m.num_frames} frames ({m.path_length_m:.2f} m path{share})\n"
         f"    t_err {f(m.t_err, '%')}, r_err {f(m.r_err, 'deg/100m')}, "
-        f"RPE {m.rpe_m:.4f} m / {m.rpe_deg:.4f} deg{scale}"
+        f"RPE {m.rpe_m:.4f} m / {m.rpe_deg:.4f} deg (worst {m.rpe_deg_max:.3f} deg){scale}"
     )
 
 

@@ -6,7 +6,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dfvo_core.se3 import relative_se3, so3_angle_deg
 from service.cli import main
 from service.trajectory_io import read_trajectory
 from tests.conftest import shared
@@ -30,14 +29,8 @@ def test_kitti07_gt_scale_rotations(tmp_path: Path, capsys: pytest.CaptureFixtur
     out = tmp_path / "07.txt"
     m = run(capsys, str(seq), "--depth", "none", "--gt-scale", str(seq / "poses.txt"), "--out", str(out))
     assert m["none"]["ate"] <= 0.75 and m["none"]["rpe_deg"] <= 0.045
-    gt, est = read_trajectory(seq / "poses.txt"), read_trajectory(out)
-    worst = max(
-        so3_angle_deg(
-            relative_se3(relative_se3(gt[i - 1].T_w_c, gt[i].T_w_c), relative_se3(est[i - 1].T_w_c, est[i].T_w_c))
-        )
-        for i in range(1, len(est))
-    )
-    assert worst < 1.0
+    assert m["none"]["rpe_deg_max"] < 1.0  # no frame flips
+    assert len(read_trajectory(out)) == 160
 
 
 def test_tum_depth_files_and_distortion(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -89,17 +89,15 @@ class Tracker:
         counts["num_correspondences"] = len(corr)
         if selection.failure is not None:
             motion = self._constant_motion(state, selection.failure)
-        elif (median := float(np.median(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1)))) < (
-            self.config.tracking.no_motion_flow_px
-        ):
-            counts["median_flow_px"] = median
-            motion = _Motion(
-                np.eye(4), TrackingMethod.NO_MOTION, None, ScaleSource.NONE, f"median flow {median:.3f} px"
-            )
         else:
+            median = float(np.median(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1)))
             counts["median_flow_px"] = median
-            # Essential matrix with GRIC → scale from depth → PnP fallback → pure rotation
-            motion = self._with_hint(self._track(state, obs, corr, depth, clock, counts), obs, state)
+            if median < self.config.tracking.no_motion_flow_px:
+                reason = f"median flow {median:.3f} px"
+                motion = _Motion(np.eye(4), TrackingMethod.NO_MOTION, None, ScaleSource.NONE, reason)
+            else:
+                # Essential matrix with GRIC → scale from depth → PnP fallback → pure rotation
+                motion = self._with_hint(self._track(state, obs, corr, depth, clock, counts), obs, state)
         return self._finish(state, obs, depth, motion, counts, clock)
 
     def _track(

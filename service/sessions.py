@@ -214,7 +214,7 @@ class SessionManager:
                 raise InvalidFrame(str(exc)) from exc
             public = result_to_public(session_id, result)
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
-                                public.model_dump(mode="json"))  # fmt: skip
+                                public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
             self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
             self._states[session_id] = state
             if state.image_ref_work is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import struct
 from collections.abc import Iterator
 from contextlib import AbstractContextManager
@@ -10,6 +11,8 @@ from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+from dfvo_core.types import ScaleSource, TrackingMethod, TrackingState
 
 __all__ = ["PoseRecord", "SessionStore", "StoreUnavailableError"]
 
@@ -26,6 +29,7 @@ class PoseRecord:
     timestamp: float | None
     pose_3x4: list[float]  # row-major T_w_c
     result: dict[str, Any]  # the full per-frame response body
+    relative_3x4: list[float] | None = None  # row-major T_ref_cur at full precision (else from the result)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -33,27 +37,66 @@ class PoseRecord:
     @classmethod
     def from_json(cls, text: str | bytes) -> PoseRecord:
         data = json.loads(text)
-        return cls(int(data["frame_index"]), data["timestamp"], list(data["pose_3x4"]), dict(data["result"]))
+        return cls(int(data["frame_index"]), data["timestamp"], list(data["pose_3x4"]), dict(data["result"]),
+                   data.get("relative_3x4"))  # fmt: skip
 
     def to_compact(self) -> bytes:
-        """~0.4 KB: both poses as 24 float64, the rest as compact JSON (timings are not kept)."""
-        rel = self.result["relative_pose"]["T_w_c"]
-        poses = struct.pack("<24d", *self.pose_3x4, *(v for row in rel[:3] for v in row))
-        rest = {k: v for k, v in self.result.items() if k not in ("pose", "relative_pose", "timings_ms", "session_id")}
-        return poses + json.dumps(rest, separators=(",", ":")).encode()
+        """~0.27 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
+        fallback reason's text; per-stage timings are not kept."""
+        r = self.result
+        d = r["diagnostics"]
+        rel = self.relative_3x4 or [v for row in r["relative_pose"]["T_w_c"][:3] for v in row]
+        nan = float("nan")
+        head = _COMPACT.pack(
+            _COMPACT_VERSION, self.frame_index, nan if self.timestamp is None else self.timestamp,
+            *self.pose_3x4, *rel,
+            nan if r["scale"] is None else float(r["scale"]),
+            *(nan if d[k] is None else float(d[k]) for k in ("median_flow_px", "gric_e", "gric_h")),
+            *(int(d[k]) for k in _COUNTS),
+            _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
+            int(bool(r["metric"])),
+        )  # fmt: skip
+        return head + (d["reason"] or "").encode()
 
     @classmethod
     def from_compact(cls, session_id: str, data: bytes) -> PoseRecord:
         from service.schemas import pose_public
 
-        values = struct.unpack_from("<24d", data)
-        rest = json.loads(data[struct.calcsize("<24d") :])
+        values = _COMPACT.unpack_from(data)
+        version, frame_index, stamp = values[:3]
+        if version != _COMPACT_VERSION:
+            raise ValueError(f"unknown trajectory record version {version}")
+        poses = values[3:27]
+        scale, median, gric_e, gric_h = values[27:31]
+        counts = values[31:36]
+        method, state, source, metric = values[36:40]
+        reason = data[_COMPACT.size :].decode() or None
         T, T_rel = np.eye(4), np.eye(4)
-        T[:3, :4] = np.array(values[:12]).reshape(3, 4)
-        T_rel[:3, :4] = np.array(values[12:]).reshape(3, 4)
-        result = {**rest, "session_id": session_id, "pose": pose_public(T).model_dump(),
-                  "relative_pose": pose_public(T_rel).model_dump(), "timings_ms": {}}  # fmt: skip
-        return cls(int(rest["frame_index"]), rest["timestamp"], list(values[:12]), result)
+        T[:3, :4] = np.array(poses[:12]).reshape(3, 4)
+        T_rel[:3, :4] = np.array(poses[12:]).reshape(3, 4)
+
+        def opt(v: float) -> float | None:
+            return None if math.isnan(v) else float(v)
+
+        result = {
+            "session_id": session_id, "frame_index": int(frame_index), "timestamp": opt(stamp),
+            "pose": pose_public(T).model_dump(), "relative_pose": pose_public(T_rel).model_dump(),
+            "tracking_state": _STATES[state], "method": _METHODS[method], "scale": opt(scale),
+            "scale_source": _SOURCES[source], "metric": bool(metric),
+            "diagnostics": {**dict(zip(_COUNTS, (int(c) for c in counts), strict=True)), "median_flow_px": opt(median),
+                            "gric_e": opt(gric_e), "gric_h": opt(gric_h), "reason": reason},
+            "timings_ms": {},
+        }  # fmt: skip
+        return cls(int(frame_index), opt(stamp), list(poses[:12]), result, list(poses[12:]))
+
+
+_COMPACT_VERSION = 2
+# version, frame index, timestamp, 24 pose values, scale, median flow, GRIC E, GRIC H, 5 counts, 4 enum bytes
+_COMPACT = struct.Struct("<Bqd24d4d5i4B")
+_COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
+_METHODS = [str(m) for m in TrackingMethod]
+_STATES = [str(s) for s in TrackingState]
+_SOURCES = [str(s) for s in ScaleSource]
 
 
 class SessionStore(Protocol):

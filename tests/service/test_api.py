@@ -78,6 +78,8 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         assert results[2]["scale_source"] == "relative" and not results[2]["metric"]
         again = post_png(c, sid, 2, stereo_frames[2][0])
         assert again["replayed"] and again["pose"] == results[2]["pose"]
+        same = {k: v for k, v in again.items() if k not in ("timings_ms", "replayed")}
+        assert same == {k: v for k, v in results[2].items() if k not in ("timings_ms", "replayed")}
         info = c.get(f"/sessions/{sid}").json()
         assert info["frame_count"] == 4 and info["last_frame_index"] == 3 and info["state"] == "tracking"
         kitti = c.get(f"/sessions/{sid}/trajectory", params={"format": "kitti"}).text

@@ -131,3 +131,60 @@ def test_inference_workers_with_lookahead_give_the_same_trajectory(demo: list[St
     for a, b in zip(inline, pooled, strict=True):
         assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)
     assert "depth" in pooled[3]["timings_ms"] and "flow" in pooled[3]["timings_ms"]
+
+
+def files(m: StreamMessage) -> dict[str, tuple[str, bytes, str]]:
+    assert m.right is not None
+    return {"image": ("l.png", m.image, "image/png"), "right": ("r.png", m.right, "image/png")}
+
+
+def test_redis_restarted_mid_stream_loses_nothing_acknowledged(demo: list[StreamMessage], tmp_path: Path) -> None:
+    import shutil
+    import subprocess
+    import time
+
+    from service.store.redis_store import RedisStore
+
+    binary = shutil.which("redis-server")
+    if binary is None:
+        pytest.skip("needs redis-server on PATH to start a private instance")
+    port = _free_port()
+
+    def start() -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly",
+                                 "yes", "--appendfsync", "always", "--dir", str(tmp_path)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        deadline = time.time() + 10
+        while not RedisStore(f"redis://127.0.0.1:{port}/0").ping():
+            assert time.time() < deadline, "private redis did not start"
+            time.sleep(0.05)
+        return proc
+
+    redis = start()
+    try:
+        with TestClient(create_app(Settings(), RedisStore(f"redis://127.0.0.1:{port}/0"))) as c:
+            sid = c.post("/sessions", json=BODY).json()["id"]
+            acked = [c.post(f"/sessions/{sid}/frames", params={"frame_index": k}, files=files(demo[k])).json()
+                     for k in range(4)]  # fmt: skip
+            redis.terminate()
+            redis.wait(10)
+            down = c.post(f"/sessions/{sid}/frames", params={"frame_index": 4}, files=files(demo[4]))
+            assert (
+                down.status_code == 503 and down.json()["error"] == "store_unavailable" and down.headers["retry-after"]
+            )
+            assert c.get("/readyz").status_code == 503
+            redis = start()  # the append-only file brings back what was acknowledged
+            assert c.get("/readyz").status_code == 200
+            again = c.post(f"/sessions/{sid}/frames", params={"frame_index": 3}, files=files(demo[3])).json()
+            assert again["replayed"] and again["pose"] == acked[3]["pose"]
+            rest = [c.post(f"/sessions/{sid}/frames", params={"frame_index": k}, files=files(demo[k])).json()
+                    for k in range(4, 7)]  # fmt: skip
+    finally:
+        redis.terminate()
+        redis.wait(10)
+    with TestClient(create_app(Settings(), MemoryStore())) as ref:
+        rid = ref.post("/sessions", json=BODY).json()["id"]
+        expected = [ref.post(f"/sessions/{rid}/frames", params={"frame_index": k}, files=files(demo[k])).json()
+                    for k in range(7)]  # fmt: skip
+    for a, b in zip(expected, acked + rest, strict=True):
+        assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)

@@ -29,6 +29,15 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from exc
 
 
+def _sizes(text: str) -> list[tuple[int, int]]:
+    """``"640x192,1248x384"`` → [(640, 192), (1248, 384)]."""
+    try:
+        pairs = [r.lower().split("x") for r in text.split(",") if r]
+        return [(int(w), int(h)) for w, h in pairs]
+    except ValueError as exc:
+        raise DfvoError(f"resolutions are WxH,WxH…, got {text!r}") from exc
+
+
 def _format_metrics(m: OdometryMetrics) -> str:
     def f(v: float | None, unit: str, digits: int = 4) -> str:
         return "n/a (path < 100 m)" if v is None else f"{v:.{digits}f} {unit}"
@@ -206,10 +215,9 @@ def cmd_export_models(args: argparse.Namespace) -> int:
 
     if not args.flow and not args.depth:
         raise DfvoError("give --flow, --depth or both")
-    sizes = [tuple(int(v) for v in r.lower().split("x")) for r in args.resolutions.split(",") if r]
     report = export_models(
         Path(args.flow) if args.flow else None, Path(args.depth) if args.depth else None, Path(args.out),
-        [(w, h) for w, h in sizes], args.depth_multiplier,
+        _sizes(args.resolutions), args.depth_multiplier,
     )  # fmt: skip
     for path in report.files:
         print(f"  wrote {path}")
@@ -254,9 +262,8 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
 def cmd_bench_inference(args: argparse.Namespace) -> int:
     from models.bench import bench_inference
 
-    sizes = [tuple(int(v) for v in r.lower().split("x")) for r in args.resolutions.split(",") if r]
     report = bench_inference(
-        [(w, h) for w, h in sizes], args.frames,
+        _sizes(args.resolutions), args.frames,
         Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
         args.threads,
     )  # fmt: skip

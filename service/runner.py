@@ -56,6 +56,10 @@ class FlowKind(StrEnum):
     DIS_FAST = "dis-fast"
 
 
+# the one mapping from user-facing flow names (CLI, service sessions) to DisFlow presets
+DIS_PRESETS = {FlowKind.DIS: "medium", FlowKind.DIS_FINE: "fine", FlowKind.DIS_FAST: "fast"}
+
+
 def resolve_depth(seq: Sequence, kind: DepthKind) -> DepthKind:
     if kind is DepthKind.AUTO:
         if seq.has_right and seq.baseline_m:
@@ -104,7 +108,7 @@ def build_odometry(
         depth_source = StereoDepth(seq.baseline_m)
     elif depth is DepthKind.FILES:
         depth_source = SensorDepth()
-    preset = {FlowKind.DIS: "medium", FlowKind.DIS_FINE: "fine", FlowKind.DIS_FAST: "fast"}[flow]
+    preset = DIS_PRESETS[flow]
     flow_source: FlowSource = DisFlow(preset)
     vo = VisualOdometry(seq.camera, flow_source, depth_source, config_for(depth, config))
     return vo, depth
@@ -115,7 +119,7 @@ def pool_spec(seq: Sequence, depth: DepthKind, flow: FlowKind, depth_model: Path
     """The same sources as ``build_odometry``, as a recipe for inference workers."""
     from models.pool import SourceSpec
 
-    preset = {FlowKind.DIS: "medium", FlowKind.DIS_FINE: "fine", FlowKind.DIS_FAST: "fast"}[flow]
+    preset = DIS_PRESETS[flow]
     flow_spec: tuple[object, ...] = ("onnx", str(flow_model)) if flow_model else ("dis", preset)
     depth_spec: tuple[object, ...] | None = None
     if depth_model is not None:

@@ -34,13 +34,12 @@ from service.errors import (
     TooManySessions,
 )
 from service.metrics import ServiceMetrics
+from service.runner import DIS_PRESETS, FlowKind
 from service.schemas import DepthMode, FramePublic, SessionCreate, result_to_public
 from service.settings import Settings
 from service.store import PoseRecord, SessionStore, StoreUnavailableError
 
 __all__ = ["FrameUpload", "SessionManager", "decode_image"]
-
-_PRESETS = {"dis": "medium", "dis-fine": "fine", "dis-fast": "fast"}
 
 
 @dataclass(frozen=True)
@@ -121,7 +120,7 @@ class SessionManager:
                 depth = StereoDepth(request.stereo_baseline_m)
             elif request.depth is DepthMode.IMAGE:
                 depth = SensorDepth()
-            vo = VisualOdometry(camera, DisFlow(_PRESETS[str(request.flow)]), depth, config)
+            vo = VisualOdometry(camera, DisFlow(DIS_PRESETS[FlowKind(str(request.flow))]), depth, config)
         except DfvoError as exc:
             raise InvalidParameters(f"invalid session options: {exc}") from exc
         self._pipelines[session_id] = vo
@@ -230,7 +229,7 @@ class SessionManager:
             depth = ("stereo", request.stereo_baseline_m)
         elif request.depth is DepthMode.IMAGE:
             depth = ("files",)
-        spec = SourceSpec(flow=("dis", _PRESETS[str(request.flow)]), depth=depth)
+        spec = SourceSpec(flow=("dis", DIS_PRESETS[FlowKind(str(request.flow))]), depth=depth)
         if spec not in self._pools:
             self._pools[spec] = InferencePool(spec, self.settings.workers, self.settings.worker_queue)
         return self._pools[spec]

@@ -25,7 +25,6 @@ import os
 import threading
 import time
 import traceback
-import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -218,6 +217,9 @@ class _Worker:
 class InferencePool:
     """``submit(stream, frame, image_ref_work)`` → ``Future[InferenceResult]``."""
 
+    ACTIVE_S = 30.0  # a stream without a request for this long no longer counts towards its worker's load
+    MAX_STREAMS = 4096
+
     def __init__(
         self, spec: SourceSpec, workers: int = 1, max_pending: int = 8, start_timeout_s: float = 120.0
     ) -> None:
@@ -232,6 +234,7 @@ class InferencePool:
         self._slots = threading.BoundedSemaphore(max_pending)
         self._next_id = 0
         self._id_lock = threading.Lock()
+        self._affinity: dict[str, tuple[int, float]] = {}
         self._closed = False
         self.restarts = 0
         self._workers: list[_Worker] = [self._start_worker() for _ in range(workers)]
@@ -283,7 +286,23 @@ class InferencePool:
 
     # -- requests
     def worker_for(self, stream: str) -> int:
-        return zlib.crc32(stream.encode()) % len(self._workers)
+        """The stream's worker: sticky (its feature cache lives there), first given to the worker with
+        the fewest streams, so that sessions spread evenly (a hash leaves 3 of 4 on one worker often)."""
+        now = time.monotonic()
+        with self._id_lock:
+            entry = self._affinity.pop(stream, None)
+            if entry is None:
+                counts = [0] * len(self._workers)
+                for i, last in self._affinity.values():
+                    if now - last < self.ACTIVE_S:  # streams that went quiet do not count
+                        counts[i] += 1
+                index = min(range(len(counts)), key=lambda i: (counts[i], i))
+            else:
+                index = entry[0]
+            self._affinity[stream] = (index, now)  # most recently used last
+            while len(self._affinity) > self.MAX_STREAMS:
+                self._affinity.pop(next(iter(self._affinity)))
+            return index
 
     def submit(
         self,

@@ -3,7 +3,8 @@
 Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-process store), then:
 * tracks the sequence in-process (the reference trajectory and per-frame pipeline time);
 * streams it over the WebSocket and over POST: max position difference to the reference, and the
-  service overhead per frame (client-observed latency minus the in-process pipeline time, p50);
+  service overhead per frame (p50 of client-observed latency minus the pipeline time the service
+  reports for that frame: decode, HTTP/WebSocket, Redis reads and the commit), with the decode time;
 * streams it again, kills the service (SIGKILL) after frame ``kill_after``, restarts it, streams the
   rest: the resumed trajectory against the uninterrupted one;
 * throughput of one WebSocket stream with two frames in flight (with ``DFVO_WORKERS`` > 0 the next
@@ -61,6 +62,17 @@ def start_service(port: int, redis_url: str | None) -> subprocess.Popen[bytes]:
     raise RuntimeError("the service did not start")
 
 
+def _metric_mean(client: DfvoClient, stage: str) -> float | None:
+    """Mean of one stage's histogram from the service's /metrics."""
+    total = count = None
+    for line in client.http.get("/metrics").text.splitlines():
+        if line.startswith(f'dfvo_stage_seconds_sum{{stage="{stage}"}}'):
+            total = float(line.split()[-1])
+        elif line.startswith(f'dfvo_stage_seconds_count{{stage="{stage}"}}'):
+            count = float(line.split()[-1])
+    return 1e3 * total / count if total is not None and count else None
+
+
 def _redis_url() -> str | None:
     try:
         import redis
@@ -111,7 +123,7 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
         with DfvoClient(url) as c:
             for transport in ("ws", "http"):
                 sid = c.create_session(body)
-                latencies, xyz = [], []
+                latencies, xyz, answers = [], [], []
                 if transport == "ws":
                     # one connection, one frame in flight: the time between answers is one round trip
                     start = time.perf_counter()
@@ -120,18 +132,32 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
                         latencies.append((now - start) * 1e3)
                         start = now
                         xyz.append(answer["pose"]["translation"])
+                        answers.append(answer)
                 else:
                     for msg in messages:
                         start = time.perf_counter()
                         answer = c.post_frame(sid, msg)
                         latencies.append((time.perf_counter() - start) * 1e3)
                         xyz.append(answer["pose"]["translation"])
-                overhead = [lat - p for lat, p in zip(latencies[1:], pipeline_ms[1:], strict=True)]
+                        answers.append(answer)
+                served = [sum(v for k, v in a["timings_ms"].items() if not k.startswith("service_")) for a in answers]
+                # per frame: what the client waited minus the pipeline's own time for that same frame in
+                # the service (the two runs' pipeline times differ by machine noise of ±10 %)
+                overhead = [lat - s for lat, s in zip(latencies[1:], served[1:], strict=True)]
+                vs_offline = [lat - p for lat, p in zip(latencies[1:], pipeline_ms[1:], strict=True)]
                 report[transport] = {
                     "max_position_diff_m": float(np.abs(np.array(xyz) - ref).max()),
                     "latency_ms_p50": statistics.median(latencies[1:]),
                     "overhead_ms_p50": statistics.median(overhead),
+                    "latency_minus_offline_pipeline_ms_p50": statistics.median(vs_offline),
+                    # where the overhead goes, measured inside the service
+                    "service_decode_ms_p50": statistics.median(a["timings_ms"]["service_decode"] for a in answers[1:]),
+                    "service_state_load_ms_p50": statistics.median(
+                        a["timings_ms"]["service_state_load"] for a in answers[1:]
+                    ),
+                    "service_tracker_ms_p50": statistics.median(served[1:]),
                 }
+            report["service_commit_ms_mean"] = _metric_mean(c, "service_commit")
             straight = c.create_session(body)
             start = time.perf_counter()
             straight_xyz = [a["pose"]["translation"] for a in c.stream(straight, messages, window=2)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,6 +14,7 @@ import numpy as np
 
 from dfvo_core import DfvoConfig, DfvoError, FrameResult, ScaleSource
 from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions, evaluate_odometry
+from models.registry import UnknownModelSetError
 from service.datasets import Sequence
 from service.trajectory_io import PoseEntry, TrajectoryFormat, format_pose_line, read_trajectory
 
@@ -69,24 +71,49 @@ def cmd_run(args: argparse.Namespace) -> int:
     return _track_and_report(seq, args)
 
 
+def _sources_from_args(args: argparse.Namespace) -> tuple[Any, Any, Path | None, Path | None]:
+    """(depth kind, DIS preset kind, depth model, flow model): explicit files win, then ``--depth`` /
+    ``--flow``, then the model set (by default the committed models: depth network + DIS)."""
+    from models.registry import resolve_model_set
+    from service.runner import DepthKind, FlowKind
+
+    model_set = resolve_model_set(args.model_set, Path(args.model_dir) if args.model_dir else None)
+    depth_model = Path(args.depth_model) if args.depth_model else None
+    if depth_model is None and args.depth == "model":
+        depth_model = model_set.depth
+        if depth_model is None:
+            raise SystemExit(f"dfvo: model set '{model_set.name}' has no depth model; pick --depth none|stereo|files")
+    flow_model = Path(args.flow_model) if args.flow_model else None
+    flow = args.flow
+    if flow_model is None and flow in (None, "model"):
+        flow_model = model_set.flow
+        if flow == "model" and flow_model is None:
+            raise SystemExit(f"dfvo: model set '{model_set.name}' has no flow model; pick --flow dis")
+    for path in (depth_model, flow_model):
+        if path is not None and not path.is_file():
+            raise SystemExit(f"dfvo: model file {path} does not exist")
+    depth = DepthKind.NONE if args.depth == "model" else DepthKind(args.depth)
+    return depth, FlowKind(flow if flow not in (None, "model") else "dis"), depth_model, flow_model
+
+
 def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
 
     from service.plots import plot_trajectory
     from service.runner import (
         DepthKind,
-        FlowKind,
         build_odometry,
         evaluate_against,
         run_sequence,
         translation_norms_from_gt,
     )
 
+    depth_kind, flow_kind, depth_model, flow_model = _sources_from_args(args)
     vo, depth = build_odometry(
-        seq, DepthKind(args.depth), FlowKind(args.flow), _load_config(args.config),
-        Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
-        args.precision,
+        seq, depth_kind, flow_kind, _load_config(args.config), depth_model, flow_model, args.precision
     )  # fmt: skip
-    flow_name = Path(args.flow_model).name if args.flow_model else args.flow
+    flow_name = flow_model.name if flow_model else str(flow_kind)
+    if depth_model is not None:
+        depth = DepthKind.MODEL
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
     cam = vo.camera_work
     print(
@@ -102,9 +129,8 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         from models.pool import InferencePool
         from service.runner import pool_spec
 
-        spec = pool_spec(seq, depth if depth is not DepthKind.MODEL else DepthKind.NONE, FlowKind(args.flow),
-                         Path(args.depth_model) if args.depth_model else None,
-                         Path(args.flow_model) if args.flow_model else None, args.precision)  # fmt: skip
+        spec = pool_spec(seq, depth if depth is not DepthKind.MODEL else DepthKind.NONE, flow_kind,
+                         depth_model, flow_model, args.precision)  # fmt: skip
         pool = InferencePool(spec, workers=args.workers, max_pending=4 * args.workers)
         print(f"  inference in {args.workers} worker process(es), {pool.threads} thread(s) each", file=sys.stderr)
     bar = _progress(len(seq), args.quiet)
@@ -259,6 +285,28 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_load(args: argparse.Namespace) -> int:
+    from service.bench_load import bench_load
+
+    r = bench_load(args.source, args.sessions, args.frames, args.workers,
+                   Path(args.model_dir) if args.model_dir else None, args.model_set)  # fmt: skip
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    print(f"dfvo bench load: {r['sessions']} sessions x {r['frames_per_session']} frames, model set "
+          f"'{r['model_set']}', {r['workers']} inference workers, store {r['store']}")  # fmt: skip
+    print(f"  pool alone: {r['pool_fps']:.2f} frames/s; through the service: {r['service_fps']:.2f} frames/s "
+          f"({100 * r['service_fraction_of_pool']:.1f} % of the pool)")  # fmt: skip
+    print(f"  resident memory, service + workers: peak {r['rss_peak_mb_service_and_workers']:.0f} MB; "
+          f"service process growth {r['service_process_growth_mb_per_session']:.1f} MB per session")  # fmt: skip
+    if "redis_state_bytes_per_session" in r:
+        print(f"  Redis: state {r['redis_state_bytes_per_session'] / 1e6:.2f} MB per session, "
+              f"{r['redis_bytes_per_frame']:.0f} B per trajectory frame")  # fmt: skip
+    if r["errors"]:
+        print(f"  errors: {r['errors']}")
+    return 0
+
+
 def cmd_bench_inference(args: argparse.Namespace) -> int:
     from models.bench import bench_inference
 
@@ -326,13 +374,16 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
     from service.client import DfvoClient
     from service.runner import DepthKind, resolve_depth
 
-    kind = resolve_depth(seq, DepthKind(args.depth))
-    mode = {DepthKind.STEREO: "stereo", DepthKind.FILES: "image"}.get(kind, "none")
+    if args.depth == "model":
+        mode = "model"
+    else:
+        kind = resolve_depth(seq, DepthKind(args.depth))
+        mode = {DepthKind.STEREO: "stereo", DepthKind.FILES: "image"}.get(kind, "none")
     cam = seq.camera
     body: dict[str, object] = {
         "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height,
                    "distortion": list(cam.distortion) if cam.is_distorted else []},
-        "depth": mode, "flow": args.flow,
+        "depth": mode, "flow": args.flow, "model_set": getattr(args, "model_set", "default"),
     }  # fmt: skip
     if mode == "stereo":
         body["stereo_baseline_m"] = seq.baseline_m
@@ -374,6 +425,71 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     # per-message deflate would spend ~10 ms per frame compressing already-compressed PNG/JPEG bytes
     uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info", ws_per_message_deflate=False)
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train the default depth or flow network from scratch and export it with its contract."""
+    from models.registry import DEPTH_FILE, FLOW_FILE
+    from models.training.export import export_trained_depth, export_trained_flow
+    from service.training import train_default_depth, train_default_flow
+
+    shared, out = Path(args.shared), Path(args.out)
+    if not (shared / "data").is_dir():
+        raise SystemExit(f"dfvo train: {shared / 'data'} not found (the shared datasets are read in place)")
+    provenance = {"recipe": f"dfvo train {args.network} --steps {args.steps} --seed {args.seed}",
+                  "seed": str(args.seed), "steps": str(args.steps)}  # fmt: skip
+    if args.network == "depth":
+        state = train_default_depth(shared, out, args.steps, args.seed, args.threads)
+        onnx_path = export_trained_depth(state, out / DEPTH_FILE, "dfvo-depth-s", provenance)
+    else:
+        state = train_default_flow(shared, out, args.steps, args.seed, args.threads)
+        onnx_path = export_trained_flow(state, out / FLOW_FILE, "dfvo-flow-s", provenance)
+    print(f"dfvo train {args.network}: {state} → {onnx_path}")
+    return 0
+
+
+def cmd_models_list(args: argparse.Namespace) -> int:
+    from models.registry import model_sets
+
+    for ms in model_sets(Path(args.model_dir) if args.model_dir else None).values():
+        depth = ms.depth.name if ms.depth else "-"
+        flow = ms.flow.name if ms.flow else "DIS (medium)"
+        print(f"{ms.name:<12} depth {depth:<28} flow {flow:<28} {ms.description}")
+    return 0
+
+
+def cmd_bench_models(args: argparse.Namespace) -> int:
+    from models.registry import resolve_model_set
+    from service.bench_models import bench_models
+
+    model_dir = Path(args.model_dir) if args.model_dir else None
+    default = resolve_model_set(args.model_set, model_dir)
+    with_flow = resolve_model_set(args.flow_set, model_dir) if args.flow_set else None
+    result = bench_models(Path(args.data), default, with_flow, args.repeats)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"dfvo bench models: default set '{result['default_set']}' (flow: {result['default_flow']})")
+    for name, r in result["flow"].items():
+        print(f"  flow {name:<22} KITTI EPE {r['kitti_epe_px']:6.2f} px, on the {r['kitti_selected_points_with_gt']} "
+              f"selected points with GT {r['kitti_selected_epe_px']:5.2f} px; "
+              f"RubberWhale EPE {r['rubberwhale_epe_px']:.3f} px")  # fmt: skip
+    for name, r in result.get("depth", {}).items():
+        print(f"  depth {name}: TUM abs-rel (median-scaled) {r['tum_abs_rel_median_scaled']:.3f} "
+              f"(held-out frames {r['tum_abs_rel_median_scaled_held_out']:.3f}); kitti/06 vs stereo BM "
+              f"{r['kitti06_abs_rel_median_scaled']:.3f} median-scaled "
+              f"(held-out {r['kitti06_abs_rel_median_scaled_held_out']:.3f}), metric "
+              f"{r['kitti06_abs_rel_metric']:.3f} (held-out {r['kitti06_abs_rel_metric_held_out']:.3f})")  # fmt: skip
+    for name, r in result["speed_640x192"].items():
+        def ms(v: float | None) -> str:
+            return "n/a" if v is None else f"{v:.1f}"
+
+        print(f"  speed '{name}' 640x192: exact depth {ms(r['exact_depth_ms'])} + flow "
+              f"{ms(r['exact_flow_ms'] if r['exact_flow_ms'] is not None else r['dis_flow_ms'])} = "
+              f"{ms(r['exact_total_ms'])} ms; fast {ms(r['fast_depth_ms'])} + "
+              f"{ms(r['fast_flow_ms'] if r['fast_flow_ms'] is not None else r['dis_flow_ms'])} = "
+              f"{ms(r['fast_total_ms'])} ms; DIS both directions {ms(r['dis_flow_ms'])} ms")  # fmt: skip
     return 0
 
 
@@ -433,13 +549,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("source", help="KITTI / TUM / EuRoC folder, image folder or video file")
     r.add_argument("--out", required=True, help="trajectory file to write")
     r.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
-    r.add_argument("--depth", choices=["auto", "stereo", "files", "none"], default="auto")
     r.add_argument(
-        "--flow",
-        choices=["dis", "dis-fine", "dis-fast"],
-        default="dis",
-        help="DIS presets: medium (default), fine, fast",
-    )
+        "--depth", choices=["model", "auto", "stereo", "files", "none"], default="model",
+        help="model: the model set's depth network (default); auto: stereo or sensor depth when the dataset has it",
+    )  # fmt: skip
+    r.add_argument(
+        "--flow", choices=["model", "dis", "dis-fine", "dis-fast"], default=None,
+        help="default: the model set's flow (DIS medium for the default set); DIS presets medium, fine, fast",
+    )  # fmt: skip
+    r.add_argument("--model-set", default="default", help="named depth + flow models (see `dfvo models list`)")
+    r.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
+                   help="folder of extra model sets, one sub-folder each (default: $DFVO_MODEL_DIR)")
     r.add_argument("--config", help="TOML or JSON file overriding any part of the configuration")
     r.add_argument("--intrinsics", type=_floats, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
     r.add_argument("--gt-scale", help="ground-truth trajectory: take each frame's translation length from it")
@@ -491,6 +611,10 @@ def build_parser() -> argparse.ArgumentParser:
     mv.add_argument("folder")
     mv.add_argument("--json", action="store_true")
     mv.set_defaults(func=cmd_verify_reference)
+    ml = msub.add_parser("list", help="the named model sets (built in, and from --model-dir / $DFVO_MODEL_DIR)")
+    ml.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"))
+    ml.set_defaults(func=cmd_models_list)
+
     mc = msub.add_parser("reference-checkpoints", help="write the reference random states as DF-VO checkpoints")
     mc.add_argument("folder")
     mc.add_argument("--out", required=True)
@@ -501,6 +625,34 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--kill-after", type=int, default=25)
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_service)
+    bl = bsub.add_parser("load", help="concurrent sessions through the service vs the inference pool alone")
+    bl.add_argument("source", help="a sequence to stream (e.g. ../shared/data/kitti/06_f0000-0050)")
+    bl.add_argument("--sessions", type=int, default=4)
+    bl.add_argument("--frames", type=int, default=8, help="frames per session")
+    bl.add_argument("--workers", type=int, default=2, help="inference worker processes")
+    bl.add_argument("--model-dir", help="model sets folder (default: the DF-VO networks, random weights)")
+    bl.add_argument("--model-set", default="dfvo-random")
+    bl.add_argument("--json", action="store_true")
+    bl.set_defaults(func=cmd_bench_load)
+
+    bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
+    bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
+    bm.add_argument("--model-set", default="default")
+    bm.add_argument("--flow-set", default="dfvo-s", help="a set whose flow network is measured beside DIS")
+    bm.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"))
+    bm.add_argument("--repeats", type=int, default=10)
+    bm.add_argument("--json", action="store_true")
+    bm.set_defaults(func=cmd_bench_models)
+
+    tr = sub.add_parser("train", help="train the project's own depth or flow network (needs the torch extra)")
+    tr.add_argument("network", choices=["depth", "flow"])
+    tr.add_argument("--shared", default="../shared", help="folder holding data/ (read in place)")
+    tr.add_argument("--out", required=True, help="folder for the state dict, training journal and ONNX file")
+    tr.add_argument("--steps", type=int, default=2400)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=2)
+    tr.set_defaults(func=cmd_train)
+
     bi = bsub.add_parser("inference", help="ms per frame of depth + flow: exact, fast and PyTorch eager, same run")
     bi.add_argument("--resolutions", default="640x192", help="flow network sizes WxH,… (e.g. 640x192,1248x384)")
     bi.add_argument("--frames", type=int, default=6)
@@ -516,8 +668,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", required=True)
     st.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
     st.add_argument("--transport", choices=["ws", "http"], default="ws")
-    st.add_argument("--depth", choices=["auto", "stereo", "files", "none"], default="auto")
-    st.add_argument("--flow", choices=["dis", "dis-fine", "dis-fast"], default="dis")
+    st.add_argument("--depth", choices=["model", "auto", "stereo", "files", "none"], default="model",
+                    help="model: the model set's depth network; auto: stereo or sensor depth when the dataset has it")
+    st.add_argument("--flow", choices=["model", "dis", "dis-fine", "dis-fast"], default="model")
+    st.add_argument("--model-set", default="default", help="a model set the service offers (GET /models)")
     st.add_argument("--intrinsics", type=_floats)
     st.add_argument("--api-key")
     st.add_argument("--quiet", action="store_true")
@@ -548,6 +702,8 @@ def build_parser() -> argparse.ArgumentParser:
         format="kitti",
         depth_model=None,
         flow_model=None,
+        model_set="default",
+        model_dir=None,
         precision="exact",
         workers=0,
     )
@@ -558,6 +714,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except UnknownModelSetError as exc:
+        print(f"dfvo: error: {exc}", file=sys.stderr)
+        return 2
     except DfvoError as exc:
         print(f"dfvo: error: {exc}", file=sys.stderr)
         return 2

@@ -11,7 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from service.errors import ServiceError
-from service.routes import frames, health, sessions, stream
+from service.routes import frames, health, models, sessions, stream
 from service.sessions import SessionManager
 from service.settings import Settings
 from service.store import MemoryStore, SessionStore
@@ -56,5 +56,6 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.include_router(sessions.router)
     app.include_router(frames.router)
     app.include_router(stream.router)
+    app.include_router(models.router)
     app.include_router(health.router)
     return app

@@ -15,12 +15,14 @@ __all__ = ["CameraIn", "FramePublic", "PosePublic", "SessionCreate", "SessionPub
 
 
 class DepthMode(StrEnum):
+    MODEL = "model"  # the model set's depth network (metric scale from single images)
     NONE = "none"
     STEREO = "stereo"  # a right image comes with every frame (multipart), with stereo_baseline_m
     IMAGE = "image"  # a depth image comes with every frame (multipart), with depth_scale
 
 
 class FlowMode(StrEnum):
+    MODEL = "model"  # the model set's flow: its network, or DIS (medium) for sets without one
     DIS = "dis"
     DIS_FINE = "dis-fine"
     DIS_FAST = "dis-fast"
@@ -42,8 +44,10 @@ class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     camera: CameraIn
-    depth: DepthMode = DepthMode.NONE
-    flow: FlowMode = FlowMode.DIS
+    model_set: str = Field("default", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+$",
+                           description="a server-side model set by name (GET /models lists them)")
+    depth: DepthMode = DepthMode.MODEL
+    flow: FlowMode = FlowMode.MODEL
     stereo_baseline_m: float | None = Field(None, gt=0)
     depth_scale: float = Field(5000.0, gt=0, description="depth image value per metre (TUM: 5000)")
     working_width: int = Field(640, ge=64, le=4096)
@@ -93,6 +97,7 @@ class SessionPublic(BaseModel):
     last_frame_index: int | None
     last_pose: PosePublic | None
     camera: CameraIn
+    model_set: str
     depth: DepthMode
     flow: FlowMode
     links: Links

@@ -10,9 +10,10 @@ from __future__ import annotations
 import time
 import uuid
 from collections.abc import Iterator
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -21,8 +22,10 @@ from numpy.typing import NDArray
 
 from dfvo_core import DfvoConfig, DfvoError, Frame, FrameResult, Intrinsics, OdometryState, VisualOdometry
 from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
-from dfvo_core.sources.base import DepthSource
+from dfvo_core.sources.base import DepthSource, FlowSource
+from models.contract import ContractError
 from models.pool import InferenceError, InferencePool, InferenceResult, PoolBusyError
+from models.registry import DEFAULT_SET, ModelSet, UnknownModelSetError, model_sets, resolve_model_set
 from service.errors import (
     FrameOutOfOrder,
     InvalidFrame,
@@ -35,7 +38,7 @@ from service.errors import (
 )
 from service.metrics import ServiceMetrics
 from service.runner import DIS_PRESETS, FlowKind
-from service.schemas import DepthMode, FramePublic, SessionCreate, result_to_public
+from service.schemas import DepthMode, FlowMode, FramePublic, SessionCreate, result_to_public
 from service.settings import Settings
 from service.store import PoseRecord, SessionStore, StoreUnavailableError
 
@@ -49,6 +52,9 @@ class FrameUpload:
     image: bytes
     right: bytes | None = None
     depth: bytes | None = None
+
+
+_DECODER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-decode")
 
 
 def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -> NDArray[Any]:
@@ -85,6 +91,9 @@ class SessionManager:
         # per session: the last prepared frame (index, working image) and a frame measured ahead
         self._prepared: dict[str, tuple[int, NDArray[np.uint8]]] = {}
         self._ahead: dict[str, tuple[int, int, Any, Future[InferenceResult]]] = {}
+        self._networks: dict[tuple[str, str], object] = {}
+        self._validated: set[tuple[str, str]] = set()
+        self._model_dir = Path(settings.model_dir) if settings.model_dir else None
 
     # -- sessions
     def create(self, request: SessionCreate, owner: str | None = None) -> str:
@@ -111,20 +120,73 @@ class SessionManager:
         try:
             camera = Intrinsics.from_values([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion], cam.width, cam.height)
             config = DfvoConfig().merged({"image": {"width": request.working_width, "height": request.working_height}})
-            if request.depth is not DepthMode.NONE:  # sensor depth: no CNN crop
+            if request.depth in (DepthMode.STEREO, DepthMode.IMAGE):  # sensor depth: no CNN crop
                 config = config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
             config = config.merged(request.tracker)
+            depth_model, flow_model = self._model_files(request)
             depth: DepthSource | None = None
             if request.depth is DepthMode.STEREO:
                 assert request.stereo_baseline_m is not None
                 depth = StereoDepth(request.stereo_baseline_m)
             elif request.depth is DepthMode.IMAGE:
                 depth = SensorDepth()
-            vo = VisualOdometry(camera, DisFlow(DIS_PRESETS[FlowKind(str(request.flow))]), depth, config)
-        except DfvoError as exc:
+            elif depth_model is not None:
+                depth = self._network(depth_model, "depth")  # type: ignore[assignment]
+            flow: FlowSource = (
+                self._network(flow_model, "flow") if flow_model is not None  # type: ignore[assignment]
+                else DisFlow(DIS_PRESETS[FlowKind(self._dis_name(request))])
+            )  # fmt: skip
+            if self.settings.workers and (depth_model is not None or flow_model is not None):
+                # inference runs in the workers: this process keeps only the geometry
+                flow, depth = DisFlow("ultrafast"), None
+            vo = VisualOdometry(camera, flow, depth, config)
+        except (DfvoError, ContractError) as exc:
             raise InvalidParameters(f"invalid session options: {exc}") from exc
         self._pipelines[session_id] = vo
         return vo
+
+    def _model_files(self, request: SessionCreate) -> tuple[Path | None, Path | None]:
+        """(depth model, flow model) of the session: from its model set, by name only."""
+        try:
+            model_set = resolve_model_set(request.model_set, self._model_dir)
+        except UnknownModelSetError as exc:
+            raise InvalidParameters(str(exc)) from exc
+        depth = model_set.depth if request.depth is DepthMode.MODEL else None
+        if request.depth is DepthMode.MODEL and depth is None:
+            raise InvalidParameters(f"model set '{model_set.name}' has no depth model; use depth 'none' or 'stereo'")
+        flow = model_set.flow if request.flow is FlowMode.MODEL else None
+        return depth, flow
+
+    def model_sets(self) -> dict[str, ModelSet]:
+        return model_sets(self._model_dir)
+
+    def models_ready(self) -> tuple[bool, str]:
+        """Whether the default model set's files are there (and loadable, once a session loaded them)."""
+        default = self.model_sets()[DEFAULT_SET]
+        missing = [p.name for p in (default.depth, default.flow) if p is not None and not p.is_file()]
+        return (False, "missing " + ", ".join(missing)) if missing else (True, "ok")
+
+    @staticmethod
+    def _dis_name(request: SessionCreate) -> str:
+        return "dis" if request.flow is FlowMode.MODEL else str(request.flow)
+
+    def _network(self, path: Path, kind: str) -> object:
+        """One loaded network per file and process, shared by the sessions (ONNX Runtime sessions are
+        safe to run from several threads)."""
+        key = (str(path), kind)
+        if self.settings.workers and key in self._validated:
+            return None
+        if key not in self._networks:
+            from models.runtime import Precision, RuntimeOptions
+            from models.sources import OnnxDepth, OnnxFlow
+
+            options = RuntimeOptions(precision=Precision(self.settings.precision))
+            network = OnnxDepth(path, options) if kind == "depth" else OnnxFlow(path, options)  # checks the contract
+            if self.settings.workers:  # the workers run it: keep only the fact that it loads
+                self._validated.add(key)
+                return network
+            self._networks[key] = network
+        return self._networks[key]
 
     def _pipeline(self, session_id: str, request: SessionCreate) -> VisualOdometry:
         return self._pipelines.get(session_id) or self._build(session_id, request)
@@ -192,7 +254,9 @@ class SessionManager:
                     )
                 return FramePublic.model_validate({**seen.result, "replayed": True})
             vo = self._pipeline(session_id, request)
+            t_decode = time.perf_counter()
             frame = self._frame(request, upload)
+            t_state = time.perf_counter()
             cached = self._states.get(session_id)
             if (
                 cached is not None
@@ -204,6 +268,7 @@ class SessionManager:
             else:
                 blob = self._call(self.store.state, session_id)
                 state = OdometryState.from_bytes(blob) if blob else OdometryState()
+            t_track = time.perf_counter()
             try:
                 if self.settings.workers:
                     state, result = self._track_pooled(session_id, request, vo, state, frame)
@@ -212,9 +277,14 @@ class SessionManager:
             except DfvoError as exc:
                 raise InvalidFrame(str(exc)) from exc
             public = result_to_public(session_id, result)
+            # the service's own stages beside the tracker's (the commit's time is in /metrics only)
+            public.timings_ms["service_decode"] = 1e3 * (t_state - t_decode)
+            public.timings_ms["service_state_load"] = 1e3 * (t_track - t_state)
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
                                 public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
+            t_commit = time.perf_counter()
             self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
+            self.metrics.stage.labels("service_commit").observe(time.perf_counter() - t_commit)
             self._states[session_id] = state
             if state.image_ref_work is not None:
                 self._prepared[session_id] = (result.frame_index, state.image_ref_work)
@@ -224,12 +294,16 @@ class SessionManager:
     def _pool(self, request: SessionCreate) -> InferencePool:
         from models.pool import InferencePool, SourceSpec
 
+        depth_model, flow_model = self._model_files(request)
         depth: tuple[Any, ...] | None = None
         if request.depth is DepthMode.STEREO:
             depth = ("stereo", request.stereo_baseline_m)
         elif request.depth is DepthMode.IMAGE:
             depth = ("files",)
-        spec = SourceSpec(flow=("dis", DIS_PRESETS[FlowKind(str(request.flow))]), depth=depth)
+        elif depth_model is not None:
+            depth = ("onnx", str(depth_model))
+        flow = ("onnx", str(flow_model)) if flow_model else ("dis", DIS_PRESETS[FlowKind(self._dis_name(request))])
+        spec = SourceSpec(flow=flow, depth=depth, precision=self.settings.precision)
         if spec not in self._pools:
             self._pools[spec] = InferencePool(spec, self.settings.workers, self.settings.worker_queue)
         return self._pools[spec]
@@ -286,18 +360,22 @@ class SessionManager:
 
     def _frame(self, request: SessionCreate, upload: FrameUpload) -> Frame:
         limit = self.settings.max_pixels
-        image = decode_image(upload.image, "image", limit)
         right = None
         depth = None
         if request.depth is DepthMode.STEREO:
             if upload.right is None:
                 raise InvalidFrame("this session has depth 'stereo': send the right image as multipart part 'right'")
-            right = decode_image(upload.right, "right image", limit)
+            # the two decodes in parallel (OpenCV releases the GIL): PNG inflate is most of the decode time
+            right_future = _DECODER.submit(decode_image, upload.right, "right image", limit)
+            image = decode_image(upload.image, "image", limit)
+            right = right_future.result()
             if right.shape[:2] != image.shape[:2]:
                 raise InvalidFrame(
                     f"right image is {right.shape[1]}x{right.shape[0]}, left is {image.shape[1]}x{image.shape[0]}"
                 )
-        elif request.depth is DepthMode.IMAGE:
+        else:
+            image = decode_image(upload.image, "image", limit)
+        if request.depth is DepthMode.IMAGE:
             if upload.depth is None:
                 raise InvalidFrame("this session has depth 'image': send the depth image as multipart part 'depth'")
             depth = (

@@ -34,16 +34,16 @@ def correlation(first: Tensor, second: Tensor, stride: int) -> Tensor:
 
     Displacements (dy, dx) ∈ {−3…3}·stride, dy outer and dx inner; output positions at the stride.
     """
-    pad = 3 * stride
+    if stride > 1:
+        # every displacement is a multiple of the stride, so all shifted samples lie on the stride grid
+        # of ``second``: subsample once, then correlate at unit stride (one strided slice, not 49)
+        first, second = first[:, :, ::stride, ::stride], second[:, :, ::stride, ::stride]
     h, w = first.shape[2], first.shape[3]
-    padded = F.pad(second, (pad, pad, pad, pad))
-    anchor = first[:, :, ::stride, ::stride]
+    padded = F.pad(second, (3, 3, 3, 3))
     out = []
-    for dy in range(-3, 4):
-        for dx in range(-3, 4):
-            y0, x0 = pad + dy * stride, pad + dx * stride
-            shifted = padded[:, :, y0 : y0 + h : stride, x0 : x0 + w : stride]
-            out.append((anchor * shifted).mean(dim=1, keepdim=True))
+    for dy in range(7):
+        for dx in range(7):
+            out.append((first * padded[:, :, dy : dy + h, dx : dx + w]).mean(dim=1, keepdim=True))
     return torch.cat(out, dim=1)
 
 

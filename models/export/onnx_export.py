@@ -24,7 +24,7 @@ from models.contract import (
 from models.export.liteflownet import LiteFlowNet
 from models.export.monodepth2 import Monodepth2
 
-__all__ = ["OPSET", "export_depth", "export_flow", "sha256_of"]
+__all__ = ["OPSET", "export_depth", "export_flow", "export_module", "sha256_of"]
 
 OPSET = 17
 NUM_PYRAMID = 10  # 5 images + 5 feature maps per frame (levels 1…5)
@@ -53,8 +53,9 @@ class _Decoder(nn.Module):
         return self.net.decode(first, second)[0]
 
 
-def _export(module: nn.Module, args: tuple[Tensor, ...], path: Path, inputs: Sequence[str], outputs: Sequence[str],
-            dynamic: dict[str, dict[int, str]], contract: ModelContract) -> Path:  # fmt: skip
+def export_module(module: nn.Module, args: tuple[Tensor, ...], path: Path, inputs: Sequence[str],
+                  outputs: Sequence[str], dynamic: dict[str, dict[int, str]],
+                  contract: ModelContract) -> Path:  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     # The TorchScript exporter: its graphs are plain ONNX ops that ONNX Runtime and OpenVINO both run;
     # it warns that it is deprecated (itself and its internals) and that strided slices are not
@@ -85,7 +86,8 @@ def export_depth(net: Monodepth2, out: Path, width: int, height: int, multiplier
         licence=licence, provenance=provenance,
     )  # fmt: skip
     dummy = torch.rand(1, 3, height, width)
-    return _export(net.eval(), (dummy,), out / f"depth_{width}x{height}.onnx", ["image"], ["disparity"], {}, contract)
+    path = out / f"depth_{width}x{height}.onnx"
+    return export_module(net.eval(), (dummy,), path, ["image"], ["disparity"], {}, contract)
 
 
 def export_flow(net: LiteFlowNet, out: Path, width: int, height: int, licence: str,
@@ -107,11 +109,11 @@ def export_flow(net: LiteFlowNet, out: Path, width: int, height: int, licence: s
     )  # fmt: skip
     image = torch.rand(1, 3, height, width)
     pyr_names = [f"pyramid_{i}" for i in range(NUM_PYRAMID)]
-    f_path = _export(_Features(net), (image,), out / f"flow_features_{stem}.onnx", ["image"], pyr_names, {},
+    f_path = export_module(_Features(net), (image,), out / f"flow_features_{stem}.onnx", ["image"], pyr_names, {},
                      features_contract)  # fmt: skip
     with torch.no_grad():
         pyr = net.features(image)
     ins = [f"first_{i}" for i in range(NUM_PYRAMID)] + [f"second_{i}" for i in range(NUM_PYRAMID)]
     dynamic = {name: {0: "batch"} for name in ins} | {"flow": {0: "batch"}}
-    d_path = _export(_Decoder(net), (*pyr, *pyr), out / decoder_name, ins, ["flow"], dynamic, decoder_contract)
+    d_path = export_module(_Decoder(net), (*pyr, *pyr), out / decoder_name, ins, ["flow"], dynamic, decoder_contract)
     return f_path, d_path

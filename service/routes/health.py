@@ -26,7 +26,10 @@ async def metrics(manager: ManagerDep) -> PlainTextResponse:
 
 @router.get("/readyz", operation_id="readyz")
 async def readyz(manager: ManagerDep, response: Response) -> dict[str, str]:
-    ok = await to_thread.run_sync(manager.store.ping)
+    store_ok = await to_thread.run_sync(manager.store.ping)
+    models_ok, models = manager.models_ready()
+    ok = store_ok and models_ok
     if not ok:
         response.status_code = 503
-    return {"status": "ready" if ok else "unavailable", "store": manager.store.backend}
+    return {"status": "ready" if ok else "unavailable", "store": manager.store.backend if store_ok else "down",
+            "models": models}  # fmt: skip

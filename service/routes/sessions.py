@@ -40,6 +40,7 @@ def _public(manager: ManagerDep, session_id: str, owner: str | None = None) -> S
         last_frame_index=last.frame_index if last else None,
         last_pose=pose,
         camera=request.camera,
+        model_set=request.model_set,
         depth=request.depth,
         flow=request.flow,
         links=_links(session_id),

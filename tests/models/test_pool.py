@@ -94,3 +94,10 @@ def test_a_broken_spec_fails_at_start(tmp_path: Path) -> None:
 
     with pytest.raises(InferenceError, match="failed to start"):
         InferencePool(SourceSpec(flow=("onnx", str(tmp_path / "missing.onnx"))), workers=1)
+
+
+def test_streams_spread_evenly_over_workers() -> None:
+    with InferencePool(SourceSpec(flow=("dis", "ultrafast")), workers=2) as fresh:
+        placed = [fresh.worker_for(f"session-{i}") for i in range(4)]
+        assert sorted(placed) == [0, 0, 1, 1]
+        assert [fresh.worker_for(f"session-{i}") for i in range(4)] == placed  # sticky

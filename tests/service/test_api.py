@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -75,13 +76,15 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         results = [post_png(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames[:4])]
         assert results[0]["method"] == "initial" and results[0]["tracking_state"] == "initialising"
         assert all(r["method"] == "essential" and r["tracking_state"] == "tracking" for r in results[1:])
-        assert results[2]["scale_source"] == "relative" and not results[2]["metric"]
+        # the default model set: metric scale from the shipped depth network
+        assert results[2]["scale_source"] == "depth" and results[2]["metric"]
         again = post_png(c, sid, 2, stereo_frames[2][0])
         assert again["replayed"] and again["pose"] == results[2]["pose"]
         same = {k: v for k, v in again.items() if k not in ("timings_ms", "replayed")}
         assert same == {k: v for k, v in results[2].items() if k not in ("timings_ms", "replayed")}
         info = c.get(f"/sessions/{sid}").json()
         assert info["frame_count"] == 4 and info["last_frame_index"] == 3 and info["state"] == "tracking"
+        assert info["model_set"] == "default" and info["depth"] == "model" and info["flow"] == "model"
         kitti = c.get(f"/sessions/{sid}/trajectory", params={"format": "kitti"}).text
         assert len(read_trajectory(kitti)) == 4
         tum = read_trajectory(c.get(f"/sessions/{sid}/trajectory", params={"format": "tum"}).text)
@@ -91,6 +94,25 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         assert post_png(c, sid, 0, stereo_frames[0][0])["method"] == "initial"
         assert c.delete(f"/sessions/{sid}").status_code == 204
         assert c.get(f"/sessions/{sid}").status_code == 404
+
+
+def test_monocular_without_depth_has_relative_scale(store: SessionStore,
+                                                   stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    with client_for(store) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA, "depth": "none"}).json()["id"]
+        results = [post_png(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames[:3])]
+        assert results[2]["scale_source"] == "relative" and not results[2]["metric"]
+
+
+def test_model_sets_by_name_only(store: SessionStore) -> None:
+    with client_for(store) as c:
+        sets = {m["name"]: m for m in c.get("/models").json()}
+        assert sets["default"]["depth"] == "dfvo-depth-s-v1.onnx" and sets["default"]["flow"] == "dis"
+        assert "/" not in json.dumps(list(sets.values()))  # names, never server paths
+        r = c.post("/sessions", json={"camera": CAMERA, "model_set": "nope"})
+        assert r.status_code == 422 and "unknown model set 'nope'" in r.json()["detail"]
+        r = c.post("/sessions", json={"camera": CAMERA, "model_set": "../../etc"})
+        assert r.status_code == 422
 
 
 def test_stereo_session_is_metric(store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:

@@ -18,7 +18,7 @@ def test_run_writes_every_pose_diagnostics_and_plot(
     demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "traj.txt"
-    assert main(["run", str(demo_root), "--out", str(out), "--quiet", "--json"]) == 0
+    assert main(["run", str(demo_root), "--out", str(out), "--depth", "stereo", "--quiet", "--json"]) == 0
     poses = read_trajectory(out)
     assert len(poses) == 12
     diag = [json.loads(line) for line in out.with_name("traj.frames.jsonl").read_text().splitlines()]
@@ -26,6 +26,23 @@ def test_run_writes_every_pose_diagnostics_and_plot(
     assert out.with_suffix(".png").stat().st_size > 10_000
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert metrics["none"]["ate"] < 0.05  # a 10 m synthetic drive with stereo depth
+
+
+def test_run_defaults_to_the_shipped_depth_network(
+    demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "default.txt"
+    assert main(["run", str(demo_root), "--out", str(out), "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert "depth model, flow dis" in captured.err and "scale metric" in captured.out
+    assert main(["run", str(demo_root), "--out", str(out), "--model-set", "nope", "--quiet"]) == 2
+    assert "unknown model set 'nope'" in capsys.readouterr().err
+
+
+def test_models_list_names_the_sets(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["models", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "default" in out and "dfvo-depth-s-v1.onnx" in out and "DIS" in out
 
 
 def test_run_tum_format_and_eval_round_trip(
@@ -36,7 +53,7 @@ def test_run_tum_format_and_eval_round_trip(
     assert len(read_trajectory(out)) == 12 and read_trajectory(out)[3].timestamp == pytest.approx(0.3)
     capsys.readouterr()
     kitti = tmp_path / "k.txt"
-    main(["run", str(demo_root), "--out", str(kitti), "--quiet"])
+    main(["run", str(demo_root), "--out", str(kitti), "--depth", "stereo", "--quiet"])
     capsys.readouterr()
     assert main(["eval", "--gt", str(demo_root / "poses.txt"), "--pred", str(kitti), "--json", "--align", "6dof"]) == 0
     m = json.loads(capsys.readouterr().out)

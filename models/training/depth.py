@@ -1,0 +1,296 @@
+"""Training recipe of the default depth network.
+
+Per step, three mini-batches:
+
+* **stereo clips** (the paper's "Stereo Train."): each rectified left/right pair with its previous and
+  next frames. Both views are targets; the photometric error 0.85·(1−SSIM)/2 + 0.15·L1 is the per-pixel
+  minimum over the source views (the stereo partner and the two temporal neighbours, with identity
+  reprojection in the minimum so that static pixels do not pull), plus edge-aware smoothness and
+  inverse-depth consistency between the two stereo views. The known baseline fixes the metric scale.
+  Block-matching depth of the pair adds a log-depth L1 term where it exists.
+* **rendered frames** with exact depth (log-depth L1);
+* **sensor-depth frames** (log-depth L1).
+
+Everything is seeded; the number of steps, not a wall clock, ends training.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import NDArray
+from torch import Tensor
+
+from models.training.losses import (
+    backproject_warp,
+    disparity_to_depth,
+    edge_aware_smoothness,
+    log_depth_l1,
+    photometric,
+)
+from models.training.nets import DepthNet
+
+__all__ = ["DepthExample", "DepthRecipe", "StereoClip", "train_depth"]
+
+U8 = NDArray[np.uint8]
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StereoClip:
+    """A rectified stereo pair at time k with both views at k−1 and k+1 (grey, working size).
+
+    ``T_prev_cur`` / ``T_next_cur`` move points of the left camera at k into the left camera at k∓1."""
+
+    left: U8
+    right: U8
+    prev_left: U8
+    prev_right: U8
+    next_left: U8
+    next_right: U8
+    K: F64
+    baseline_m: float
+    T_prev_cur: F64
+    T_next_cur: F64
+    depth_left_m: F32 | None = None  # block matching, 0 = none
+
+
+@dataclass(frozen=True)
+class DepthExample:
+    """One grey image with metric depth (0 = unknown)."""
+
+    image: U8
+    depth_m: F32
+
+
+@dataclass(frozen=True)
+class DepthRecipe:
+    steps: int = 2400
+    seed: int = 0
+    lr: float = 1e-3
+    clips_per_batch: int = 3
+    crop_width: int = 448
+    rendered_per_batch: int = 2
+    sensor_per_batch: int = 2
+    sensor_crop: tuple[int, int] = (192, 320)  # (h, w)
+    smoothness: float = 1e-3
+    consistency: float = 0.1
+    stereo_supervision: float = 0.3
+    rendered_supervision: float = 0.2
+    sensor_supervision: float = 0.2
+    threads: int = 2
+    log_every: int = 50
+    checkpoint_every: int = 200
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+def _tensor(images: list[U8]) -> Tensor:
+    """Grey uint8 images → (B,3,H,W) float in [0,1] (the network takes RGB and averages it)."""
+    x = torch.from_numpy(np.stack(images).astype(np.float32) / 255.0)[:, None]
+    return x.expand(-1, 3, -1, -1).contiguous()
+
+
+def _translation(x: float) -> F64:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+_FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+@dataclass
+class _View:
+    """One target view and its sources, after cropping and flipping."""
+
+    target: U8  # cropped
+    K_tgt: F64
+    K_src: F64  # full width
+    x0: int
+    sources: list[tuple[U8, F64]]  # (full-width image, T_src_tgt)
+    identity: list[U8]  # temporal sources cropped like the target (identity reprojection)
+    depth_m: F32 | None
+
+
+def _views(clip: StereoClip, x0: int, width: int, flip: bool) -> tuple[_View, _View]:
+    """Left and right targets of a clip. Flipping mirrors the world (x → −x): left and right swap."""
+    b = clip.baseline_m
+    T_rl = _translation(-b)  # left-camera point → right-camera point
+    T_lr = _translation(b)
+    K = clip.K.copy()
+    imgs = [clip.left, clip.right, clip.prev_left, clip.prev_right, clip.next_left, clip.next_right]
+    T_p, T_n = clip.T_prev_cur, clip.T_next_cur
+    if flip:
+        W = clip.left.shape[1]
+        imgs = [np.ascontiguousarray(i[:, ::-1]) for i in imgs]
+        K[0, 2] = W - 1 - K[0, 2]
+        # the mirrored left camera is now the right one of a rig whose right camera is the mirrored left
+        imgs = [imgs[1], imgs[0], imgs[3], imgs[2], imgs[5], imgs[4]]
+        T_p, T_n = _FLIP @ T_p @ _FLIP, _FLIP @ T_n @ _FLIP
+        # poses were of the (now right) mirrored left camera: move them to the new left camera
+        T_p, T_n = T_lr @ T_p @ T_rl, T_lr @ T_n @ T_rl
+    left, right, pl, pr, nl, nr = imgs
+    K_crop = K.copy()
+    K_crop[0, 2] -= x0
+    crop = slice(x0, x0 + width)
+    depth = None
+    if clip.depth_left_m is not None and not flip:
+        depth = np.ascontiguousarray(clip.depth_left_m[:, crop])
+    left_view = _View(
+        np.ascontiguousarray(left[:, crop]), K_crop, K, x0, [(right, T_rl), (pl, T_p), (nl, T_n)],
+        [np.ascontiguousarray(pl[:, crop]), np.ascontiguousarray(nl[:, crop])], depth,
+    )  # fmt: skip
+    right_view = _View(
+        np.ascontiguousarray(right[:, crop]), K_crop, K, x0,
+        [(left, T_lr), (pr, T_rl @ T_p @ T_lr), (nr, T_rl @ T_n @ T_lr)],
+        [np.ascontiguousarray(pr[:, crop]), np.ascontiguousarray(nr[:, crop])], None,
+    )  # fmt: skip
+    return left_view, right_view
+
+
+def _jitter(rng: np.random.Generator) -> Callable[[U8], U8]:
+    """The same brightness, contrast and gamma change for all images of one clip."""
+    gain, gamma, offset = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(-10, 10)
+    lut = np.clip(255.0 * (np.arange(256) / 255.0) ** gamma * gain + offset, 0, 255).astype(np.uint8)
+    return lambda image: lut[image]
+
+
+def _stereo_loss(net: DepthNet, clips: list[StereoClip], rng: np.random.Generator,
+                 recipe: DepthRecipe) -> dict[str, Tensor]:  # fmt: skip
+    views: list[_View] = []
+    for clip in clips:
+        W = clip.left.shape[1]
+        x0 = int(rng.integers(0, W - recipe.crop_width + 1))
+        jit = _jitter(rng)
+        lv, rv = _views(clip, x0, recipe.crop_width, bool(rng.random() < 0.5))
+        for v in (lv, rv):
+            v.target = jit(v.target)
+            v.sources = [(jit(s), T) for s, T in v.sources]
+            v.identity = [jit(s) for s in v.identity]
+        views += [lv, rv]
+    target = _tensor([v.target for v in views])
+    disp = net(target)
+    depth = disparity_to_depth(disp)
+    h, w = target.shape[2:]
+    K_tgt = torch.from_numpy(np.stack([v.K_tgt for v in views])).float()
+    K_src = torch.from_numpy(np.stack([v.K_src for v in views])).float()
+    errors, partner_grids, partner_z = [], None, None
+    n_sources = len(views[0].sources)
+    for s in range(n_sources):
+        src = _tensor([v.sources[s][0] for v in views])
+        T = torch.from_numpy(np.stack([v.sources[s][1] for v in views])).float()
+        grid, z_src = backproject_warp(depth, K_tgt, K_src, T, tuple(src.shape[2:]))  # type: ignore[arg-type]
+        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        err = photometric(warped, target)
+        outside = (grid.abs() > 1).any(-1, keepdim=True).permute(0, 3, 1, 2)
+        errors.append(torch.where(outside, torch.ones_like(err), err))
+        if s == 0:
+            partner_grids, partner_z = grid, z_src
+    for k in range(len(views[0].identity)):
+        ident = _tensor([v.identity[k] for v in views])
+        errors.append(photometric(ident, target) + 1e-5 * torch.randn_like(target[:, :1]).abs())
+    photo = torch.cat(errors, 1).min(1).values.mean()
+    smooth = edge_aware_smoothness(disp, target)
+    # inverse-depth consistency: the partner view's prediction at the reprojected pixel
+    assert partner_grids is not None and partner_z is not None
+    # both views of a clip share the crop: move the grid from full-width to crop coordinates
+    W_full = views[0].sources[0][0].shape[1]
+    offsets = torch.tensor([float(v.x0) for v in views]).reshape(-1, 1, 1)
+    u_crop = (partner_grids[..., 0] + 1.0) * (0.5 * (W_full - 1)) - offsets
+    grid_crop = torch.stack([u_crop * (2.0 / (w - 1)) - 1.0, partner_grids[..., 1]], -1)
+    order = torch.arange(len(views)).reshape(-1, 2).flip(1).reshape(-1)  # left ↔ right
+    partner_inv = (1.0 / depth)[order]
+    sampled = F.grid_sample(partner_inv, grid_crop, mode="bilinear", padding_mode="border", align_corners=True)
+    inv_z = 1.0 / partner_z.clamp(min=0.1)
+    inside = (grid_crop.abs() <= 1).all(-1, keepdim=True).permute(0, 3, 1, 2)
+    rel = ((sampled - inv_z).abs() / (sampled + inv_z))[inside]
+    consistency = rel.mean() if rel.numel() else depth.sum() * 0.0
+    sup_targets = [torch.from_numpy(v.depth_m) if v.depth_m is not None else torch.zeros(h, w) for v in views]
+    sup = log_depth_l1(depth[:, 0], torch.stack(sup_targets))
+    total = (
+        photo + recipe.smoothness * smooth + recipe.consistency * consistency + recipe.stereo_supervision * sup
+    )
+    return {"total": total, "photo": photo, "smooth": smooth, "consistency": consistency, "stereo_bm": sup}
+
+
+def _supervised_loss(net: DepthNet, examples: list[DepthExample], n: int, crop_hw: tuple[int, int] | None,
+                     rng: np.random.Generator, smoothness: float) -> Tensor:  # fmt: skip
+    images, depths = [], []
+    for i in rng.choice(len(examples), size=n, replace=False):
+        ex = examples[int(i)]
+        image, depth = ex.image, ex.depth_m
+        if crop_hw is not None:
+            ch, cw = crop_hw
+            y0 = int(rng.integers(0, image.shape[0] - ch + 1))
+            x0 = int(rng.integers(0, image.shape[1] - cw + 1))
+            image, depth = image[y0 : y0 + ch, x0 : x0 + cw], depth[y0 : y0 + ch, x0 : x0 + cw]
+        if rng.random() < 0.5:
+            image, depth = image[:, ::-1], depth[:, ::-1]
+        images.append(_jitter(rng)(np.ascontiguousarray(image)))
+        depths.append(np.ascontiguousarray(depth))
+    x = _tensor(images)
+    disp = net(x)
+    loss = log_depth_l1(disparity_to_depth(disp)[:, 0], torch.from_numpy(np.stack(depths)))
+    return loss + smoothness * edge_aware_smoothness(disp, x)
+
+
+def train_depth(
+    clips: list[StereoClip],
+    rendered: list[DepthExample],
+    sensor: list[DepthExample],
+    recipe: DepthRecipe,
+    out_dir: Path,
+    log: Callable[[str], None] = print,
+) -> DepthNet:
+    """Train from scratch; writes ``depth.pt`` (state dict) and ``depth_train.jsonl`` into ``out_dir``."""
+    torch.manual_seed(recipe.seed)
+    torch.set_num_threads(recipe.threads)
+    rng = np.random.default_rng(recipe.seed)
+    net = DepthNet()
+    opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, recipe.steps) / recipe.steps))
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with (out_dir / "depth_train.jsonl").open("w") as journal:
+        for step in range(recipe.steps):
+            net.train()
+            picks = rng.choice(len(clips), size=recipe.clips_per_batch, replace=False)
+            parts = _stereo_loss(net, [clips[int(i)] for i in picks], rng, recipe)
+            total = parts["total"]
+            if rendered and recipe.rendered_per_batch:
+                parts["rendered"] = _supervised_loss(
+                    net, rendered, recipe.rendered_per_batch, (rendered[0].image.shape[0], recipe.crop_width), rng,
+                    recipe.smoothness,
+                )  # fmt: skip
+                total = total + recipe.rendered_supervision * parts["rendered"]
+            if sensor and recipe.sensor_per_batch:
+                parts["sensor"] = _supervised_loss(
+                    net, sensor, recipe.sensor_per_batch, recipe.sensor_crop, rng, recipe.smoothness
+                )
+                total = total + recipe.sensor_supervision * parts["sensor"]
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            if step % recipe.log_every == 0 or step == recipe.steps - 1:
+                row = {"step": step, "s": round(time.perf_counter() - t0, 1), "lr": sched.get_last_lr()[0]}
+                row |= {k: round(float(v.detach()), 5) for k, v in parts.items()}
+                row["total"] = round(float(total.detach()), 5)
+                journal.write(json.dumps(row) + "\n")
+                journal.flush()
+                log(json.dumps(row))
+            if (step + 1) % recipe.checkpoint_every == 0 or step == recipe.steps - 1:
+                torch.save(net.state_dict(), out_dir / "depth.pt")
+    return net.eval()

@@ -1,0 +1,52 @@
+"""ONNX files, with the model contract, from trained state dicts (any multiple-of-32 input size)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from models.contract import DepthOutput, DepthSpec, FlowSpec, InputSpec, ModelContract, ModelKind, ResizeMode
+from models.export.onnx_export import export_module, sha256_of
+from models.training.losses import MAX_DEPTH_M, MIN_DEPTH_M
+from models.training.nets import DepthNet, FlowNet
+
+__all__ = ["export_trained_depth", "export_trained_flow"]
+
+LICENCE = "CC-BY-NC-SA-3.0 (weights trained on KITTI frames, CC BY-NC-SA 3.0, and TUM RGB-D frames, CC BY 4.0)"
+
+
+class _Pair(nn.Module):
+    def __init__(self, net: FlowNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, first: Tensor, second: Tensor) -> Tensor:
+        return self.net(first, second)
+
+
+def export_trained_depth(state: Path, out: Path, name: str, provenance: dict[str, str]) -> Path:
+    net = DepthNet()
+    net.load_state_dict(torch.load(state, map_location="cpu", weights_only=True))
+    contract = ModelContract(
+        kind=ModelKind.DEPTH, name=name, input=InputSpec(resize=ResizeMode.AREA),
+        depth=DepthSpec(output=DepthOutput.SIGMOID_DISPARITY, min_depth_m=MIN_DEPTH_M, max_depth_m=MAX_DEPTH_M),
+        licence=LICENCE, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
+    )  # fmt: skip
+    dynamic = {"image": {2: "height", 3: "width"}, "disparity": {2: "height", 3: "width"}}
+    return export_module(net.eval(), (torch.rand(1, 3, 192, 640),), out, ["image"], ["disparity"], dynamic, contract)
+
+
+def export_trained_flow(state: Path, out: Path, name: str, provenance: dict[str, str]) -> Path:
+    net = FlowNet()
+    net.load_state_dict(torch.load(state, map_location="cpu", weights_only=True))
+    contract = ModelContract(
+        kind=ModelKind.FLOW_PAIR, name=name, input=InputSpec(resize=ResizeMode.AREA),
+        flow=FlowSpec(output_stride=4, output_scale=1.0),
+        licence=LICENCE, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
+    )  # fmt: skip
+    axes = {0: "batch", 2: "height", 3: "width"}
+    dynamic = {"first": axes, "second": axes, "flow": axes}
+    x = torch.rand(1, 3, 192, 640)
+    return export_module(_Pair(net).eval(), (x, x), out, ["first", "second"], ["flow"], dynamic, contract)

@@ -1,0 +1,161 @@
+"""Training recipe of the project's flow network (the paper's flow loss, DF-VO §IV).
+
+Per step: real consecutive pairs, both directions, with the photometric loss 0.85·(1−SSIM)/2 + 0.15·L1
+on pixels that pass the forward–backward check, edge-aware smoothness of the flow, and the
+forward–backward consistency term on those pixels; plus rendered pairs with exact flow (end-point
+error at every level). Seeded; a number of steps ends training.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import NDArray
+from torch import Tensor
+
+from models.training.depth import _jitter, _tensor
+from models.training.losses import edge_aware_smoothness, fb_consistency, photometric
+from models.training.nets import FlowNet, warp
+
+__all__ = ["FlowPairExample", "FlowRecipe", "train_flow"]
+
+U8 = NDArray[np.uint8]
+F32 = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class FlowPairExample:
+    """Two consecutive grey frames; ``flow`` (H,W,2) forward flow where known (rendered pairs)."""
+
+    first: U8
+    second: U8
+    flow: F32 | None = None
+
+
+@dataclass(frozen=True)
+class FlowRecipe:
+    steps: int = 1500
+    seed: int = 0
+    lr: float = 1e-3
+    pairs_per_batch: int = 4
+    rendered_per_batch: int = 2
+    crop: tuple[int, int] = (192, 448)
+    smoothness: float = 0.02
+    consistency: float = 0.02
+    rendered_supervision: float = 0.02
+    threads: int = 2
+    log_every: int = 50
+    checkpoint_every: int = 200
+    mask_after: int = 200
+
+
+def _crops(examples: list[FlowPairExample], n: int, crop: tuple[int, int],
+           rng: np.random.Generator) -> tuple[Tensor, Tensor, Tensor | None]:  # fmt: skip
+    firsts, seconds, flows = [], [], []
+    for i in rng.choice(len(examples), size=n, replace=False):
+        ex = examples[int(i)]
+        ch, cw = crop
+        y0 = int(rng.integers(0, ex.first.shape[0] - ch + 1))
+        x0 = int(rng.integers(0, ex.first.shape[1] - cw + 1))
+        a, b = ex.first[y0 : y0 + ch, x0 : x0 + cw], ex.second[y0 : y0 + ch, x0 : x0 + cw]
+        f = None if ex.flow is None else ex.flow[y0 : y0 + ch, x0 : x0 + cw].copy()
+        if rng.random() < 0.5:  # mirror
+            a, b = a[:, ::-1], b[:, ::-1]
+            if f is not None:
+                f = f[:, ::-1].copy()
+                f[..., 0] *= -1
+        if f is None and rng.random() < 0.5:  # time reversal (real pairs only; rendered flow is one-way)
+            a, b = b, a
+        jit = _jitter(rng)
+        firsts.append(jit(np.ascontiguousarray(a)))
+        seconds.append(jit(np.ascontiguousarray(b)))
+        if f is not None:
+            flows.append(np.ascontiguousarray(f))
+    gt = torch.from_numpy(np.stack(flows)).permute(0, 3, 1, 2) if flows else None
+    return _tensor(firsts), _tensor(seconds), gt
+
+
+def _full(flow: Tensor, hw: tuple[int, int]) -> Tensor:
+    """Upsample a coarse flow to (h, w) and rescale it to full-resolution pixels."""
+    h, w = hw
+    up = F.interpolate(flow, size=(h, w), mode="bilinear", align_corners=False)
+    return torch.stack([up[:, 0] * (w / flow.shape[3]), up[:, 1] * (h / flow.shape[2])], 1)
+
+
+def _unsupervised(net: FlowNet, a: Tensor, b: Tensor, use_mask: bool) -> dict[str, Tensor]:
+    n = a.shape[0]
+    flows = _full(net(torch.cat([a, b]), torch.cat([b, a])), a.shape[2:])  # type: ignore[arg-type]
+    fwd, bwd = flows[:n], flows[n:]
+    first, second = torch.cat([a, b]), torch.cat([b, a])
+    other = torch.cat([bwd, fwd])
+    warped_other = warp(other, flows)
+    fb = fb_consistency(flows, warped_other)
+    mag = (flows**2).sum(1, keepdim=True) + (warped_other**2).sum(1, keepdim=True)
+    visible = (fb**2 < 0.01 * mag + 0.5).float().detach()
+    if not use_mask:  # warm-up: occlusion masks of an untrained network mean nothing
+        visible = torch.ones_like(visible)
+    photo_map = photometric(warp(second, flows), first)
+    photo = (photo_map * visible).sum() / visible.sum().clamp(min=1.0)
+    fb_term = (fb * visible).sum() / visible.sum().clamp(min=1.0)
+    smooth = edge_aware_smoothness(flows, first, normalise=False)
+    return {"photo": photo, "fb": fb_term, "smooth": smooth, "visible": visible.mean()}
+
+
+def _supervised(net: FlowNet, a: Tensor, b: Tensor, gt: Tensor) -> Tensor:
+    loss = a.sum() * 0.0
+    for flow in net.forward_all(a, b):
+        h, w = flow.shape[2:]
+        scale_x, scale_y = w / gt.shape[3], h / gt.shape[2]
+        target = F.interpolate(gt, size=(h, w), mode="area")
+        target = torch.stack([target[:, 0] * scale_x, target[:, 1] * scale_y], 1)
+        loss = loss + (flow - target).norm(dim=1).mean() / max(scale_x, 1e-6)  # in full-resolution pixels
+    return loss
+
+
+def train_flow(real: list[FlowPairExample], rendered: list[FlowPairExample], recipe: FlowRecipe, out_dir: Path,
+               log: Callable[[str], None] = print) -> FlowNet:  # fmt: skip
+    """Train from scratch; writes ``flow.pt`` and ``flow_train.jsonl`` into ``out_dir``."""
+    torch.manual_seed(recipe.seed)
+    torch.set_num_threads(recipe.threads)
+    rng = np.random.default_rng(recipe.seed)
+    net = FlowNet()
+    opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, recipe.steps) / recipe.steps))
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with (out_dir / "flow_train.jsonl").open("w") as journal:
+        for step in range(recipe.steps):
+            net.train()
+            a, b, _ = _crops(real, recipe.pairs_per_batch, recipe.crop, rng)
+            parts = _unsupervised(net, a, b, use_mask=step >= recipe.mask_after)
+            total = parts["photo"] + recipe.smoothness * parts["smooth"] + recipe.consistency * parts["fb"]
+            if rendered and recipe.rendered_per_batch:
+                ra, rb, gt = _crops(rendered, recipe.rendered_per_batch, recipe.crop, rng)
+                assert gt is not None
+                parts["rendered_epe"] = _supervised(net, ra, rb, gt)
+                total = total + recipe.rendered_supervision * parts["rendered_epe"]
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            if step % recipe.log_every == 0 or step == recipe.steps - 1:
+                row = {"step": step, "s": round(time.perf_counter() - t0, 1), "lr": sched.get_last_lr()[0]}
+                row |= {k: round(float(v.detach()), 5) for k, v in parts.items()}
+                row["total"] = round(float(total.detach()), 5)
+                journal.write(json.dumps(row) + "\n")
+                journal.flush()
+                log(json.dumps(row))
+            if (step + 1) % recipe.checkpoint_every == 0 or step == recipe.steps - 1:
+                torch.save(net.state_dict(), out_dir / "flow.pt")
+    return net.eval()

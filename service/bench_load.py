@@ -1,0 +1,220 @@
+"""``dfvo bench load``: concurrent sessions on loopback against the inference pool's own throughput.
+
+1. The pool alone: ``workers`` inference processes with the chosen model set, fed by as many streams
+   as there will be sessions, kept full; frames per second is the inference-bound throughput.
+2. The service (``dfvo serve`` with ``DFVO_WORKERS`` set, Redis when one answers): ``sessions``
+   WebSocket clients stream the same frames at once; frames per second over all sessions, and that
+   as a fraction of (1).
+3. Memory during (2), sampled: the resident set of the service and its worker processes together,
+   the service process's growth per session, and Redis bytes per session (state) and per frame.
+
+Without a model set the DF-VO architectures with random weights are exported at 640×192 (the
+``torch`` extra), so the figures hold for the published networks' cost.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.registry import resolve_model_set
+from service.bench_service import _redis_url
+from service.client import DfvoClient
+from service.datasets import open_sequence
+from service.protocol import StreamMessage
+
+__all__ = ["bench_load"]
+
+
+def _tree_rss_mb(pid: int) -> float:
+    """Resident set of a process and its children, MB."""
+    total = 0.0
+    pids = [pid]
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        pids += [int(c) for c in children]
+    except OSError:
+        pass
+    for p in pids:
+        total += _rss_mb(p)
+    return total
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _random_dfvo_set(folder: Path) -> Path:
+    """The DF-VO networks with random weights as a model set ``dfvo-random`` under ``folder``."""
+    import torch
+
+    from models.export.liteflownet import LiteFlowNet
+    from models.export.monodepth2 import Monodepth2
+    from models.export.onnx_export import export_depth, export_flow
+
+    torch.manual_seed(0)
+    target = folder / "dfvo-random"
+    export_depth(Monodepth2().eval(), target, 640, 192, 5.4, "random weights (benchmark)", {})
+    export_flow(LiteFlowNet().eval(), target, 640, 192, "random weights (benchmark)", {})
+    return folder
+
+
+def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], camera: Any, workers: int,
+                     streams: int, frames_per_stream: int) -> float:  # fmt: skip
+    from dfvo_core.frames import FramePreparer
+    from models.pool import InferencePool, SourceSpec
+
+    ms = resolve_model_set(set_name, model_dir)
+    spec = SourceSpec(flow=("onnx", str(ms.flow)) if ms.flow else ("dis", "medium"),
+                      depth=("onnx", str(ms.depth)) if ms.depth else None)  # fmt: skip
+    prep = FramePreparer(camera, (640, 192))
+    prepared = [prep.prepare(f) for f in seq_frames[: frames_per_stream + 1]]
+    pool = InferencePool(spec, workers=workers, max_pending=4 * streams)
+    try:
+        # warm-up: one frame per stream (first runs allocate)
+        for s in range(streams):
+            pool.infer(f"s{s}", prepared[1], prepared[0].image_work, timeout_s=300)
+        start = time.perf_counter()
+        futures: list[Future[Any]] = []
+        for k in range(1, frames_per_stream + 1):
+            for s in range(streams):  # each stream has one frame in flight at a time, like a client
+                futures.append(pool.submit(f"s{s}", prepared[k], prepared[k - 1].image_work))
+            for f in futures:
+                f.result(timeout=300)
+            futures.clear()
+        return streams * frames_per_stream / (time.perf_counter() - start)
+    finally:
+        pool.close()
+
+
+def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2,
+               model_dir: Path | None = None, model_set: str = "dfvo-random") -> dict[str, Any]:  # fmt: skip
+    seq = open_sequence(source)
+    specs = seq.specs[: frames + 1]
+    messages = [StreamMessage(s.index, s.timestamp, s.image.read_bytes()) for s in specs]  # type: ignore[union-attr]
+    seq_frames = [seq.frame(s) for s in specs]
+    with tempfile.TemporaryDirectory() as tmp:
+        if model_dir is None:
+            model_dir = _random_dfvo_set(Path(tmp))
+        report: dict[str, Any] = {"source": source, "sessions": sessions, "frames_per_session": frames,
+                                  "workers": workers, "model_set": model_set}  # fmt: skip
+        report["pool_fps"] = _pool_throughput(model_dir, model_set, seq_frames, seq.camera, workers, sessions, frames)
+        report |= _service_load(model_dir, model_set, seq, messages, sessions, workers)
+    report["service_fraction_of_pool"] = report["service_fps"] / report["pool_fps"]
+    return report
+
+
+def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[StreamMessage], sessions: int,
+                  workers: int) -> dict[str, Any]:  # fmt: skip
+    redis_url = _redis_url()
+    if redis_url:
+        import redis
+
+        redis.Redis.from_url(redis_url).flushdb()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    env = dict(os.environ, DFVO_WORKERS=str(workers), DFVO_MODEL_DIR=str(model_dir),
+               DFVO_WORKER_QUEUE=str(4 * sessions), DFVO_MAX_SESSIONS="64")  # fmt: skip
+    env.pop("DFVO_REDIS_URL", None)
+    if redis_url:
+        env["DFVO_REDIS_URL"] = redis_url
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    cam = seq.camera
+    body = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
+                       "height": cam.height}, "model_set": model_set, "depth": "model", "flow": "model"}  # fmt: skip
+    out: dict[str, Any] = {"store": "redis" if redis_url else "memory"}
+    try:
+        _wait_ready(url)
+        with DfvoClient(url) as c:
+            # warm-up session: loads the workers' models and the first-run allocations, then goes away
+            warm = c.create_session(body)
+            list(c.stream(warm, messages[:2]))
+            c.http.delete(f"/sessions/{warm}")
+            time.sleep(0.5)
+            main_before = _rss_mb(proc.pid)
+            ids = [c.create_session(body) for _ in range(sessions)]
+        samples: list[float] = []
+        stop = threading.Event()
+
+        def sample() -> None:
+            while not stop.is_set():
+                samples.append(_tree_rss_mb(proc.pid))
+                time.sleep(0.2)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        errors: list[str] = []
+        counts = [0] * sessions
+
+        def run(i: int) -> None:
+            with DfvoClient(url) as client:
+                for answer in client.stream(ids[i], messages, window=2):
+                    if "error" in answer:
+                        errors.append(str(answer))
+                    else:
+                        counts[i] += 1
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(sessions)]
+        start = time.perf_counter()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        elapsed = time.perf_counter() - start
+        main_after = _rss_mb(proc.pid)
+        stop.set()
+        sampler.join()
+        # the first frame of a session needs no flow: count the timed frames after it
+        out["service_fps"] = sum(max(n - 1, 0) for n in counts) / elapsed
+        out["frames_answered"] = sum(counts)
+        out["errors"] = errors[:5]
+        out["rss_peak_mb_service_and_workers"] = max(samples) if samples else None
+        out["rss_median_mb_service_and_workers"] = statistics.median(samples) if samples else None
+        out["service_process_growth_mb_per_session"] = (main_after - main_before) / sessions
+        if redis_url:
+            import redis
+
+            rc = redis.Redis.from_url(redis_url)
+            out["redis_state_bytes_per_session"] = float(
+                np.mean([rc.memory_usage(f"dfvo:{sid}:state") or 0 for sid in ids])
+            )
+            out["redis_bytes_per_frame"] = float(
+                np.mean([(rc.memory_usage(f"dfvo:{sid}:traj") or 0) / len(messages) for sid in ids])
+            )
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    return out
+
+
+def _wait_ready(url: str, timeout_s: float = 120.0) -> None:
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        try:
+            with DfvoClient(url) as c:
+                if c.http.get("/readyz").status_code == 200:
+                    return
+        except Exception:
+            pass
+        time.sleep(0.3)
+    raise RuntimeError("the service did not become ready")

@@ -1,0 +1,91 @@
+"""The training recipes on tiny inputs: losses are finite and fall, training is seeded, exports meet the contract."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from dfvo_core import Intrinsics  # noqa: E402
+from dfvo_core.se3 import se3_inverse  # noqa: E402
+from dfvo_core.synthetic import StreetScene, flow_from_depth, street_trajectory  # noqa: E402
+from models.contract import ModelKind  # noqa: E402
+from models.runtime import open_model  # noqa: E402
+from models.sources import OnnxDepth  # noqa: E402
+from models.training.depth import DepthExample, DepthRecipe, StereoClip, train_depth  # noqa: E402
+from models.training.export import export_trained_depth, export_trained_flow  # noqa: E402
+from models.training.flow import FlowPairExample, FlowRecipe, train_flow  # noqa: E402
+from models.training.losses import photometric, ssim_distance  # noqa: E402
+
+CAM = Intrinsics(fx=80.0, fy=80.0, cx=63.5, cy=31.5, width=128, height=64)
+
+
+def _renders(n: int) -> tuple[list, list]:
+    scene = StreetScene(seed=3)
+    poses = street_trajectory(n, step_m=0.8, seed=3)
+    return [scene.render(CAM, T) for T in poses], poses
+
+
+def _clips() -> list[StereoClip]:
+    renders, poses = _renders(4)
+    scene = StreetScene(seed=3)
+    b = 0.5
+    shift = np.eye(4)
+    shift[0, 3] = b
+    rights = [scene.render(CAM, T @ shift)[0] for T in poses]
+    clips = []
+    for k in (1, 2):
+        clips.append(StereoClip(
+            left=renders[k][0], right=rights[k], prev_left=renders[k - 1][0], prev_right=rights[k - 1],
+            next_left=renders[k + 1][0], next_right=rights[k + 1], K=CAM.K, baseline_m=b,
+            T_prev_cur=se3_inverse(poses[k - 1]) @ poses[k], T_next_cur=se3_inverse(poses[k + 1]) @ poses[k],
+            depth_left_m=renders[k][1],
+        ))  # fmt: skip
+    return clips
+
+
+def test_photometric_is_zero_for_identical_images_and_positive_otherwise() -> None:
+    x = torch.rand(1, 3, 16, 16)
+    assert float(photometric(x, x).max()) < 1e-6
+    assert float(photometric(x, torch.rand(1, 3, 16, 16)).mean()) > 0.05
+    assert float(ssim_distance(x, 1 - x).min()) >= 0.0
+
+
+def test_depth_training_is_seeded_and_lowers_the_loss(tmp_path: Path) -> None:
+    clips = _clips()
+    rendered = [DepthExample(im, d) for im, d in _renders(3)[0]]
+    recipe = DepthRecipe(steps=12, clips_per_batch=2, crop_width=96, rendered_per_batch=2, sensor_per_batch=0,
+                         threads=1, log_every=1, checkpoint_every=12)  # fmt: skip
+    a = train_depth(clips, rendered, [], recipe, tmp_path / "a", log=lambda _: None)
+    b = train_depth(clips, rendered, [], recipe, tmp_path / "b", log=lambda _: None)
+    for pa, pb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        assert torch.equal(pa, pb)
+    rows = [json.loads(line) for line in (tmp_path / "a" / "depth_train.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["total"]) for r in rows)
+    assert np.mean([r["total"] for r in rows[-3:]]) < np.mean([r["total"] for r in rows[:3]])
+    onnx_path = export_trained_depth(tmp_path / "a" / "depth.pt", tmp_path / "d.onnx", "test-depth", {"seed": "0"})
+    depth = OnnxDepth(onnx_path)
+    assert depth.contract.kind is ModelKind.DEPTH and depth.contract.provenance["seed"] == "0"
+    assert depth.contract.input.width is None  # any multiple-of-32 size
+
+
+def test_flow_training_runs_and_exports_a_flow_pair_model(tmp_path: Path) -> None:
+    renders, poses = _renders(4)
+    rendered = [
+        FlowPairExample(a[0], b[0], flow_from_depth(a[1], CAM.K, se3_inverse(Tb) @ Ta))
+        for a, b, Ta, Tb in zip(renders, renders[1:], poses, poses[1:], strict=False)
+    ]
+    real = [FlowPairExample(a[0], b[0]) for a, b in itertools.pairwise(renders)]
+    recipe = FlowRecipe(steps=4, pairs_per_batch=2, rendered_per_batch=2, crop=(64, 96), threads=1, log_every=1,
+                        checkpoint_every=4, mask_after=2)  # fmt: skip
+    train_flow(real, rendered, recipe, tmp_path, log=lambda _: None)
+    runner = open_model(export_trained_flow(tmp_path / "flow.pt", tmp_path / "f.onnx", "test-flow", {}))
+    assert runner.contract.kind is ModelKind.FLOW_PAIR and runner.contract.flow is not None
+    x = np.random.default_rng(0).random((2, 3, 64, 128), dtype=np.float32)
+    out = runner.run({runner.input_names[0]: x, runner.input_names[1]: x[::-1].copy()})[0]
+    assert out.shape == (2, 2, 16, 32) and np.isfinite(out).all()

@@ -8,7 +8,7 @@ says whether it is available and why not.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import Any, Protocol
@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from models.contract import ContractError, ModelContract, ModelKind
 
-__all__ = ["Precision", "Runner", "RuntimeOptions", "fast_path_support", "open_model"]
+__all__ = ["Precision", "Runner", "RuntimeOptions", "default_providers", "fast_path_support", "open_model"]
 
 
 class Precision(StrEnum):
@@ -27,11 +27,18 @@ class Precision(StrEnum):
     AUTO = "auto"  # fast when supported, else exact
 
 
+def default_providers() -> tuple[str, ...]:
+    names = [p.strip() for p in os.environ.get("DFVO_PROVIDERS", "CUDAExecutionProvider").split(",") if p.strip()]
+    return (*[p for p in names if p != "CPUExecutionProvider"], "CPUExecutionProvider")
+
+
 @dataclass(frozen=True)
 class RuntimeOptions:
     precision: Precision = Precision.EXACT
     threads: int | None = None  # intra-op threads; None = all cores
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    # ONNX Runtime execution providers in order of preference, those not installed skipped; CPU always
+    # last. ``DFVO_PROVIDERS`` (comma-separated) overrides for every process (workers inherit it).
+    providers: tuple[str, ...] = field(default_factory=default_providers)
 
 
 class Runner(Protocol):

@@ -228,9 +228,18 @@ def bench_models(data: Path, default: ModelSet, flow_model_set: ModelSet | None,
         if ms is not None and ms.flow is not None:
             flow_sources[ms.flow.stem] = OnnxFlow(ms.flow, options)
     result: dict[str, Any] = {"default_set": default.name, "default_flow": default.flow.stem if default.flow else "dis"}
+    fast_ok, _ = fast_path_support()
+    if fast_ok:  # the fast path's accuracy cost, beside the exact path
+        fast = RuntimeOptions(precision=Precision.FAST)
+        for ms in (default, flow_model_set):
+            if ms is not None and ms.flow is not None:
+                flow_sources[ms.flow.stem + " (fast)"] = OnnxFlow(ms.flow, fast)
     result["flow"] = _flow_checks(flow_sources, data)
     if default.depth is not None:
         result["depth"] = {default.depth.stem: _depth_checks(OnnxDepth(default.depth, options), data)}
+        if fast_ok:
+            fast_depth = OnnxDepth(default.depth, RuntimeOptions(precision=Precision.FAST))
+            result["depth"][default.depth.stem + " (fast)"] = _depth_checks(fast_depth, data)
     seq = data / "kitti" / "06_f0000-0050" / "image_0"
     images = [_grey(read_image(p)) for p in sorted(seq.glob("*.png"))[:2]]
     result["speed_640x192"] = {default.name: _speed(default, images, repeats)}

@@ -9,6 +9,7 @@ ServiceError                 status  code
 ├── InvalidFrame             422     invalid_frame        (corrupt or truncated image, wrong size)
 ├── InvalidParameters        422     invalid_parameters   (session options the camera or tracker refuse)
 ├── TooManySessions          429     too_many_sessions    (Retry-After)
+├── FrameRateExceeded        429     frame_rate_exceeded  (Retry-After; DFVO_MAX_FPS per session)
 ├── SessionBusy              503     session_busy         (Retry-After)
 └── StoreUnavailable         503     store_unavailable    (Retry-After)
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 __all__ = [
     "FrameOutOfOrder",
+    "FrameRateExceeded",
     "InvalidFrame",
     "InvalidParameters",
     "PayloadTooLarge",
@@ -73,6 +75,10 @@ class InvalidParameters(ServiceError):
 
 class TooManySessions(ServiceError):
     status, code, retry_after_s = 429, "too_many_sessions", 30
+
+
+class FrameRateExceeded(ServiceError):
+    status, code, retry_after_s = 429, "frame_rate_exceeded", 1
 
 
 class SessionBusy(ServiceError):

@@ -7,6 +7,7 @@ checkpoint, measures depth and flow, tracks, and commits the pose with the new c
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -28,6 +29,7 @@ from models.pool import InferenceError, InferencePool, InferenceResult, PoolBusy
 from models.registry import DEFAULT_SET, ModelSet, UnknownModelSetError, model_sets, resolve_model_set
 from service.errors import (
     FrameOutOfOrder,
+    FrameRateExceeded,
     InvalidFrame,
     InvalidParameters,
     ServiceError,
@@ -90,9 +92,12 @@ class SessionManager:
         self._pools: dict[Any, InferencePool] = {}
         # per session: the last prepared frame (index, working image) and a frame measured ahead
         self._prepared: dict[str, tuple[int, NDArray[np.uint8]]] = {}
-        self._ahead: dict[str, tuple[int, int, Any, Future[InferenceResult]]] = {}
+        # per session: frames measured ahead, by frame index → (ref index, prepared frame, inference)
+        self._ahead: dict[str, dict[int, tuple[int, Any, Future[InferenceResult]]]] = {}
         self._networks: dict[tuple[str, str], object] = {}
         self._validated: set[tuple[str, str]] = set()
+        self._buckets: dict[str, tuple[float, float]] = {}  # session → (tokens, last refill)
+        self._rate_lock = threading.Lock()
         self._model_dir = Path(settings.model_dir) if settings.model_dir else None
 
     # -- sessions
@@ -201,14 +206,21 @@ class SessionManager:
         self.request_of(session_id, owner)
         with self._locked(session_id):
             self._call(self.store.reset, session_id)
-            self._states.pop(session_id, None)
+            self._forget(session_id)
 
     def delete(self, session_id: str, owner: str | None = None) -> None:
         self.request_of(session_id, owner)
         if not self._call(self.store.delete, session_id):
             raise SessionNotFound(f"no session {session_id}")
         self._pipelines.pop(session_id, None)
+        self._forget(session_id)
+        self._buckets.pop(session_id, None)
+
+    def _forget(self, session_id: str) -> None:
+        """Drop what this process cached of a session's history (after a reset or delete)."""
         self._states.pop(session_id, None)
+        self._prepared.pop(session_id, None)
+        self._ahead.pop(session_id, None)
 
     @contextmanager
     def _locked(self, session_id: str) -> Iterator[None]:
@@ -242,8 +254,23 @@ class SessionManager:
             self.metrics.frame.observe(time.perf_counter() - start)
         return public
 
+    def _admit(self, session_id: str) -> None:
+        """Token bucket per session (this replica): ``max_fps`` sustained, bursts of two seconds."""
+        rate = self.settings.max_fps
+        if rate is None:
+            return
+        now = time.monotonic()
+        with self._rate_lock:
+            tokens, last = self._buckets.get(session_id, (2.0 * rate, now))
+            tokens = min(2.0 * rate, tokens + (now - last) * rate)
+            if tokens < 1.0:
+                self._buckets[session_id] = (tokens, now)
+                raise FrameRateExceeded(f"more than {rate:g} frames per second for this session; slow down")
+            self._buckets[session_id] = (tokens - 1.0, now)
+
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
         request, _ = self.request_of(session_id, owner)
+        self._admit(session_id)
         with self._locked(session_id):
             last = self._call(self.store.last, session_id)
             if last is not None and upload.frame_index <= last.frame_index:
@@ -287,8 +314,14 @@ class SessionManager:
             self.metrics.stage.labels("service_commit").observe(time.perf_counter() - t_commit)
             self._states[session_id] = state
             if state.image_ref_work is not None:
-                self._prepared[session_id] = (result.frame_index, state.image_ref_work)
+                self._advance_prepared(session_id, result.frame_index, state.image_ref_work)
             return public
+
+    def _advance_prepared(self, session_id: str, index: int, image_work: NDArray[np.uint8]) -> None:
+        """Remember the newest prepared frame (a frame measured ahead may already be newer)."""
+        current = self._prepared.get(session_id)
+        if current is None or index >= current[0]:
+            self._prepared[session_id] = (index, image_work)
 
     # -- inference in worker processes (DFVO_WORKERS > 0)
     def _pool(self, request: SessionCreate) -> InferencePool:
@@ -327,17 +360,20 @@ class SessionManager:
             future = self._pool(request).submit(session_id, prepared, ref_image)
         except (ServiceError, DfvoError, InferenceError, StoreUnavailableError):
             return
-        self._ahead[session_id] = (upload.frame_index, ref_index, prepared, future)
+        ahead = self._ahead.setdefault(session_id, {})
+        ahead[upload.frame_index] = (ref_index, prepared, future)
+        for stale in sorted(ahead)[:-4]:  # a client that never sends what it announced
+            ahead.pop(stale)
         self._prepared[session_id] = (upload.frame_index, prepared.image_work)
 
     def _track_pooled(self, session_id: str, request: SessionCreate, vo: VisualOdometry, state: OdometryState,
                       frame: Frame) -> tuple[OdometryState, FrameResult]:  # fmt: skip
         vo.check_order(state, frame.index)
-        ahead = self._ahead.pop(session_id, None)
+        ahead = self._ahead.get(session_id, {}).pop(frame.index, None)
         ref_index = state.tracker.frame_index
         try:
-            if ahead is not None and ahead[0] == frame.index and ahead[1] == ref_index:
-                _, _, prepared, future = ahead
+            if ahead is not None and ahead[0] == ref_index:
+                _, prepared, future = ahead
             else:
                 start = time.perf_counter()
                 prepared = vo.preparer.prepare(frame)
@@ -349,7 +385,7 @@ class SessionManager:
             raise SessionBusy(f"inference is saturated: {exc}") from exc
         except InferenceError as exc:
             raise SessionBusy(f"inference failed ({exc}); the frame was not committed, send it again") from exc
-        self._prepared[session_id] = (frame.index, prepared.image_work)
+        self._advance_prepared(session_id, frame.index, prepared.image_work)
         return vo.track(state, prepared, measured.depth_hw, measured.flow, frame.translation_norm_m,
                         measured.timings_ms)  # fmt: skip
 

@@ -20,6 +20,7 @@ class Settings(BaseSettings):
     api_keys: str | None = Field(None, description="comma-separated bearer tokens; unset = no authentication")
     workers: int = Field(0, ge=0, le=64, description="inference worker processes; 0 = in the request threads")
     worker_queue: int = Field(16, ge=1, description="inference requests in flight across sessions (backpressure)")
+    max_fps: float | None = Field(None, gt=0, description="frames per second per session (burst of 2 s); unset = any")
     model_dir: str | None = Field(None, description="folder of extra model sets, one sub-folder per set")
     precision: str = Field("exact", pattern="^(exact|fast|auto)$", description="CNN inference path")
 

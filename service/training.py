@@ -122,16 +122,22 @@ def rendered_examples(n_scenes: int = 6, frames_per_scene: int = 20, seed: int =
     return out
 
 
-def train_default_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
-    """The committed depth model's recipe: KITTI 06 stereo clips (frames < 40), even TUM frames,
-    rendered streets. Returns the state-dict path."""
+def train_default_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2,
+                        indoor: bool = True) -> Path:  # fmt: skip
+    """The committed depth model's recipe: KITTI 06 stereo clips (frames < 40), rendered streets and
+    (``indoor``) the even TUM frames with a scale-invariant loss on their sensor depth.
+
+    Measured on earlier runs of this recipe: with TUM's metric depth as a target, a network this small
+    learns the desk's depth at the bottom of the image and predicts ~0.85 m over whole unseen street
+    frames (kitti/07); without TUM at all, indoor shape suffers (TUM abs-rel 0.38). Shape-only indoor
+    supervision keeps both. Returns the state-dict path."""
     from models.training.depth import DepthRecipe, train_depth
 
     data = shared / "data"
     clips = kitti_stereo_clips(data / "kitti" / "06_f0000-0050")
-    sensor = tum_examples(data / "tum" / "fr1_xyz_f000-099", parity=0)
+    sensor = tum_examples(data / "tum" / "fr1_xyz_f000-099", parity=0) if indoor else []
     rendered = rendered_examples(seed=seed)
-    recipe = DepthRecipe(steps=steps, seed=seed, threads=threads)
+    recipe = DepthRecipe(steps=steps, seed=seed, threads=threads, sensor_per_batch=2 if indoor else 0)
     train_depth(clips, rendered, sensor, recipe, out_dir)  # type: ignore[arg-type]
     return out_dir / "depth.pt"
 

@@ -35,6 +35,7 @@ from models.training.losses import (
     edge_aware_smoothness,
     log_depth_l1,
     photometric,
+    scale_invariant_log_l1,
 )
 from models.training.nets import DepthNet
 
@@ -87,6 +88,9 @@ class DepthRecipe:
     stereo_supervision: float = 0.3
     rendered_supervision: float = 0.2
     sensor_supervision: float = 0.2
+    # indoor sensor depth teaches shape only: its metric values (a desk at the bottom of the image)
+    # would otherwise leak into street scenes (measured: ~0.85 m predicted over whole kitti/07 frames)
+    sensor_scale_invariant: bool = True
     threads: int = 2
     log_every: int = 50
     checkpoint_every: int = 200
@@ -223,7 +227,7 @@ def _stereo_loss(net: DepthNet, clips: list[StereoClip], rng: np.random.Generato
 
 
 def _supervised_loss(net: DepthNet, examples: list[DepthExample], n: int, crop_hw: tuple[int, int] | None,
-                     rng: np.random.Generator, smoothness: float) -> Tensor:  # fmt: skip
+                     rng: np.random.Generator, smoothness: float, scale_invariant: bool = False) -> Tensor:  # fmt: skip
     images, depths = [], []
     for i in rng.choice(len(examples), size=n, replace=False):
         ex = examples[int(i)]
@@ -239,7 +243,9 @@ def _supervised_loss(net: DepthNet, examples: list[DepthExample], n: int, crop_h
         depths.append(np.ascontiguousarray(depth))
     x = _tensor(images)
     disp = net(x)
-    loss = log_depth_l1(disparity_to_depth(disp)[:, 0], torch.from_numpy(np.stack(depths)))
+    target = torch.from_numpy(np.stack(depths))
+    pred = disparity_to_depth(disp)[:, 0]
+    loss = scale_invariant_log_l1(pred, target) if scale_invariant else log_depth_l1(pred, target)
     return loss + smoothness * edge_aware_smoothness(disp, x)
 
 
@@ -276,8 +282,9 @@ def train_depth(
                 total = total + recipe.rendered_supervision * parts["rendered"]
             if sensor and recipe.sensor_per_batch:
                 parts["sensor"] = _supervised_loss(
-                    net, sensor, recipe.sensor_per_batch, recipe.sensor_crop, rng, recipe.smoothness
-                )
+                    net, sensor, recipe.sensor_per_batch, recipe.sensor_crop, rng, recipe.smoothness,
+                    scale_invariant=recipe.sensor_scale_invariant,
+                )  # fmt: skip
                 total = total + recipe.sensor_supervision * parts["sensor"]
             opt.zero_grad(set_to_none=True)
             total.backward()

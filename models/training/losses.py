@@ -13,6 +13,7 @@ __all__ = [
     "fb_consistency",
     "log_depth_l1",
     "photometric",
+    "scale_invariant_log_l1",
     "ssim_distance",
 ]
 
@@ -80,6 +81,17 @@ def log_depth_l1(pred_depth: Tensor, target_depth: Tensor) -> Tensor:
     if not bool(valid.any()):
         return pred_depth.sum() * 0.0
     return (torch.log(pred_depth[valid]) - torch.log(target_depth[valid])).abs().mean()
+
+
+def scale_invariant_log_l1(pred_depth: Tensor, target_depth: Tensor) -> Tensor:
+    """Per image, mean |log pred − log target − their mean difference| (depth shape, not scale)."""
+    losses = []
+    for p, t in zip(pred_depth, target_depth, strict=True):
+        valid = t > 0
+        if bool(valid.any()):
+            d = torch.log(p[valid]) - torch.log(t[valid])
+            losses.append((d - d.mean()).abs().mean())
+    return torch.stack(losses).mean() if losses else pred_depth.sum() * 0.0
 
 
 def fb_consistency(flow_fwd: Tensor, flow_bwd_warped: Tensor) -> Tensor:

@@ -56,3 +56,11 @@ def test_graph_must_match_its_kind(tmp_path: Path) -> None:
 def test_contract_json_round_trip() -> None:
     c = ModelContract.from_json(contract_json())
     assert ModelContract.from_json(c.to_json()) == c
+
+
+def test_providers_default_to_cuda_then_cpu_and_follow_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    from models.runtime import RuntimeOptions
+
+    assert RuntimeOptions().providers == ("CUDAExecutionProvider", "CPUExecutionProvider")
+    monkeypatch.setenv("DFVO_PROVIDERS", "CPUExecutionProvider")
+    assert RuntimeOptions().providers == ("CPUExecutionProvider",)

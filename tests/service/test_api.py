@@ -50,7 +50,7 @@ def store(request: pytest.FixtureRequest) -> SessionStore:
     return MemoryStore() if request.param == "memory" else redis_store()
 
 
-def client_for(store: SessionStore, **settings: int) -> TestClient:
+def client_for(store: SessionStore, **settings: float) -> TestClient:
     return TestClient(create_app(Settings(**settings), store))
 
 
@@ -246,3 +246,16 @@ def test_api_keys_own_their_sessions(stereo_frames: list[tuple[bytes, bytes]]) -
         with c.websocket_connect(f"/sessions/{sid}/stream") as ws:
             assert ws.receive()["code"] == 1008
         assert c.get("/healthz").status_code == 200  # probes stay open
+
+
+def test_frame_rate_limit_per_session(store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    with client_for(store, max_fps=0.5) as c:  # a burst of 2 s = 1 frame, then one every 2 s
+        sid = c.post("/sessions", json={"camera": CAMERA, "depth": "none"}).json()["id"]
+        post_png(c, sid, 0, stereo_frames[0][0])
+        r = c.post(f"/sessions/{sid}/frames", params={"frame_index": 1}, content=stereo_frames[1][0],
+                   headers={"content-type": "image/png"})  # fmt: skip
+        assert r.status_code == 429 and r.json()["error"] == "frame_rate_exceeded"
+        assert int(r.headers["retry-after"]) >= 1
+        other = c.post("/sessions", json={"camera": CAMERA, "depth": "none"}).json()["id"]
+        post_png(c, other, 0, stereo_frames[0][0])  # the limit is per session
+        assert c.get(f"/sessions/{sid}").json()["frame_count"] == 1  # the refused frame left no trace

@@ -1,0 +1,36 @@
+"""Ground-truth readers and the flow checks of ``dfvo bench models`` against published DIS figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dfvo_core.sources import DisFlow
+from service.bench_models import _epe, _grey, _selected_epe, read_flo, read_kitti_flow
+from service.datasets.base import read_image
+from tests.conftest import shared
+
+
+@pytest.mark.shared_data
+def test_dis_epe_matches_the_published_baseline() -> None:
+    """shared/data/README.md: OpenCV DIS medium, grey input: KITTI pair 38.5 px, RubberWhale 0.23 px."""
+    kitti, mb = shared("flow/kitti_pair"), shared("flow/middlebury_rubberwhale")
+    gt, valid = read_kitti_flow(kitti / "flow_gt.png")
+    assert 0.1 < valid.mean() < 0.25  # sparse: ~16 % valid
+    a, b = _grey(read_image(kitti / "frame1.png")), _grey(read_image(kitti / "frame2.png"))
+    dis = DisFlow("medium")
+    assert _epe(dis.flow_pair(a, b).forward_hw2, gt, valid) == pytest.approx(38.5, abs=3.0)
+    selected, n = _selected_epe(dis, a, b, gt, valid)
+    assert n > 100 and selected < 38.5  # the fb-consistent points are the good ones
+    mgt, mvalid = read_flo(mb / "flow_gt.flo")
+    ma = _grey(read_image(mb / "frame10_rubberwhale1.png"))
+    mb2 = _grey(read_image(mb / "frame11_rubberwhale2.png"))
+    assert mgt.shape == (*ma.shape, 2) and not mvalid.all()
+    assert _epe(dis.flow_pair(ma, mb2).forward_hw2, mgt, mvalid) == pytest.approx(0.23, abs=0.05)
+
+
+def test_read_flo_rejects_other_files(tmp_path) -> None:
+    p = tmp_path / "x.flo"
+    p.write_bytes(b"nope" + np.zeros(8, np.uint8).tobytes())
+    with pytest.raises(ValueError, match=r"not a \.flo file"):
+        read_flo(p)

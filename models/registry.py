@@ -36,10 +36,10 @@ class ModelSet:
 def _builtin() -> dict[str, ModelSet]:
     depth = ZOO_DIR / DEPTH_FILE
     flow = ZOO_DIR / FLOW_FILE
-    return {
-        DEFAULT_SET: ModelSet(DEFAULT_SET, depth, None, "dfvo-depth-s depth network + DIS flow (the measured best)"),
-        "dfvo-s": ModelSet("dfvo-s", depth, flow, "dfvo-depth-s + dfvo-flow-s networks"),
-    }
+    sets = {DEFAULT_SET: ModelSet(DEFAULT_SET, depth, None, "dfvo-depth-s depth network + DIS flow (measured best)")}
+    if flow.is_file():  # the project's flow network, once one is good enough to ship (models/zoo/README.md)
+        sets["dfvo-s"] = ModelSet("dfvo-s", depth, flow, "dfvo-depth-s + dfvo-flow-s networks")
+    return sets
 
 
 def _pick(folder: Path, prefix: str) -> Path | None:

@@ -182,6 +182,10 @@ def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[Stre
             t.join()
         elapsed = time.perf_counter() - start
         main_after = _rss_mb(proc.pid)
+        with DfvoClient(url) as c:
+            out["cached_mb_per_session"] = float(
+                np.mean([c.session(sid).get("cached_bytes", 0) for sid in ids]) / 1e6
+            )
         stop.set()
         sampler.join()
         # the first frame of a session needs no flow: count the timed frames after it

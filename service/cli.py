@@ -298,7 +298,8 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     print(f"  pool alone: {r['pool_fps']:.2f} frames/s; through the service: {r['service_fps']:.2f} frames/s "
           f"({100 * r['service_fraction_of_pool']:.1f} % of the pool)")  # fmt: skip
     print(f"  resident memory, service + workers: peak {r['rss_peak_mb_service_and_workers']:.0f} MB; "
-          f"service process growth {r['service_process_growth_mb_per_session']:.1f} MB per session")  # fmt: skip
+          f"service process growth {r['service_process_growth_mb_per_session']:.1f} MB per session "
+          f"(arrays held: {r['cached_mb_per_session']:.1f} MB)")  # fmt: skip
     if "redis_state_bytes_per_session" in r:
         print(f"  Redis: state {r['redis_state_bytes_per_session'] / 1e6:.2f} MB per session, "
               f"{r['redis_bytes_per_frame']:.0f} B per trajectory frame")  # fmt: skip
@@ -460,12 +461,14 @@ def cmd_models_list(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_models(args: argparse.Namespace) -> int:
-    from models.registry import resolve_model_set
+    from models.registry import model_sets, resolve_model_set
     from service.bench_models import bench_models
 
     model_dir = Path(args.model_dir) if args.model_dir else None
     default = resolve_model_set(args.model_set, model_dir)
-    with_flow = resolve_model_set(args.flow_set, model_dir) if args.flow_set else None
+    with_flow = None
+    if args.flow_set and args.flow_set in model_sets(model_dir):
+        with_flow = resolve_model_set(args.flow_set, model_dir)
     result = bench_models(Path(args.data), default, with_flow, args.repeats)
     if args.json:
         print(json.dumps(result))
@@ -638,7 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
     bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
     bm.add_argument("--model-set", default="default")
-    bm.add_argument("--flow-set", default="dfvo-s", help="a set whose flow network is measured beside DIS")
+    bm.add_argument("--flow-set", default="dfvo-s", help="a set whose flow network to measure beside DIS")
     bm.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"))
     bm.add_argument("--repeats", type=int, default=10)
     bm.add_argument("--json", action="store_true")

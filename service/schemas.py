@@ -100,6 +100,7 @@ class SessionPublic(BaseModel):
     model_set: str
     depth: DepthMode
     flow: FlowMode
+    cached_bytes: int = Field(0, description="arrays this replica keeps in memory for the session")
     links: Links
 
 

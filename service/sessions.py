@@ -216,6 +216,28 @@ class SessionManager:
         self._forget(session_id)
         self._buckets.pop(session_id, None)
 
+    def cached_bytes(self, session_id: str) -> int:
+        """Bytes of the arrays this process keeps for a session: the checkpoint state, the last
+        prepared frame and frames measured ahead (what one more session costs, allocator aside)."""
+        seen: dict[int, int] = {}
+
+        def add(a: object) -> None:
+            if isinstance(a, np.ndarray):
+                seen[id(a)] = a.nbytes
+
+        state = self._states.get(session_id)
+        if state is not None:
+            add(state.image_ref_work)
+            add(state.tracker.depth_ref_hw)
+            add(state.tracker.mono_depth_ref_hw)
+        prepared = self._prepared.get(session_id)
+        if prepared is not None:
+            add(prepared[1])
+        for _, frame, _ in self._ahead.get(session_id, {}).values():
+            for name in ("image_native", "image_work", "right_native", "depth_native_m"):
+                add(getattr(frame, name, None))
+        return sum(seen.values())
+
     def _forget(self, session_id: str) -> None:
         """Drop what this process cached of a session's history (after a reset or delete)."""
         self._states.pop(session_id, None)

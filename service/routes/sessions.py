@@ -41,6 +41,7 @@ def _public(manager: ManagerDep, session_id: str, owner: str | None = None) -> S
         last_pose=pose,
         camera=request.camera,
         model_set=request.model_set,
+        cached_bytes=manager.cached_bytes(session_id),
         depth=request.depth,
         flow=request.flow,
         links=_links(session_id),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -29,7 +31,7 @@ def test_dis_epe_matches_the_published_baseline() -> None:
     assert _epe(dis.flow_pair(ma, mb2).forward_hw2, mgt, mvalid) == pytest.approx(0.23, abs=0.05)
 
 
-def test_read_flo_rejects_other_files(tmp_path) -> None:
+def test_read_flo_rejects_other_files(tmp_path: Path) -> None:
     p = tmp_path / "x.flo"
     p.write_bytes(b"nope" + np.zeros(8, np.uint8).tobytes())
     with pytest.raises(ValueError, match=r"not a \.flo file"):

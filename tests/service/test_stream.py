@@ -113,8 +113,11 @@ def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_
 
 
 def test_inference_workers_with_lookahead_give_the_same_trajectory(demo: list[StreamMessage]) -> None:
+    requests: list[int] = []
+
     def run(workers: int) -> list[dict]:
-        with TestClient(create_app(Settings(workers=workers), MemoryStore())) as c:
+        app = create_app(Settings(workers=workers), MemoryStore())
+        with TestClient(app) as c:
             sid = c.post("/sessions", json=BODY).json()["id"]
             with c.websocket_connect(f"/sessions/{sid}/stream") as ws:
                 for msg in demo[:2]:  # two frames in flight: the second is measured ahead
@@ -124,9 +127,11 @@ def test_inference_workers_with_lookahead_give_the_same_trajectory(demo: list[St
                     ws.send_bytes(encode_message(msg))
                     answers.append(json.loads(ws.receive_text()))
                 answers.append(json.loads(ws.receive_text()))
+            requests.extend(pool._next_id for pool in app.state.manager._pools.values())
         return answers
 
     inline, pooled = run(0), run(1)
+    assert requests == [6]  # each frame measured once: ahead, never again when it is processed
     assert [a["frame_index"] for a in pooled] == list(range(6))
     for a, b in zip(inline, pooled, strict=True):
         assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)

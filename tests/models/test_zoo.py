@@ -1,0 +1,47 @@
+"""The shipped models: contract, cards, size budget, and metric depth on a real frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dfvo_core.frames import FramePreparer
+from dfvo_core.sources import StereoDepth
+from models.contract import ModelKind
+from models.registry import DEFAULT_SET, ZOO_DIR, model_sets
+from models.runtime import open_model
+from models.sources import OnnxDepth
+from service.datasets import open_sequence
+from tests.conftest import shared
+
+
+def test_shipped_models_meet_the_contract_have_cards_and_fit_the_budget() -> None:
+    files = sorted(ZOO_DIR.glob("*.onnx"))
+    assert files, "models/zoo holds the default models"
+    assert sum(f.stat().st_size for f in files) <= 40 * 1024 * 1024
+    for f in files:
+        runner = open_model(f)
+        assert runner.contract.kind in (ModelKind.DEPTH, ModelKind.FLOW_PAIR)
+        assert "CC-BY-NC-SA-3.0" in runner.contract.licence
+        assert {"recipe", "seed", "state_dict_sha256"} <= set(runner.contract.provenance)
+        card = f.with_suffix(".md")
+        assert card.is_file() and "## Measured" in card.read_text(), f"{card.name}: the model card"
+    default = model_sets()[DEFAULT_SET]
+    assert default.depth is not None and default.depth.is_file() and default.flow is None  # DIS, by measurement
+
+
+@pytest.mark.shared_data
+def test_default_depth_is_metric_on_a_held_out_kitti_frame() -> None:
+    seq = open_sequence(shared("kitti/06_f0000-0050"))
+    assert seq.baseline_m is not None
+    prep = FramePreparer(seq.camera, (640, 192))
+    frame = prep.prepare(seq.frame(seq.specs[45], right=True))  # frames ≥ 40 were never trained on
+    ref = prep.depth_to_work(StereoDepth(seq.baseline_m).depth(frame))
+    default = model_sets()[DEFAULT_SET]
+    assert default.depth is not None
+    pred = OnnxDepth(default.depth).depth(frame)
+    assert pred is not None and pred.shape == (192, 640)
+    valid = (ref > 0) & (ref < 30)
+    valid[:60] = False
+    abs_rel = float(np.mean(np.abs(pred[valid] - ref[valid]) / ref[valid]))
+    assert abs_rel < 0.3, abs_rel  # metric without any scaling

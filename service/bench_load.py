@@ -14,11 +14,7 @@ Without a model set the DF-VO architectures with random weights are exported at 
 
 from __future__ import annotations
 
-import os
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -29,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from models.registry import resolve_model_set
-from service.bench_service import _redis_url
+from service.bench_service import bench_redis_and_port, start_service
 from service.client import DfvoClient
 from service.datasets import open_sequence
 from service.protocol import StreamMessage
@@ -123,28 +119,15 @@ def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2
 
 def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[StreamMessage], sessions: int,
                   workers: int) -> dict[str, Any]:  # fmt: skip
-    redis_url = _redis_url()
-    if redis_url:
-        import redis
-
-        redis.Redis.from_url(redis_url).flushdb()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    env = dict(os.environ, DFVO_WORKERS=str(workers), DFVO_MODEL_DIR=str(model_dir),
-               DFVO_WORKER_QUEUE=str(4 * sessions), DFVO_MAX_SESSIONS="64")  # fmt: skip
-    env.pop("DFVO_REDIS_URL", None)
-    if redis_url:
-        env["DFVO_REDIS_URL"] = redis_url
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    redis_url, port = bench_redis_and_port()
     url = f"http://127.0.0.1:{port}"
+    proc = start_service(port, redis_url, {"DFVO_WORKERS": str(workers), "DFVO_MODEL_DIR": str(model_dir),
+                                           "DFVO_WORKER_QUEUE": str(4 * sessions)})  # fmt: skip
     cam = seq.camera
     body = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
                        "height": cam.height}, "model_set": model_set, "depth": "model", "flow": "model"}  # fmt: skip
     out: dict[str, Any] = {"store": "redis" if redis_url else "memory"}
     try:
-        _wait_ready(url)
         with DfvoClient(url) as c:
             # warm-up session: loads the workers' models and the first-run allocations, then goes away
             warm = c.create_session(body)
@@ -209,16 +192,3 @@ def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[Stre
         proc.terminate()
         proc.wait(30)
     return out
-
-
-def _wait_ready(url: str, timeout_s: float = 120.0) -> None:
-    deadline = time.time() + timeout_s
-    while time.time() < deadline:
-        try:
-            with DfvoClient(url) as c:
-                if c.http.get("/readyz").status_code == 200:
-                    return
-        except Exception:
-            pass
-        time.sleep(0.3)
-    raise RuntimeError("the service did not become ready")

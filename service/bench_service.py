@@ -32,7 +32,7 @@ from service.datasets import open_sequence
 from service.protocol import StreamMessage
 from service.runner import DepthKind, FlowKind, build_odometry
 
-__all__ = ["bench_service", "start_service"]
+__all__ = ["bench_redis_and_port", "bench_service", "start_service"]
 
 
 def _rss_mb(pid: int) -> float:
@@ -42,9 +42,11 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def start_service(port: int, redis_url: str | None) -> subprocess.Popen[bytes]:
-    """``dfvo serve`` as a real process on ``port``; returns once ``/readyz`` answers 200."""
-    env = dict(os.environ)
+def start_service(port: int, redis_url: str | None,
+                  settings: dict[str, str] | None = None) -> subprocess.Popen[bytes]:  # fmt: skip
+    """``dfvo serve`` as a real process on ``port`` (extra ``DFVO_*`` ``settings``); returns once
+    ``/readyz`` answers 200."""
+    env = dict(os.environ) | (settings or {})
     env.pop("DFVO_REDIS_URL", None)
     if redis_url:
         env["DFVO_REDIS_URL"] = redis_url
@@ -71,6 +73,18 @@ def _metric_mean(client: DfvoClient, stage: str) -> float | None:
         elif line.startswith(f'dfvo_stage_seconds_count{{stage="{stage}"}}'):
             count = float(line.split()[-1])
     return 1e3 * total / count if total is not None and count else None
+
+
+def bench_redis_and_port() -> tuple[str | None, int]:
+    """An emptied benchmark Redis database (None without a server) and a free loopback port."""
+    redis_url = _redis_url()
+    if redis_url:
+        import redis
+
+        redis.Redis.from_url(redis_url).flushdb()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return redis_url, int(s.getsockname()[1])
 
 
 def _redis_url() -> str | None:
@@ -107,14 +121,7 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
                       s.right_image.read_bytes() if mode == "stereo" and s.right_image else None)
         for s in seq.specs
     ]  # fmt: skip
-    redis_url = _redis_url()
-    if redis_url:
-        import redis
-
-        redis.Redis.from_url(redis_url).flushdb()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
+    redis_url, port = bench_redis_and_port()
     url = f"http://127.0.0.1:{port}"
     report: dict[str, Any] = {"source": source, "frames": len(frames), "store": "redis" if redis_url else "memory",
                               "pipeline_ms_p50": statistics.median(pipeline_ms[1:])}  # fmt: skip

@@ -16,9 +16,6 @@ Everything is seeded; the number of steps, not a wall clock, ends training.
 
 from __future__ import annotations
 
-import json
-import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +26,7 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import Tensor
 
+from models.training.loop import optimise
 from models.training.losses import (
     backproject_warp,
     disparity_to_depth,
@@ -262,42 +260,23 @@ def train_depth(
     torch.set_num_threads(recipe.threads)
     rng = np.random.default_rng(recipe.seed)
     net = DepthNet()
-    opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, recipe.steps) / recipe.steps))
-    )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with (out_dir / "depth_train.jsonl").open("w") as journal:
-        for step in range(recipe.steps):
-            net.train()
-            picks = rng.choice(len(clips), size=recipe.clips_per_batch, replace=False)
-            parts = _stereo_loss(net, [clips[int(i)] for i in picks], rng, recipe)
-            total = parts["total"]
-            if rendered and recipe.rendered_per_batch:
-                parts["rendered"] = _supervised_loss(
-                    net, rendered, recipe.rendered_per_batch, (rendered[0].image.shape[0], recipe.crop_width), rng,
-                    recipe.smoothness,
-                )  # fmt: skip
-                total = total + recipe.rendered_supervision * parts["rendered"]
-            if sensor and recipe.sensor_per_batch:
-                parts["sensor"] = _supervised_loss(
-                    net, sensor, recipe.sensor_per_batch, recipe.sensor_crop, rng, recipe.smoothness,
-                    scale_invariant=recipe.sensor_scale_invariant,
-                )  # fmt: skip
-                total = total + recipe.sensor_supervision * parts["sensor"]
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-            opt.step()
-            sched.step()
-            if step % recipe.log_every == 0 or step == recipe.steps - 1:
-                row = {"step": step, "s": round(time.perf_counter() - t0, 1), "lr": sched.get_last_lr()[0]}
-                row |= {k: round(float(v.detach()), 5) for k, v in parts.items()}
-                row["total"] = round(float(total.detach()), 5)
-                journal.write(json.dumps(row) + "\n")
-                journal.flush()
-                log(json.dumps(row))
-            if (step + 1) % recipe.checkpoint_every == 0 or step == recipe.steps - 1:
-                torch.save(net.state_dict(), out_dir / "depth.pt")
+    def losses(step: int) -> tuple[Tensor, dict[str, Tensor]]:
+        picks = rng.choice(len(clips), size=recipe.clips_per_batch, replace=False)
+        parts = _stereo_loss(net, [clips[int(i)] for i in picks], rng, recipe)
+        total = parts["total"]
+        if rendered and recipe.rendered_per_batch:
+            parts["rendered"] = _supervised_loss(
+                net, rendered, recipe.rendered_per_batch, (rendered[0].image.shape[0], recipe.crop_width), rng,
+                recipe.smoothness,
+            )  # fmt: skip
+            total = total + recipe.rendered_supervision * parts["rendered"]
+        if sensor and recipe.sensor_per_batch:
+            parts["sensor"] = _supervised_loss(
+                net, sensor, recipe.sensor_per_batch, recipe.sensor_crop, rng, recipe.smoothness,
+                scale_invariant=recipe.sensor_scale_invariant,
+            )  # fmt: skip
+            total = total + recipe.sensor_supervision * parts["sensor"]
+        return total, parts
+
+    optimise(net, losses, recipe.steps, recipe.lr, out_dir, "depth", recipe.log_every, recipe.checkpoint_every, log)
     return net.eval()

@@ -8,9 +8,6 @@ error at every level). Seeded; a number of steps ends training.
 
 from __future__ import annotations
 
-import json
-import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +19,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from models.training.depth import _jitter, _tensor
+from models.training.loop import optimise
 from models.training.losses import edge_aware_smoothness, fb_consistency, photometric
 from models.training.nets import FlowNet, warp
 
@@ -127,35 +125,16 @@ def train_flow(real: list[FlowPairExample], rendered: list[FlowPairExample], rec
     torch.set_num_threads(recipe.threads)
     rng = np.random.default_rng(recipe.seed)
     net = FlowNet()
-    opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, recipe.steps) / recipe.steps))
-    )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with (out_dir / "flow_train.jsonl").open("w") as journal:
-        for step in range(recipe.steps):
-            net.train()
-            a, b, _ = _crops(real, recipe.pairs_per_batch, recipe.crop, rng)
-            parts = _unsupervised(net, a, b, use_mask=step >= recipe.mask_after)
-            total = parts["photo"] + recipe.smoothness * parts["smooth"] + recipe.consistency * parts["fb"]
-            if rendered and recipe.rendered_per_batch:
-                ra, rb, gt = _crops(rendered, recipe.rendered_per_batch, recipe.crop, rng)
-                assert gt is not None
-                parts["rendered_epe"] = _supervised(net, ra, rb, gt)
-                total = total + recipe.rendered_supervision * parts["rendered_epe"]
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-            opt.step()
-            sched.step()
-            if step % recipe.log_every == 0 or step == recipe.steps - 1:
-                row = {"step": step, "s": round(time.perf_counter() - t0, 1), "lr": sched.get_last_lr()[0]}
-                row |= {k: round(float(v.detach()), 5) for k, v in parts.items()}
-                row["total"] = round(float(total.detach()), 5)
-                journal.write(json.dumps(row) + "\n")
-                journal.flush()
-                log(json.dumps(row))
-            if (step + 1) % recipe.checkpoint_every == 0 or step == recipe.steps - 1:
-                torch.save(net.state_dict(), out_dir / "flow.pt")
+    def losses(step: int) -> tuple[Tensor, dict[str, Tensor]]:
+        a, b, _ = _crops(real, recipe.pairs_per_batch, recipe.crop, rng)
+        parts = _unsupervised(net, a, b, use_mask=step >= recipe.mask_after)
+        total = parts["photo"] + recipe.smoothness * parts["smooth"] + recipe.consistency * parts["fb"]
+        if rendered and recipe.rendered_per_batch:
+            ra, rb, gt = _crops(rendered, recipe.rendered_per_batch, recipe.crop, rng)
+            assert gt is not None
+            parts["rendered_epe"] = _supervised(net, ra, rb, gt)
+            total = total + recipe.rendered_supervision * parts["rendered_epe"]
+        return total, parts
+
+    optimise(net, losses, recipe.steps, recipe.lr, out_dir, "flow", recipe.log_every, recipe.checkpoint_every, log)
     return net.eval()

@@ -175,10 +175,8 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
     return statistics.median(times)
 
 
-def _speed(model_set: ModelSet, images: list[U8], repeats: int) -> dict[str, Any]:
+def _speed(model_set: ModelSet, frames: list[PreparedFrame], repeats: int) -> dict[str, Any]:
     """ms per frame at 640×192: depth of the current frame + both flow directions."""
-    prep = FramePreparer(_camera_for(images[0]), WORK_SIZE)
-    frames = [prep.prepare(_frame(i, im)) for i, im in enumerate(images)]
     out: dict[str, Any] = {}
     dis = DisFlow("medium")
     out["dis_flow_ms"] = _median_ms(lambda: dis.flow_pair(frames[0].image_work, frames[1].image_work), repeats)
@@ -193,8 +191,8 @@ def _speed(model_set: ModelSet, images: list[U8], repeats: int) -> dict[str, Any
         if model_set.depth is not None:
             net = OnnxDepth(model_set.depth, options)
             depth_ms = _median_ms(lambda net=net: net.depth(frames[1]), repeats)  # type: ignore[misc]
-        flow_net = OnnxFlow(model_set.flow or "", options) if model_set.flow is not None else None
-        if flow_net is not None:
+        if model_set.flow is not None:
+            flow_net = OnnxFlow(model_set.flow, options)
             flow_ms = _median_ms(
                 lambda f=flow_net: f.flow_pair(frames[0].image_work, frames[1].image_work), repeats  # type: ignore[misc]
             )
@@ -204,45 +202,29 @@ def _speed(model_set: ModelSet, images: list[U8], repeats: int) -> dict[str, Any
     return out
 
 
-def _camera_for(image: U8) -> Any:
-    from dfvo_core import Intrinsics
-
-    h, w = image.shape[:2]
-    return Intrinsics(fx=707.0912, fy=707.0912, cx=601.8873, cy=183.1104, width=w, height=h)
-
-
-def _frame(index: int, image: U8) -> Any:
-    from dfvo_core import Frame
-
-    return Frame(index, image)
-
-
 def bench_models(data: Path, default: ModelSet, flow_model_set: ModelSet | None, repeats: int = 10) -> dict[str, Any]:
     """Accuracy and speed of ``default`` (its depth network; its flow, or DIS) with DIS and the flow
     network of ``flow_model_set`` beside it."""
     if not (data / "flow" / "kitti_pair").is_dir():
         raise FileNotFoundError(f"{data}: the shared data (flow/, tum/, kitti/) is needed")
-    options = RuntimeOptions(precision=Precision.EXACT)
+    # the exact path, and the fast path beside it where the CPU has one (its accuracy cost)
+    paths = {"": RuntimeOptions(precision=Precision.EXACT)}
+    if fast_path_support()[0]:
+        paths[" (fast)"] = RuntimeOptions(precision=Precision.FAST)
     flow_sources: dict[str, FlowSource] = {"dis": DisFlow("medium"), "dis-fine": DisFlow("fine")}
-    for ms in (default, flow_model_set):
-        if ms is not None and ms.flow is not None:
-            flow_sources[ms.flow.stem] = OnnxFlow(ms.flow, options)
-    result: dict[str, Any] = {"default_set": default.name, "default_flow": default.flow.stem if default.flow else "dis"}
-    fast_ok, _ = fast_path_support()
-    if fast_ok:  # the fast path's accuracy cost, beside the exact path
-        fast = RuntimeOptions(precision=Precision.FAST)
+    result: dict[str, Any] = {"default_set": default.name, "default_flow": default.flow.stem if default.flow else "dis",
+                              "depth": {}}  # fmt: skip
+    for suffix, options in paths.items():
         for ms in (default, flow_model_set):
             if ms is not None and ms.flow is not None:
-                flow_sources[ms.flow.stem + " (fast)"] = OnnxFlow(ms.flow, fast)
+                flow_sources[ms.flow.stem + suffix] = OnnxFlow(ms.flow, options)
+        if default.depth is not None:
+            result["depth"][default.depth.stem + suffix] = _depth_checks(OnnxDepth(default.depth, options), data)
     result["flow"] = _flow_checks(flow_sources, data)
-    if default.depth is not None:
-        result["depth"] = {default.depth.stem: _depth_checks(OnnxDepth(default.depth, options), data)}
-        if fast_ok:
-            fast_depth = OnnxDepth(default.depth, RuntimeOptions(precision=Precision.FAST))
-            result["depth"][default.depth.stem + " (fast)"] = _depth_checks(fast_depth, data)
-    seq = data / "kitti" / "06_f0000-0050" / "image_0"
-    images = [_grey(read_image(p)) for p in sorted(seq.glob("*.png"))[:2]]
-    result["speed_640x192"] = {default.name: _speed(default, images, repeats)}
+    kitti = open_sequence(data / "kitti" / "06_f0000-0050")
+    prep = FramePreparer(kitti.camera, WORK_SIZE)
+    frames = [prep.prepare(kitti.frame(spec)) for spec in kitti.specs[:2]]
+    result["speed_640x192"] = {default.name: _speed(default, frames, repeats)}
     if flow_model_set is not None and flow_model_set.name != default.name:
-        result["speed_640x192"][flow_model_set.name] = _speed(flow_model_set, images, repeats)
+        result["speed_640x192"][flow_model_set.name] = _speed(flow_model_set, frames, repeats)
     return result

@@ -20,6 +20,7 @@ from service.trajectory_io import PoseEntry, TrajectoryFormat, format_pose_line,
 
 if TYPE_CHECKING:
     from service.protocol import StreamMessage
+    from service.runner import DepthKind, FlowKind
 
 __all__ = ["main"]
 
@@ -71,7 +72,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return _track_and_report(seq, args)
 
 
-def _sources_from_args(args: argparse.Namespace) -> tuple[Any, Any, Path | None, Path | None]:
+def _sources_from_args(args: argparse.Namespace) -> tuple[DepthKind, FlowKind, Path | None, Path | None]:
     """(depth kind, DIS preset kind, depth model, flow model): explicit files win, then ``--depth`` /
     ``--flow``, then the model set (by default the committed models: depth network + DIS)."""
     from models.registry import resolve_model_set
@@ -112,8 +113,6 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         seq, depth_kind, flow_kind, _load_config(args.config), depth_model, flow_model, args.precision
     )  # fmt: skip
     flow_name = flow_model.name if flow_model else str(flow_kind)
-    if depth_model is not None:
-        depth = DepthKind.MODEL
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
     cam = vo.camera_work
     print(
@@ -384,7 +383,7 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
     body: dict[str, object] = {
         "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height,
                    "distortion": list(cam.distortion) if cam.is_distorted else []},
-        "depth": mode, "flow": args.flow, "model_set": getattr(args, "model_set", "default"),
+        "depth": mode, "flow": args.flow, "model_set": args.model_set,
     }  # fmt: skip
     if mode == "stereo":
         body["stereo_baseline_m"] = seq.baseline_m

@@ -130,20 +130,24 @@ class SessionManager:
             config = config.merged(request.tracker)
             depth_model, flow_model = self._model_files(request)
             depth: DepthSource | None = None
+            flow: FlowSource = DisFlow(DIS_PRESETS[FlowKind(self._dis_name(request))])
             if request.depth is DepthMode.STEREO:
                 assert request.stereo_baseline_m is not None
                 depth = StereoDepth(request.stereo_baseline_m)
             elif request.depth is DepthMode.IMAGE:
                 depth = SensorDepth()
-            elif depth_model is not None:
-                depth = self._network(depth_model, "depth")  # type: ignore[assignment]
-            flow: FlowSource = (
-                self._network(flow_model, "flow") if flow_model is not None  # type: ignore[assignment]
-                else DisFlow(DIS_PRESETS[FlowKind(self._dis_name(request))])
-            )  # fmt: skip
-            if self.settings.workers and (depth_model is not None or flow_model is not None):
-                # inference runs in the workers: this process keeps only the geometry
-                flow, depth = DisFlow("ultrafast"), None
+            if self.settings.workers:
+                # inference runs in the workers (from the same model files): check them once here,
+                # this process keeps only the geometry
+                for path, kind in ((depth_model, "depth"), (flow_model, "flow")):
+                    if path is not None and (str(path), kind) not in self._validated:
+                        self._load_network(path, kind)
+                        self._validated.add((str(path), kind))
+            else:
+                if depth_model is not None:
+                    depth = self._network(depth_model, "depth")  # type: ignore[assignment]
+                if flow_model is not None:
+                    flow = self._network(flow_model, "flow")  # type: ignore[assignment]
             vo = VisualOdometry(camera, flow, depth, config)
         except (DfvoError, ContractError) as exc:
             raise InvalidParameters(f"invalid session options: {exc}") from exc
@@ -166,7 +170,8 @@ class SessionManager:
         return model_sets(self._model_dir)
 
     def models_ready(self) -> tuple[bool, str]:
-        """Whether the default model set's files are there (and loadable, once a session loaded them)."""
+        """Whether the default model set's files are there (their contracts are checked when a session
+        first uses them)."""
         default = self.model_sets()[DEFAULT_SET]
         missing = [p.name for p in (default.depth, default.flow) if p is not None and not p.is_file()]
         return (False, "missing " + ", ".join(missing)) if missing else (True, "ok")
@@ -175,22 +180,20 @@ class SessionManager:
     def _dis_name(request: SessionCreate) -> str:
         return "dis" if request.flow is FlowMode.MODEL else str(request.flow)
 
+    def _load_network(self, path: Path, kind: str) -> object:
+        """Load a network file, checking its contract (ContractError names the wrong field)."""
+        from models.runtime import Precision, RuntimeOptions
+        from models.sources import OnnxDepth, OnnxFlow
+
+        options = RuntimeOptions(precision=Precision(self.settings.precision))
+        return OnnxDepth(path, options) if kind == "depth" else OnnxFlow(path, options)
+
     def _network(self, path: Path, kind: str) -> object:
         """One loaded network per file and process, shared by the sessions (ONNX Runtime sessions are
         safe to run from several threads)."""
         key = (str(path), kind)
-        if self.settings.workers and key in self._validated:
-            return None
         if key not in self._networks:
-            from models.runtime import Precision, RuntimeOptions
-            from models.sources import OnnxDepth, OnnxFlow
-
-            options = RuntimeOptions(precision=Precision(self.settings.precision))
-            network = OnnxDepth(path, options) if kind == "depth" else OnnxFlow(path, options)  # checks the contract
-            if self.settings.workers:  # the workers run it: keep only the fact that it loads
-                self._validated.add(key)
-                return network
-            self._networks[key] = network
+            self._networks[key] = self._load_network(path, kind)
         return self._networks[key]
 
     def _pipeline(self, session_id: str, request: SessionCreate) -> VisualOdometry:

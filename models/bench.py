@@ -2,10 +2,11 @@
 eager side by side in one run, interleaved frame by frame so machine noise hits all alike.
 
 A "frame" is what the tracker needs per new image: the depth of the current frame and the forward and
-backward flow of the (previous, current) pair. Ours computes the current image's flow features once
-(the previous image's come from the cache) and decodes both directions in one batch; PyTorch eager runs
-the reference's way, LiteFlowNet on a batch of two pairs, so each image's features are computed twice
-per frame and again on the next frame.
+backward flow of the (previous, current) pair. Ours computes the current image's flow features (and its
+share of the widest decoder convolutions) once, the previous image's come from the cache, and decodes
+both directions; PyTorch eager runs the reference's way (``LiteFlowNet.forward_reference``), LiteFlowNet
+on a batch of two pairs, so each image's features are computed twice per frame and again on the next
+frame.
 """
 
 from __future__ import annotations
@@ -40,7 +41,11 @@ def _frames(width: int, height: int, n: int) -> list[PreparedFrame]:
     return out
 
 
+SETTLE_S = 0.2  # before each timed call: idle threads of the runtime that ran last stop spinning
+
+
 def _time(fn: Any) -> float:
+    time.sleep(SETTLE_S)
     start = time.perf_counter()
     fn()
     return (time.perf_counter() - start) * 1e3
@@ -168,7 +173,7 @@ def _torch_frame(flow_net: Any, depth_net: Any, images: list[Any], k: int) -> tu
 
     ref, cur = images[k - 1], images[k]
     with torch.no_grad():
-        t_flow = _time(lambda: flow_net(torch.cat([ref, cur]), torch.cat([cur, ref])))
+        t_flow = _time(lambda: flow_net.forward_reference(torch.cat([ref, cur]), torch.cat([cur, ref])))
         feed = F.interpolate(cur, size=(192, 640), mode="bilinear", align_corners=False)
         t_depth = _time(lambda: depth_net(feed))
     return t_flow, t_depth

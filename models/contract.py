@@ -111,6 +111,25 @@ class FlowSpec(_Frozen):
     output_scale: float = Field(1.0, gt=0.0)
     decoder_file: str | None = Field(None, description="flow_features only: the decoder graph beside it")
     num_feature_tensors: int | None = Field(None, ge=1, description="tensors passed from features to decoder")
+    first_inputs: tuple[int, ...] | None = Field(
+        None, description="flow_decoder: the first image's feature tensors it takes, in input order (all if unset)"
+    )
+    second_inputs: tuple[int, ...] | None = Field(
+        None, description="flow_decoder: which feature tensors of the second image follow (all if unset)"
+    )
+
+    def decoder_inputs(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        everything = tuple(range(self.num_feature_tensors or 0))
+        return self.first_inputs or everything, self.second_inputs or everything
+
+    @model_validator(mode="after")
+    def _check_inputs(self) -> FlowSpec:
+        n = self.num_feature_tensors
+        for name in ("first_inputs", "second_inputs"):
+            picked = getattr(self, name)
+            if picked is not None and (n is None or not picked or any(not 0 <= i < n for i in picked)):
+                raise ValueError(f"{name} must name feature tensors 0…num_feature_tensors−1")
+        return self
 
 
 class ModelContract(_Frozen):

@@ -69,7 +69,7 @@ def _check_graph(contract: ModelContract, path: Path, inputs: list[tuple[str, li
         ModelKind.DEPTH: 1,
         ModelKind.FLOW_PAIR: 2,
         ModelKind.FLOW_FEATURES: 1,
-        ModelKind.FLOW_DECODER: 2 * (contract.flow.num_feature_tensors or 0) if contract.flow else 0,
+        ModelKind.FLOW_DECODER: sum(map(len, contract.flow.decoder_inputs())) if contract.flow else 0,
     }[contract.kind]
     if len(inputs) != expected_inputs:
         raise ContractError(f"{path.name}: contract field 'kind' is wrong: a {contract.kind} graph has "

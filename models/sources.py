@@ -146,11 +146,16 @@ class OnnxFlow:
             raw = self.runner.run({names[0]: np.concatenate([a, b]), names[1]: np.concatenate([b, a])})[0]
         else:
             ref, cur = self._features(image_ref, th, tw), self._features(image_cur, th, tw)
-            n = len(ref)
+            assert self.decoder.contract.flow is not None
+            first, second = self.decoder.contract.flow.decoder_inputs()
             names = self.decoder.input_names
-            feeds = {names[i]: np.concatenate([ref[i], cur[i]]) for i in range(n)}
-            feeds |= {names[n + i]: np.concatenate([cur[i], ref[i]]) for i in range(n)}
-            raw = self.decoder.run(feeds)[0]  # (2, 2, th/s, tw/s): forward, backward
+            # one direction per run, fed straight from the cache: a batch of both would first copy
+            # every cached tensor into a concatenation (~60 MB per frame for LiteFlowNet at 640×192)
+            # and runs no faster on a CPU
+            raw = np.concatenate([
+                self.decoder.run(dict(zip(names, [one[i] for i in first] + [two[i] for i in second], strict=True)))[0]
+                for one, two in ((ref, cur), (cur, ref))
+            ])  # (2, 2, th/s, tw/s): forward, backward  # fmt: skip
         flow_spec = self.contract.flow
         assert flow_spec is not None
         fwd = self._to_working(raw[0], w, h, flow_spec.output_scale)

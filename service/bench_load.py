@@ -100,6 +100,25 @@ def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], came
         pool.close()
 
 
+def _marginal_stream_bytes(rc: Any, key: str, n: int = 500) -> float:
+    """Redis bytes per trajectory entry without the stream's fixed cost and allocation rounding: a probe
+    stream of ``n`` of the session's own records (repeated) against one of a single record."""
+    entries = rc.xrange(key)
+    if not entries:
+        return float("nan")
+    probe = f"{key}:probe"
+    rc.delete(probe)
+    rc.xadd(probe, entries[0][1])
+    one = rc.memory_usage(probe, samples=0) or 0
+    pipe = rc.pipeline(transaction=False)
+    for i in range(1, n):
+        pipe.xadd(probe, entries[i % len(entries)][1])
+    pipe.execute()
+    many = rc.memory_usage(probe, samples=0) or 0
+    rc.delete(probe)
+    return float((many - one) / (n - 1))
+
+
 def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2,
                model_dir: Path | None = None, model_set: str = "dfvo-random") -> dict[str, Any]:  # fmt: skip
     seq = open_sequence(source)
@@ -185,9 +204,8 @@ def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[Stre
             out["redis_state_bytes_per_session"] = float(
                 np.mean([rc.memory_usage(f"dfvo:{sid}:state") or 0 for sid in ids])
             )
-            out["redis_bytes_per_frame"] = float(
-                np.mean([(rc.memory_usage(f"dfvo:{sid}:traj") or 0) / len(messages) for sid in ids])
-            )
+            per_frame = [_marginal_stream_bytes(rc, f"dfvo:{sid}:traj") for sid in ids]
+            out["redis_bytes_per_frame"] = float(np.mean(per_frame))
     finally:
         proc.terminate()
         proc.wait(30)

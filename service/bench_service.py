@@ -3,8 +3,9 @@
 Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-process store), then:
 * tracks the sequence in-process (the reference trajectory and per-frame pipeline time);
 * streams it over the WebSocket and over POST: max position difference to the reference, and the
-  service overhead per frame (p50 of client-observed latency minus the pipeline time the service
-  reports for that frame: decode, HTTP/WebSocket, Redis reads and the commit), with the decode time;
+  service overhead per frame (p50 of client-observed latency minus the wall time of the pipeline call
+  the service reports for that frame: decode, HTTP/WebSocket, Redis reads and the commit), with the
+  decode time;
 * streams it again, kills the service (SIGKILL) after frame ``kill_after``, restarts it, streams the
   rest: the resumed trajectory against the uninterrupted one;
 * throughput of one WebSocket stream with two frames in flight (with ``DFVO_WORKERS`` > 0 the next
@@ -147,9 +148,9 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
                         latencies.append((time.perf_counter() - start) * 1e3)
                         xyz.append(answer["pose"]["translation"])
                         answers.append(answer)
-                served = [sum(v for k, v in a["timings_ms"].items() if not k.startswith("service_")) for a in answers]
-                # per frame: what the client waited minus the pipeline's own time for that same frame in
-                # the service (the two runs' pipeline times differ by machine noise of ±10 %)
+                served = [a["timings_ms"]["service_pipeline"] for a in answers]
+                # per frame: what the client waited minus the pipeline's own wall time for that same frame
+                # in the service (the two runs' pipeline times differ by machine noise of ±10 %)
                 overhead = [lat - s for lat, s in zip(latencies[1:], served[1:], strict=True)]
                 vs_offline = [lat - p for lat, p in zip(latencies[1:], pipeline_ms[1:], strict=True)]
                 report[transport] = {
@@ -162,7 +163,10 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
                     "service_state_load_ms_p50": statistics.median(
                         a["timings_ms"]["service_state_load"] for a in answers[1:]
                     ),
-                    "service_tracker_ms_p50": statistics.median(served[1:]),
+                    "service_pipeline_ms_p50": statistics.median(served[1:]),
+                    "pipeline_stages_ms_p50": statistics.median(
+                        sum(v for k, v in a["timings_ms"].items() if not k.startswith("service_")) for a in answers[1:]
+                    ),
                 }
             report["service_commit_ms_mean"] = _metric_mean(c, "service_commit")
             straight = c.create_session(body)

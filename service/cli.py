@@ -264,6 +264,9 @@ def cmd_verify_reference(args: argparse.Namespace) -> int:
         print(f"  monodepth2 (disparity, scale 0): {report['monodepth2']:.3e}")
         for net, errs in report["details"].items():
             print(f"  {net} all outputs: " + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
+        print("  (liteflownet: the PyTorch definitions, the reference's computation; _reuse_path: what the\n"
+              "   exported graphs compute, per-image terms reused; _float64: the definitions in float64, how\n"
+              "   far the stored float32 vectors are from exact at each level)")  # fmt: skip
     return 0
 
 
@@ -418,10 +421,29 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
     return answers
 
 
+def _limit_malloc_arenas(arenas: int = 2) -> None:
+    """glibc gives each thread that allocates its own heap arena (up to 8 per core), and each keeps what
+    its frames freed: with the request thread pool, resident memory grows with concurrency rather than
+    with what the sessions hold. Two arenas is the usual setting for Python services (MALLOC_ARENA_MAX;
+    an explicit environment setting wins). No-op off glibc."""
+    import ctypes
+    import ctypes.util
+
+    if "MALLOC_ARENA_MAX" in os.environ or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(-8, arenas)  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        pass
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.main import create_app
+
+    _limit_malloc_arenas()
 
     # per-message deflate would spend ~10 ms per frame compressing already-compressed PNG/JPEG bytes
     uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info", ws_per_message_deflate=False)
@@ -435,7 +457,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from service.training import train_default_depth, train_default_flow
 
     shared, out = Path(args.shared), Path(args.out)
-    args.steps = args.steps or (1000 if args.network == "depth" else 300)
+    args.steps = args.steps or (1000 if args.network == "depth" else 3500)
     if not (shared / "data").is_dir():
         raise SystemExit(f"dfvo train: {shared / 'data'} not found (the shared datasets are read in place)")
     provenance = {"recipe": f"dfvo train {args.network} --steps {args.steps} --seed {args.seed}",
@@ -651,7 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("network", choices=["depth", "flow"])
     tr.add_argument("--shared", default="../shared", help="folder holding data/ (read in place)")
     tr.add_argument("--out", required=True, help="folder for the state dict, training journal and ONNX file")
-    tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 300)")
+    tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 3500)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=2)
     tr.set_defaults(func=cmd_train)

@@ -105,17 +105,26 @@ class SessionPublic(BaseModel):
 
 
 def pose_public(T: np.ndarray) -> PosePublic:
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return PosePublic(T_w_c=T.round(12).tolist(), translation=T[:3, 3].tolist(), quaternion_xyzw=q.tolist())
+    return poses_public(T)[0]
+
+
+def poses_public(*Ts: np.ndarray) -> list[PosePublic]:
+    """One rotation conversion for all poses (per call SciPy costs ~0.4 ms; a frame has two poses)."""
+    quats = Rotation.from_matrix(np.stack([T[:3, :3] for T in Ts])).as_quat()
+    return [
+        PosePublic(T_w_c=T.round(12).tolist(), translation=T[:3, 3].tolist(), quaternion_xyzw=q.tolist())
+        for T, q in zip(Ts, quats, strict=True)
+    ]
 
 
 def result_to_public(session_id: str, r: FrameResult) -> FramePublic:
+    pose, relative = poses_public(r.T_w_cur, r.T_ref_cur)
     return FramePublic(
         session_id=session_id,
         frame_index=r.frame_index,
         timestamp=r.timestamp,
-        pose=pose_public(r.T_w_cur),
-        relative_pose=pose_public(r.T_ref_cur),
+        pose=pose,
+        relative_pose=relative,
         tracking_state=str(r.state),
         method=str(r.method),
         scale=r.scale,

@@ -328,10 +328,13 @@ class SessionManager:
                     state, result = vo.process(state, frame)
             except DfvoError as exc:
                 raise InvalidFrame(str(exc)) from exc
+            t_done = time.perf_counter()
             public = result_to_public(session_id, result)
-            # the service's own stages beside the tracker's (the commit's time is in /metrics only)
+            # the service's own stages beside the tracker's (the commit's time is in /metrics only);
+            # service_pipeline is the wall time of the pipeline call, what `dfvo run` spends on the frame
             public.timings_ms["service_decode"] = 1e3 * (t_state - t_decode)
             public.timings_ms["service_state_load"] = 1e3 * (t_track - t_state)
+            public.timings_ms["service_pipeline"] = 1e3 * (t_done - t_track)
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
                                 public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
             t_commit = time.perf_counter()

@@ -15,10 +15,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core import DfvoConfig, Intrinsics
+from dfvo_core.correspondences import fb_inconsistency_px
 from dfvo_core.frames import FramePreparer
 from dfvo_core.se3 import se3_inverse
+from dfvo_core.sources.dis_flow import DisFlow
 from dfvo_core.sources.stereo_depth import StereoDepth
 from dfvo_core.synthetic import StreetScene, street_trajectory
+from dfvo_core.types import FlowPair
 from service.datasets import open_sequence
 from service.datasets.base import Sequence
 from service.runner import DepthKind, FlowKind, build_odometry
@@ -154,8 +157,23 @@ def _work_frames(root: Path, last: int | None = None) -> list[U8]:
     return out
 
 
-def real_flow_pairs(data: Path) -> list[object]:
-    """Consecutive frames of KITTI raw 0001, KITTI 06 (frames < 40) and TUM fr1 (grey, working size)."""
+TEACHER_FB_PX = 1.0  # teacher flow is kept where its forward–backward inconsistency is below this
+
+
+def teacher_flow(first: U8, second: U8, dis: DisFlow) -> NDArray[np.float32]:
+    """(H,W,4) DIS forward then backward flow, NaN where that direction is not forward–backward consistent."""
+    pair = dis.flow_pair(first, second)
+    out = np.concatenate([pair.forward_hw2, pair.backward_hw2], -1).astype(np.float32)
+    bad_fwd = fb_inconsistency_px(pair) >= TEACHER_FB_PX
+    bad_bwd = fb_inconsistency_px(FlowPair(pair.backward_hw2, pair.forward_hw2)) >= TEACHER_FB_PX
+    out[bad_fwd, :2] = np.nan
+    out[bad_bwd, 2:] = np.nan
+    return out
+
+
+def real_flow_pairs(data: Path, teacher: bool = True) -> list[object]:
+    """Consecutive frames of KITTI raw 0001, KITTI 06 (frames < 40) and TUM fr1 (grey, working size),
+    with the DIS teacher flow (``teacher``)."""
     from models.training.flow import FlowPairExample
 
     sequences = [
@@ -163,7 +181,12 @@ def real_flow_pairs(data: Path) -> list[object]:
         _work_frames(data / "kitti" / "06_f0000-0050", last=KITTI_HELD_OUT_FROM - 1),
         _work_frames(data / "tum" / "fr1_xyz_f000-099"),
     ]
-    return [FlowPairExample(a, b) for frames in sequences for a, b in itertools.pairwise(frames)]
+    dis = DisFlow("medium")
+    return [
+        FlowPairExample(a, b, teacher=teacher_flow(a, b, dis) if teacher else None)
+        for frames in sequences
+        for a, b in itertools.pairwise(frames)
+    ]
 
 
 def rendered_flow_pairs(n_scenes: int = 4, frames_per_scene: int = 16, seed: int = 1) -> list[object]:
@@ -184,7 +207,8 @@ def rendered_flow_pairs(n_scenes: int = 4, frames_per_scene: int = 16, seed: int
 
 
 def train_default_flow(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
-    """The committed flow model's recipe: real consecutive pairs (self-supervised) + rendered pairs."""
+    """The committed flow model's recipe: real consecutive pairs (self-supervised, with the DIS teacher)
+    + rendered pairs with exact flow."""
     from models.training.flow import FlowRecipe, train_flow
 
     data = shared / "data"

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.export.liteflownet import LiteFlowNet
+from models.export.liteflownet import FIRST_INPUTS, SECOND_INPUTS, LiteFlowNet
 from models.export.monodepth2 import Monodepth2
 from models.export.onnx_export import export_depth, export_flow, sha256_of
 from models.export.reference import load_npz_state, relative_error
@@ -114,12 +114,13 @@ def export_models(
             f_path, d_path = export_flow(net, out, width, height, LITEFLOWNET_LICENCE, prov)
             a, b = _parity_image(width, height), np.ascontiguousarray(_parity_image(width, height)[:, :, :, ::-1])
             with torch.no_grad():
-                expected = net(torch.from_numpy(a), torch.from_numpy(b))[0].numpy()
+                expected = net.forward_reference(torch.from_numpy(a), torch.from_numpy(b))[0].numpy()
             fs = ort.InferenceSession(str(f_path), providers=["CPUExecutionProvider"])
             ds = ort.InferenceSession(str(d_path), providers=["CPUExecutionProvider"])
             pa, pb = fs.run(None, {"image": a}), fs.run(None, {"image": b})
             names = [i.name for i in ds.get_inputs()]
-            got = ds.run(None, dict(zip(names, pa + pb, strict=True)))[0]
+            feeds = [pa[i] for i in FIRST_INPUTS] + [pb[i] for i in SECOND_INPUTS]
+            got = ds.run(None, dict(zip(names, feeds, strict=True)))[0]
             parity[f"{f_path.name} + {d_path.name}"] = relative_error(got, expected)
             files += [f_path, d_path]
     return ExportReport(files, parity)

@@ -21,13 +21,13 @@ from models.contract import (
     ModelKind,
     ResizeMode,
 )
-from models.export.liteflownet import LiteFlowNet
+from models.export.liteflownet import FIRST_INPUTS, SECOND_INPUTS, LiteFlowNet
 from models.export.monodepth2 import Monodepth2
 
 __all__ = ["OPSET", "export_depth", "export_flow", "export_module", "sha256_of"]
 
 OPSET = 17
-NUM_PYRAMID = 10  # 5 images + 5 feature maps per frame (levels 1…5)
+NUM_PYRAMID = 21  # per image: its pyramid, projections and first-image terms (models.export.liteflownet)
 
 
 def sha256_of(path: Path) -> str:
@@ -49,8 +49,8 @@ class _Decoder(nn.Module):
         self.net = net
 
     def forward(self, *pyramids: Tensor) -> Tensor:
-        first, second = list(pyramids[:NUM_PYRAMID]), list(pyramids[NUM_PYRAMID:])
-        return self.net.decode(first, second)[0]
+        n = len(FIRST_INPUTS)
+        return self.net.decode(list(pyramids[:n]), list(pyramids[n:]))[0]
 
 
 def export_module(module: nn.Module, args: tuple[Tensor, ...], path: Path, inputs: Sequence[str],
@@ -105,7 +105,8 @@ def export_flow(net: LiteFlowNet, out: Path, width: int, height: int, licence: s
     )  # fmt: skip
     decoder_contract = ModelContract(
         kind=ModelKind.FLOW_DECODER, name="liteflownet",
-        flow=FlowSpec(output_stride=2, output_scale=1.0, num_feature_tensors=NUM_PYRAMID), **common,
+        flow=FlowSpec(output_stride=2, output_scale=1.0, num_feature_tensors=NUM_PYRAMID,
+                      first_inputs=FIRST_INPUTS, second_inputs=SECOND_INPUTS), **common,
     )  # fmt: skip
     image = torch.rand(1, 3, height, width)
     pyr_names = [f"pyramid_{i}" for i in range(NUM_PYRAMID)]
@@ -113,7 +114,8 @@ def export_flow(net: LiteFlowNet, out: Path, width: int, height: int, licence: s
                      features_contract)  # fmt: skip
     with torch.no_grad():
         pyr = net.features(image)
-    ins = [f"first_{i}" for i in range(NUM_PYRAMID)] + [f"second_{i}" for i in range(NUM_PYRAMID)]
+    ins = [f"first_{i}" for i in FIRST_INPUTS] + [f"second_{i}" for i in SECOND_INPUTS]
     dynamic = {name: {0: "batch"} for name in ins} | {"flow": {0: "batch"}}
-    d_path = export_module(_Decoder(net), (*pyr, *pyr), out / decoder_name, ins, ["flow"], dynamic, decoder_contract)
+    args = (*[pyr[i] for i in FIRST_INPUTS], *[pyr[i] for i in SECOND_INPUTS])
+    d_path = export_module(_Decoder(net), args, out / decoder_name, ins, ["flow"], dynamic, decoder_contract)
     return f_path, d_path

@@ -31,13 +31,23 @@ def relative_error(output: np.ndarray, reference: np.ndarray) -> float:
 
 def verify_reference(folder: Path) -> dict[str, Any]:
     """Per network, the relative error of the output DF-VO uses (LiteFlowNet level 1, monodepth2 scale-0
-    disparity), plus every stored tensor in ``details``."""
+    disparity) of the PyTorch definitions, plus every stored tensor in ``details``, also for LiteFlowNet's
+    reuse path (what the exported graphs compute) and for the definitions in float64."""
     net = LiteFlowNet().eval()
     load_npz_state(net, folder / "liteflownet_random_state.npz")
     io = np.load(folder / "liteflownet_io.npz")
+    first, second = torch.from_numpy(io["first"]), torch.from_numpy(io["second"])
+
+    def errors(flows: list[torch.Tensor]) -> dict[str, float]:
+        return {f"flow_level{k}": relative_error(f.numpy(), io[f"flow_level{k}"]) for k, f in enumerate(flows, 1)}
+
     with torch.no_grad():
-        flows = net(torch.from_numpy(io["first"]), torch.from_numpy(io["second"]))
-    flow_err = {f"flow_level{k}": relative_error(f.numpy(), io[f"flow_level{k}"]) for k, f in enumerate(flows, 1)}
+        flow_err = errors(net.forward_reference(first, second))
+        # what the exported graphs compute (per-image reuse, summation in another order), and the same
+        # definitions in float64: with random weights level 1 amplifies float32 rounding, and the
+        # float64 distance is how far from exact the stored float32 vectors themselves are
+        reuse_err = errors(net(first, second))
+        float64_err = errors([f.float() for f in net.double().forward_reference(first.double(), second.double())])
 
     encoder, decoder = ResnetEncoder().eval(), DepthDecoder().eval()
     load_npz_state(encoder, folder / "monodepth2_encoder_random_state.npz")
@@ -51,5 +61,8 @@ def verify_reference(folder: Path) -> dict[str, Any]:
     return {
         "liteflownet": flow_err["flow_level1"],
         "monodepth2": depth_err["disp_scale0"],
-        "details": {"liteflownet": flow_err, "monodepth2": depth_err},
-    }
+        "details": {
+            "liteflownet": flow_err, "liteflownet_reuse_path": reuse_err, "liteflownet_float64": float64_err,
+            "monodepth2": depth_err,
+        },
+    }  # fmt: skip

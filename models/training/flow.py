@@ -2,8 +2,14 @@
 
 Per step: real consecutive pairs, both directions, with the photometric loss 0.85·(1−SSIM)/2 + 0.15·L1
 on pixels that pass the forward–backward check, edge-aware smoothness of the flow, and the
-forward–backward consistency term on those pixels; plus rendered pairs with exact flow (end-point
-error at every level). Seeded; a number of steps ends training.
+forward–backward consistency term on those pixels; plus supervision the project generates itself:
+rendered pairs with exact flow, and on the real pairs a teacher flow (OpenCV DIS, forward and backward,
+kept only where it is forward–backward consistent), both as end-point error at every level.
+
+Why a teacher: from scratch, with the photometric loss alone and a CPU's budget of steps, the network
+settles in the zero-flow minimum on real frames (a 300-step run: mean |flow| 0.07 px on a KITTI pair,
+selected-point EPE 58.9 px). The teacher pulls it out of that minimum; the photometric term refines it
+where the teacher is missing or wrong. Seeded; a number of steps ends training.
 """
 
 from __future__ import annotations
@@ -31,33 +37,37 @@ F32 = NDArray[np.float32]
 
 @dataclass(frozen=True)
 class FlowPairExample:
-    """Two consecutive grey frames; ``flow`` (H,W,2) forward flow where known (rendered pairs)."""
+    """Two consecutive grey frames; ``flow`` (H,W,2) exact forward flow (rendered pairs);
+    ``teacher`` (H,W,4) forward then backward teacher flow, NaN where it is not trusted (real pairs)."""
 
     first: U8
     second: U8
     flow: F32 | None = None
+    teacher: F32 | None = None
 
 
 @dataclass(frozen=True)
 class FlowRecipe:
-    steps: int = 1500
+    steps: int = 3500
     seed: int = 0
     lr: float = 1e-3
     pairs_per_batch: int = 4
     rendered_per_batch: int = 2
-    crop: tuple[int, int] = (192, 448)
-    smoothness: float = 0.02
-    consistency: float = 0.02
-    rendered_supervision: float = 0.02
+    crop: tuple[int, int] = (160, 384)
+    photometric: float = 1.0
+    smoothness: float = 0.01
+    consistency: float = 0.005
+    rendered_supervision: float = 0.05
+    teacher_supervision: float = 0.05
     threads: int = 2
     log_every: int = 50
-    checkpoint_every: int = 200
+    checkpoint_every: int = 250
     mask_after: int = 200
 
 
 def _crops(examples: list[FlowPairExample], n: int, crop: tuple[int, int],
-           rng: np.random.Generator) -> tuple[Tensor, Tensor, Tensor | None]:  # fmt: skip
-    firsts, seconds, flows = [], [], []
+           rng: np.random.Generator) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:  # fmt: skip
+    firsts, seconds, flows, teachers = [], [], [], []
     for i in rng.choice(len(examples), size=n, replace=False):
         ex = examples[int(i)]
         ch, cw = crop
@@ -65,20 +75,29 @@ def _crops(examples: list[FlowPairExample], n: int, crop: tuple[int, int],
         x0 = int(rng.integers(0, ex.first.shape[1] - cw + 1))
         a, b = ex.first[y0 : y0 + ch, x0 : x0 + cw], ex.second[y0 : y0 + ch, x0 : x0 + cw]
         f = None if ex.flow is None else ex.flow[y0 : y0 + ch, x0 : x0 + cw].copy()
+        t = None if ex.teacher is None else ex.teacher[y0 : y0 + ch, x0 : x0 + cw].copy()
         if rng.random() < 0.5:  # mirror
             a, b = a[:, ::-1], b[:, ::-1]
             if f is not None:
                 f = f[:, ::-1].copy()
                 f[..., 0] *= -1
+            if t is not None:
+                t = t[:, ::-1].copy()
+                t[..., 0::2] *= -1
         if f is None and rng.random() < 0.5:  # time reversal (real pairs only; rendered flow is one-way)
             a, b = b, a
+            if t is not None:
+                t = np.concatenate([t[..., 2:], t[..., :2]], -1)
         jit = _jitter(rng)
         firsts.append(jit(np.ascontiguousarray(a)))
         seconds.append(jit(np.ascontiguousarray(b)))
         if f is not None:
             flows.append(np.ascontiguousarray(f))
+        if t is not None:
+            teachers.append(np.ascontiguousarray(t))
     gt = torch.from_numpy(np.stack(flows)).permute(0, 3, 1, 2) if flows else None
-    return _tensor(firsts), _tensor(seconds), gt
+    teacher = torch.from_numpy(np.stack(teachers)).permute(0, 3, 1, 2) if len(teachers) == n else None
+    return _tensor(firsts), _tensor(seconds), gt, teacher
 
 
 def _full(flow: Tensor, hw: tuple[int, int]) -> Tensor:
@@ -88,9 +107,28 @@ def _full(flow: Tensor, hw: tuple[int, int]) -> Tensor:
     return torch.stack([up[:, 0] * (w / flow.shape[3]), up[:, 1] * (h / flow.shape[2])], 1)
 
 
-def _unsupervised(net: FlowNet, a: Tensor, b: Tensor, use_mask: bool) -> dict[str, Tensor]:
+def _level_epe(levels: list[Tensor], gt: Tensor) -> Tensor:
+    """Sum over levels of the mean end-point error (full-resolution pixels) where ``gt`` is finite."""
+    known = torch.isfinite(gt[:, :1]).float()
+    filled = torch.nan_to_num(gt, nan=0.0)
+    loss = gt.new_zeros(())
+    for flow in levels:
+        h, w = flow.shape[2:]
+        scale_x, scale_y = w / gt.shape[3], h / gt.shape[2]
+        cover = F.interpolate(known, size=(h, w), mode="area")
+        target = F.interpolate(filled * known, size=(h, w), mode="area") / cover.clamp(min=1e-6)
+        target = torch.stack([target[:, 0] * scale_x, target[:, 1] * scale_y], 1)
+        valid = (cover > 0.999).float()[:, 0]
+        epe = (flow - target).norm(dim=1) / max(scale_x, 1e-6)  # in full-resolution pixels
+        loss = loss + (epe * valid).sum() / valid.sum().clamp(min=1.0)
+    return loss
+
+
+def _unsupervised(net: FlowNet, a: Tensor, b: Tensor, use_mask: bool,
+                  teacher: Tensor | None = None) -> dict[str, Tensor]:  # fmt: skip
     n = a.shape[0]
-    flows = _full(net(torch.cat([a, b]), torch.cat([b, a])), a.shape[2:])  # type: ignore[arg-type]
+    levels = net.forward_all(torch.cat([a, b]), torch.cat([b, a]))
+    flows = _full(levels[-1], a.shape[2:])  # type: ignore[arg-type]
     fwd, bwd = flows[:n], flows[n:]
     first, second = torch.cat([a, b]), torch.cat([b, a])
     other = torch.cat([bwd, fwd])
@@ -104,18 +142,14 @@ def _unsupervised(net: FlowNet, a: Tensor, b: Tensor, use_mask: bool) -> dict[st
     photo = (photo_map * visible).sum() / visible.sum().clamp(min=1.0)
     fb_term = (fb * visible).sum() / visible.sum().clamp(min=1.0)
     smooth = edge_aware_smoothness(flows, first, normalise=False)
-    return {"photo": photo, "fb": fb_term, "smooth": smooth, "visible": visible.mean()}
+    parts = {"photo": photo, "fb": fb_term, "smooth": smooth, "visible": visible.mean()}
+    if teacher is not None:  # rows: forward flows of (a→b), then backward (b→a)
+        parts["teacher_epe"] = _level_epe(levels, torch.cat([teacher[:, :2], teacher[:, 2:]]))
+    return parts
 
 
 def _supervised(net: FlowNet, a: Tensor, b: Tensor, gt: Tensor) -> Tensor:
-    loss = a.sum() * 0.0
-    for flow in net.forward_all(a, b):
-        h, w = flow.shape[2:]
-        scale_x, scale_y = w / gt.shape[3], h / gt.shape[2]
-        target = F.interpolate(gt, size=(h, w), mode="area")
-        target = torch.stack([target[:, 0] * scale_x, target[:, 1] * scale_y], 1)
-        loss = loss + (flow - target).norm(dim=1).mean() / max(scale_x, 1e-6)  # in full-resolution pixels
-    return loss
+    return _level_epe(net.forward_all(a, b), gt)
 
 
 def train_flow(real: list[FlowPairExample], rendered: list[FlowPairExample], recipe: FlowRecipe, out_dir: Path,
@@ -126,11 +160,14 @@ def train_flow(real: list[FlowPairExample], rendered: list[FlowPairExample], rec
     rng = np.random.default_rng(recipe.seed)
     net = FlowNet()
     def losses(step: int) -> tuple[Tensor, dict[str, Tensor]]:
-        a, b, _ = _crops(real, recipe.pairs_per_batch, recipe.crop, rng)
-        parts = _unsupervised(net, a, b, use_mask=step >= recipe.mask_after)
-        total = parts["photo"] + recipe.smoothness * parts["smooth"] + recipe.consistency * parts["fb"]
+        a, b, _, teacher = _crops(real, recipe.pairs_per_batch, recipe.crop, rng)
+        parts = _unsupervised(net, a, b, step >= recipe.mask_after, teacher if recipe.teacher_supervision else None)
+        total = recipe.photometric * parts["photo"] + recipe.smoothness * parts["smooth"]
+        total = total + recipe.consistency * parts["fb"]
+        if "teacher_epe" in parts:
+            total = total + recipe.teacher_supervision * parts["teacher_epe"]
         if rendered and recipe.rendered_per_batch:
-            ra, rb, gt = _crops(rendered, recipe.rendered_per_batch, recipe.crop, rng)
+            ra, rb, gt, _ = _crops(rendered, recipe.rendered_per_batch, recipe.crop, rng)
             assert gt is not None
             parts["rendered_epe"] = _supervised(net, ra, rb, gt)
             total = total + recipe.rendered_supervision * parts["rendered_epe"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from anyio import to_thread
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Query, Request, Response
 
 from service.deps import ManagerDep, OwnerDep, SettingsDep
 from service.errors import InvalidFrame, PayloadTooLarge, UnsupportedMedia
@@ -50,7 +50,7 @@ async def _read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
-@router.post("/{session_id}/frames", operation_id="post_frame", openapi_extra=_BODY_DOC)
+@router.post("/{session_id}/frames", operation_id="post_frame", openapi_extra=_BODY_DOC, response_model=FramePublic)
 async def post_frame(
     session_id: str,
     request: Request,
@@ -59,7 +59,7 @@ async def post_frame(
     owner: OwnerDep,
     frame_index: Annotated[int, Query(ge=0, le=2**53, description="strictly increasing per session")],
     timestamp: Annotated[float | None, Query(allow_inf_nan=False, description="seconds")] = None,
-) -> FramePublic:
+) -> Response:
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     right = depth = None
     if media in _IMAGE_TYPES:
@@ -85,4 +85,6 @@ async def post_frame(
     else:
         raise UnsupportedMedia(f"content type {media or 'none'} is not image/jpeg, image/png or multipart/form-data")
     upload = FrameUpload(frame_index, timestamp, image, right, depth)
-    return await to_thread.run_sync(manager.process, session_id, upload, owner)
+    result = await to_thread.run_sync(manager.process, session_id, upload, owner)
+    # serialised once, here: returning the model would have FastAPI validate it again (~1 ms a frame)
+    return Response(result.model_dump_json(), media_type="application/json")

@@ -61,7 +61,8 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                 await queue.put((CLOSE["unsupported"], str(exc)[:120]))
                 return
             upload = FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth)
-            await to_thread.run_sync(manager.prefetch, session_id, upload, owner)
+            if settings.workers:  # lookahead inference needs a pool; without one, no thread hop
+                await to_thread.run_sync(manager.prefetch, session_id, upload, owner)
             await queue.put(upload)
 
     reading = asyncio.create_task(reader())

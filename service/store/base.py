@@ -60,7 +60,7 @@ class PoseRecord:
 
     @classmethod
     def from_compact(cls, session_id: str, data: bytes) -> PoseRecord:
-        from service.schemas import pose_public
+        from service.schemas import poses_public
 
         values = _COMPACT.unpack_from(data)
         version, frame_index, stamp = values[:3]
@@ -78,9 +78,11 @@ class PoseRecord:
         def opt(v: float) -> float | None:
             return None if math.isnan(v) else float(v)
 
+        pose, relative = (p.model_dump() for p in poses_public(T, T_rel))
+
         result = {
             "session_id": session_id, "frame_index": int(frame_index), "timestamp": opt(stamp),
-            "pose": pose_public(T).model_dump(), "relative_pose": pose_public(T_rel).model_dump(),
+            "pose": pose, "relative_pose": relative,
             "tracking_state": _STATES[state], "method": _METHODS[method], "scale": opt(scale),
             "scale_source": _SOURCES[source], "metric": bool(metric),
             "diagnostics": {**dict(zip(_COUNTS, (int(c) for c in counts), strict=True)), "median_flow_px": opt(median),

@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="needs PyTorch: pip install -e '.[torch]'")
 
 from models.export.convert import export_models, load_liteflownet, load_monodepth2  # noqa: E402
-from models.export.liteflownet import LiteFlowNet, correlation  # noqa: E402
+from models.export.liteflownet import LiteFlowNet, correlation, correlation_by_shifts  # noqa: E402
 from models.export.monodepth2 import Monodepth2  # noqa: E402
 from models.sources import OnnxDepth, OnnxFlow  # noqa: E402
 from tests.conftest import shared  # noqa: E402
@@ -34,6 +34,22 @@ def test_reference_vectors_are_reproduced() -> None:
 
     report = verify_reference(shared("../models/reference-vectors"))
     assert report["liteflownet"] <= 1e-4 and report["monodepth2"] <= 1e-4
+    # the reuse path the exported graphs compute: within float32 noise of the stored vectors (level 1
+    # of a random-weight network amplifies rounding; float64 shows how much), and tight below it
+    reuse, f64 = report["details"]["liteflownet_reuse_path"], report["details"]["liteflownet_float64"]
+    assert reuse["flow_level1"] <= 2 * f64["flow_level1"]
+    assert all(reuse[f"flow_level{k}"] <= 1e-4 for k in range(2, 6))
+
+
+def test_reuse_path_is_the_reference_computation() -> None:
+    """Per-image terms, split convolutions, the band correlation and the strided warp change the
+    summation order only (small input: few levels amplify)."""
+    torch.manual_seed(1)
+    net = LiteFlowNet().eval()
+    a, b = torch.rand(2, 3, 64, 128), torch.rand(2, 3, 64, 128)
+    with torch.no_grad():
+        for fast, ref in zip(net(a, b), net.forward_reference(a, b), strict=True):
+            assert float((fast - ref).abs().max() / ref.abs().max()) < 1e-5
 
 
 def test_correlation_semantics() -> None:
@@ -46,6 +62,8 @@ def test_correlation_semantics() -> None:
     assert out[0, 3 * 7 + 3, 0, 0] == pytest.approx(float((a[0, :, 0, 0] * b[0, :, 0, 0]).mean()), abs=1e-6)
     assert out[0, 0, 0, 0] == 0  # (−3, −3) from (0, 0) is padding
     assert correlation(a, b, stride=2).shape == (1, 49, 5, 6)
+    for stride in (1, 2):
+        assert torch.allclose(correlation(a, b, stride), correlation_by_shifts(a, b, stride), atol=1e-6)
 
 
 def test_checkpoints_convert_and_run_in_onnx_runtime(tmp_path: Path) -> None:

@@ -123,8 +123,12 @@ class OnnxFlow:
         spec = self.contract.input
         return (spec.height, spec.width) if spec.width and spec.height else network_size(h, w)
 
+    @staticmethod
+    def _key(image: NDArray[np.uint8]) -> bytes:
+        return hashlib.blake2b(image.tobytes(), digest_size=16).digest() + bytes(f"{image.shape}", "ascii")
+
     def _features(self, image: NDArray[np.uint8], th: int, tw: int) -> list[F32]:
-        key = hashlib.blake2b(image.tobytes(), digest_size=16).digest() + bytes(f"{image.shape}", "ascii")
+        key = self._key(image)
         if key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
@@ -156,6 +160,9 @@ class OnnxFlow:
                 self.decoder.run(dict(zip(names, [one[i] for i in first] + [two[i] for i in second], strict=True)))[0]
                 for one, two in ((ref, cur), (cur, ref))
             ])  # (2, 2, th/s, tw/s): forward, backward  # fmt: skip
+            # the reference image has now served both of its pairs, (previous, ref) and (ref, current):
+            # a stream needs only its latest image cached (~60 MB for LiteFlowNet at 640×192)
+            self._cache.pop(self._key(image_ref), None)
         flow_spec = self.contract.flow
         assert flow_spec is not None
         fwd = self._to_working(raw[0], w, h, flow_spec.output_scale)

@@ -29,22 +29,28 @@ from service.bench_service import bench_redis_and_port, start_service
 from service.client import DfvoClient
 from service.datasets import open_sequence
 from service.protocol import StreamMessage
+from service.schemas import CameraIn
 
 __all__ = ["bench_load"]
 
 
+def _descendants(pid: int) -> list[int]:
+    """Children of every thread of ``pid`` (a pool started from a request thread is that thread's
+    child, not the main thread's), recursively."""
+    out: list[int] = []
+    for children in Path(f"/proc/{pid}/task").glob("*/children"):
+        try:
+            kids = [int(c) for c in children.read_text().split()]
+        except OSError:
+            continue
+        for kid in kids:
+            out += [kid, *_descendants(kid)]
+    return out
+
+
 def _tree_rss_mb(pid: int) -> float:
-    """Resident set of a process and its children, MB."""
-    total = 0.0
-    pids = [pid]
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-        pids += [int(c) for c in children]
-    except OSError:
-        pass
-    for p in pids:
-        total += _rss_mb(p)
-    return total
+    """Resident set of a process and all its descendants, MB."""
+    return sum(_rss_mb(p) for p in {pid, *_descendants(pid)})
 
 
 def _rss_mb(pid: int) -> float:
@@ -143,8 +149,7 @@ def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[Stre
     proc = start_service(port, redis_url, {"DFVO_WORKERS": str(workers), "DFVO_MODEL_DIR": str(model_dir),
                                            "DFVO_WORKER_QUEUE": str(4 * sessions)})  # fmt: skip
     cam = seq.camera
-    body = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
-                       "height": cam.height}, "model_set": model_set, "depth": "model", "flow": "model"}  # fmt: skip
+    body = {"camera": CameraIn.of(cam).model_dump(), "model_set": model_set, "depth": "model", "flow": "model"}
     out: dict[str, Any] = {"store": "redis" if redis_url else "memory"}
     try:
         with DfvoClient(url) as c:

@@ -2,6 +2,8 @@
 
 Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-process store), then:
 * tracks the sequence in-process (the reference trajectory and per-frame pipeline time);
+* sends the dataset's PNG files as they are, or (``--encoding jpeg``) JPEG re-encodings, what camera
+  streams send, which the in-process run then tracks too;
 * streams it over the WebSocket and over POST: max position difference to the reference, and the
   service overhead per frame (p50 of client-observed latency minus the wall time of the pipeline call
   the service reports for that frame: decode, HTTP/WebSocket, Redis reads and the commit), with the
@@ -22,16 +24,19 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
-from dfvo_core import DfvoConfig, OdometryState
+from dfvo_core import DfvoConfig, Frame, OdometryState
 from service.client import DfvoClient
 from service.datasets import open_sequence
 from service.protocol import StreamMessage
 from service.runner import DepthKind, FlowKind, build_odometry
+from service.schemas import CameraIn
 
 __all__ = ["bench_redis_and_port", "bench_service", "start_service"]
 
@@ -99,11 +104,32 @@ def _redis_url() -> str | None:
         return None
 
 
-def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
+def _as_sent(frames: list[Frame], encoding: str) -> tuple[list[Frame], list[tuple[bytes, bytes | None]]]:
+    """The bytes a client sends per frame and the frames the service decodes from them: JPEG (quality
+    95, what camera streams send) is re-encoded here and the in-process run tracks the decoded JPEG too,
+    so both sides see the same pixels."""
+    sent: list[tuple[bytes, bytes | None]] = []
+    seen: list[Frame] = []
+    for f in frames:
+        views = [f.image] + ([f.right_image] if f.right_image is not None else [])
+        data = [cv2.imencode(".jpg", v, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes() for v in views]
+        decoded = [np.asarray(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_UNCHANGED)) for d in data]
+        sent.append((data[0], data[1] if len(data) > 1 else None))
+        seen.append(replace(f, image=decoded[0], right_image=decoded[1] if len(decoded) > 1 else None))
+    return seen, sent
+
+
+def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> dict[str, Any]:
+    """``encoding``: ``png`` sends the dataset's own files as they are; ``jpeg`` re-encodes them."""
     seq = open_sequence(source)
     depth = DepthKind.STEREO if seq.has_right and seq.baseline_m else DepthKind.NONE
     vo, _ = build_odometry(seq, depth, FlowKind.DIS, DfvoConfig())
     frames = list(seq.frames(right=depth is DepthKind.STEREO))
+    sent: list[tuple[bytes, bytes | None]] | None = None
+    if encoding == "jpeg":
+        frames, sent = _as_sent(frames, encoding)
+    elif encoding != "png":
+        raise ValueError(f"encoding must be png or jpeg, not {encoding!r}")
     state, ref_xyz, pipeline_ms = OdometryState(), [], []
     for f in frames:
         start = time.perf_counter()
@@ -113,18 +139,23 @@ def bench_service(source: str, kill_after: int = 25) -> dict[str, Any]:
     ref = np.array(ref_xyz)
     mode = "stereo" if depth is DepthKind.STEREO else "none"
     cam = seq.camera
-    body: dict[str, Any] = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
-                                       "height": cam.height}, "depth": mode}  # fmt: skip
+    body: dict[str, Any] = {"camera": CameraIn.of(cam).model_dump(), "depth": mode}
     if mode == "stereo":
         body["stereo_baseline_m"] = seq.baseline_m
+    if sent is None:
+        sent = [
+            (s.image.read_bytes(), s.right_image.read_bytes() if mode == "stereo" and s.right_image else None)  # type: ignore[union-attr]
+            for s in seq.specs
+        ]
     messages = [
-        StreamMessage(s.index, s.timestamp, s.image.read_bytes(),  # type: ignore[union-attr]
-                      s.right_image.read_bytes() if mode == "stereo" and s.right_image else None)
-        for s in seq.specs
-    ]  # fmt: skip
+        StreamMessage(s.index, s.timestamp, left, right if mode == "stereo" else None)
+        for s, (left, right) in zip(seq.specs, sent, strict=True)
+    ]
     redis_url, port = bench_redis_and_port()
     url = f"http://127.0.0.1:{port}"
-    report: dict[str, Any] = {"source": source, "frames": len(frames), "store": "redis" if redis_url else "memory",
+    report: dict[str, Any] = {"source": source, "encoding": encoding, "frames": len(frames),
+                              "bytes_per_frame": statistics.median(len(a) + len(b or b"") for a, b in sent),
+                              "store": "redis" if redis_url else "memory",
                               "pipeline_ms_p50": statistics.median(pipeline_ms[1:])}  # fmt: skip
     proc = start_service(port, redis_url)
     try:

@@ -282,7 +282,7 @@ def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
 def cmd_bench_service(args: argparse.Namespace) -> int:
     from service.bench_service import bench_service
 
-    report = bench_service(args.source, args.kill_after)
+    report = bench_service(args.source, args.kill_after, args.encoding)
     print(json.dumps(report) if args.json else json.dumps(report, indent=2))
     return 0
 
@@ -376,6 +376,7 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
 
     from service.client import DfvoClient
     from service.runner import DepthKind, resolve_depth
+    from service.schemas import CameraIn
 
     if args.depth == "model":
         mode = "model"
@@ -384,9 +385,7 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
         mode = {DepthKind.STEREO: "stereo", DepthKind.FILES: "image"}.get(kind, "none")
     cam = seq.camera
     body: dict[str, object] = {
-        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height,
-                   "distortion": list(cam.distortion) if cam.is_distorted else []},
-        "depth": mode, "flow": args.flow, "model_set": args.model_set,
+        "camera": CameraIn.of(cam).model_dump(), "depth": mode, "flow": args.flow, "model_set": args.model_set,
     }  # fmt: skip
     if mode == "stereo":
         body["stereo_baseline_m"] = seq.baseline_m
@@ -648,6 +647,8 @@ def build_parser() -> argparse.ArgumentParser:
     bs = bsub.add_parser("service", help="service vs in-process pipeline: trajectories, overhead, restart, memory")
     bs.add_argument("source", help="a sequence (KITTI with stereo for metric depth)")
     bs.add_argument("--kill-after", type=int, default=25)
+    bs.add_argument("--encoding", choices=["png", "jpeg"], default="png",
+                    help="send the dataset's PNG files, or JPEG (quality 95) re-encodings of them")  # fmt: skip
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_service)
     bl = bsub.add_parser("load", help="concurrent sessions through the service vs the inference pool alone")

@@ -9,7 +9,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
-from dfvo_core import FrameResult
+from dfvo_core import FrameResult, Intrinsics
 
 __all__ = ["CameraIn", "FramePublic", "PosePublic", "SessionCreate", "SessionPublic", "result_to_public"]
 
@@ -38,6 +38,12 @@ class CameraIn(BaseModel):
     width: int = Field(ge=32, le=8192)
     height: int = Field(ge=32, le=8192)
     distortion: list[float] = Field(default_factory=list, max_length=5, description="OpenCV k1 k2 p1 p2 k3")
+
+    @classmethod
+    def of(cls, cam: Intrinsics) -> CameraIn:
+        """The request body's camera for a dataset's intrinsics, distortion included."""
+        return cls(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height,
+                   distortion=list(cam.distortion) if cam.is_distorted else [])  # fmt: skip
 
 
 class SessionCreate(BaseModel):

@@ -33,6 +33,11 @@ def test_sidecar_contract(tmp_path: Path) -> None:
         (contract_json(input={"width": 64}), "input"),
         (contract_json(input={"width": 128, "height": 32}), r"input\.width"),  # the graph takes 64x32
         (contract_json(contract_version=7), "contract"),
+        (  # a decoder that takes feature tensor 3 of a features graph that makes one
+            contract_json(kind="flow_decoder", depth=None, input={},
+                          flow={"output_stride": 2, "num_feature_tensors": 1, "first_inputs": [3]}),
+            "first_inputs",
+        ),
         ("{not json", "not JSON"),
     ],
 )

@@ -49,6 +49,7 @@ def test_features_are_computed_once_per_frame(tiny_models: dict[str, Path]) -> N
         assert np.allclose(pair.forward_hw2[..., 0], expected, atol=1e-6)
         assert np.allclose(pair.backward_hw2[..., 0], -expected, atol=1e-6)
     assert flow.feature_runs == 4  # not 6 (or 12 for a batch-2 pair network)
+    assert len(flow._cache) == 1  # only the latest image: the others have served both their pairs
 
 
 def test_wrong_kinds_are_refused(tiny_models: dict[str, Path]) -> None:

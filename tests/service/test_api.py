@@ -259,3 +259,17 @@ def test_frame_rate_limit_per_session(store: SessionStore, stereo_frames: list[t
         other = c.post("/sessions", json={"camera": CAMERA, "depth": "none"}).json()["id"]
         post_png(c, other, 0, stereo_frames[0][0])  # the limit is per session
         assert c.get(f"/sessions/{sid}").json()["frame_count"] == 1  # the refused frame left no trace
+
+
+def test_bench_measures_redis_bytes_per_frame_without_the_streams_fixed_cost() -> None:
+    from service.bench_load import _marginal_stream_bytes
+    from service.store.redis_store import RedisStore
+
+    store = redis_store()
+    assert isinstance(store, RedisStore)
+    for _ in range(3):  # a short stream: its fixed cost and allocation rounding dominate MEMORY USAGE
+        store.r.xadd("dfvo:probe:traj", {"r": b"x" * 270})
+    per_frame = _marginal_stream_bytes(store.r, "dfvo:probe:traj")
+    assert 270 < per_frame < 400  # the payload plus the entry's id and header
+    assert (store.r.memory_usage("dfvo:probe:traj") or 0) / 3 > per_frame
+    assert not store.r.exists("dfvo:probe:traj:probe")

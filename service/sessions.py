@@ -294,6 +294,8 @@ class SessionManager:
             self._buckets[session_id] = (tokens - 1.0, now)
 
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
+        # decoding starts now, beside the store round trips below; its errors surface where they did
+        decoding = self._decode_async(upload)
         request, _ = self.request_of(session_id, owner)
         self._admit(session_id)
         with self._locked(session_id):
@@ -307,7 +309,7 @@ class SessionManager:
                 return FramePublic.model_validate({**seen.result, "replayed": True})
             vo = self._pipeline(session_id, request)
             t_decode = time.perf_counter()
-            frame = self._frame(request, upload)
+            frame = self._frame(request, upload, decoding)
             t_state = time.perf_counter()
             cached = self._states.get(session_id)
             if (
@@ -422,29 +424,36 @@ class SessionManager:
             pool.close()
         self._pools.clear()
 
-    def _frame(self, request: SessionCreate, upload: FrameUpload) -> Frame:
+    def _decode_async(self, upload: FrameUpload) -> dict[str, Future[NDArray[Any]]]:
         limit = self.settings.max_pixels
+        parts = {"image": upload.image, "right image": upload.right}
+        out = {what: _DECODER.submit(decode_image, data, what, limit)
+               for what, data in parts.items() if data is not None}  # fmt: skip
+        if upload.depth is not None:
+            out["depth image"] = _DECODER.submit(decode_image, upload.depth, "depth image", limit, True)
+        return out
+
+    def _frame(self, request: SessionCreate, upload: FrameUpload,
+               decoding: dict[str, Future[NDArray[Any]]] | None = None) -> Frame:  # fmt: skip
+        # the decodes run in parallel (OpenCV releases the GIL): PNG inflate is most of the decode time
+        decoding = decoding or self._decode_async(upload)
         right = None
         depth = None
         if request.depth is DepthMode.STEREO:
             if upload.right is None:
                 raise InvalidFrame("this session has depth 'stereo': send the right image as multipart part 'right'")
-            # the two decodes in parallel (OpenCV releases the GIL): PNG inflate is most of the decode time
-            right_future = _DECODER.submit(decode_image, upload.right, "right image", limit)
-            image = decode_image(upload.image, "image", limit)
-            right = right_future.result()
+            image = decoding["image"].result()
+            right = decoding["right image"].result()
             if right.shape[:2] != image.shape[:2]:
                 raise InvalidFrame(
                     f"right image is {right.shape[1]}x{right.shape[0]}, left is {image.shape[1]}x{image.shape[0]}"
                 )
         else:
-            image = decode_image(upload.image, "image", limit)
+            image = decoding["image"].result()
         if request.depth is DepthMode.IMAGE:
             if upload.depth is None:
                 raise InvalidFrame("this session has depth 'image': send the depth image as multipart part 'depth'")
-            depth = (
-                decode_image(upload.depth, "depth image", limit, depth=True).astype(np.float32) / request.depth_scale
-            )
+            depth = decoding["depth image"].result().astype(np.float32) / request.depth_scale
         cam = request.camera
         if image.shape[:2] != (cam.height, cam.width):
             raise InvalidFrame(

@@ -92,8 +92,10 @@ def export_depth(net: Monodepth2, out: Path, width: int, height: int, multiplier
 
 def export_flow(net: LiteFlowNet, out: Path, width: int, height: int, licence: str,
                 provenance: dict[str, str]) -> tuple[Path, Path]:  # fmt: skip
-    """``flow_features_<W>x<H>.onnx`` (image → pyramid) and ``flow_decoder_<W>x<H>.onnx`` (two pyramids,
-    any batch → level-1 flow at half resolution, in level-1 pixels)."""
+    """``flow_features_<W>x<H>.onnx`` (image → its ``NUM_PYRAMID`` per-image tensors) and
+    ``flow_decoder_<W>x<H>.onnx`` (the first image's ``FIRST_INPUTS`` and the second's ``SECOND_INPUTS``,
+    named ``first_<i>`` / ``second_<i>`` and listed in the contract; any batch → level-1 flow at half
+    resolution, in level-1 pixels)."""
     net = net.eval()
     stem = f"{width}x{height}"
     decoder_name = f"flow_decoder_{stem}.onnx"

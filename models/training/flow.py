@@ -8,8 +8,10 @@ kept only where it is forward–backward consistent), both as end-point error at
 
 Why a teacher: from scratch, with the photometric loss alone and a CPU's budget of steps, the network
 settles in the zero-flow minimum on real frames (a 300-step run: mean |flow| 0.07 px on a KITTI pair,
-selected-point EPE 58.9 px). The teacher pulls it out of that minimum; the photometric term refines it
-where the teacher is missing or wrong. Seeded; a number of steps ends training.
+selected-point EPE 58.9 px). The teacher is meant to pull it out of that minimum, the photometric term
+to refine it where the teacher is missing or wrong; measured so far (models/zoo/README.md), a few hundred
+CPU steps with it do not leave the zero-flow level on real pairs, so no flow model ships yet. Seeded; a
+number of steps ends training.
 """
 
 from __future__ import annotations

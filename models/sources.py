@@ -123,22 +123,19 @@ class OnnxFlow:
         spec = self.contract.input
         return (spec.height, spec.width) if spec.width and spec.height else network_size(h, w)
 
-    @staticmethod
-    def _key(image: NDArray[np.uint8]) -> bytes:
-        return hashlib.blake2b(image.tobytes(), digest_size=16).digest() + bytes(f"{image.shape}", "ascii")
-
-    def _features(self, image: NDArray[np.uint8], th: int, tw: int) -> list[F32]:
-        key = self._key(image)
+    def _features(self, image: NDArray[np.uint8], th: int, tw: int) -> tuple[bytes, list[F32]]:
+        """(cache key, feature tensors) of one image."""
+        key = hashlib.blake2b(image.tobytes(), digest_size=16).digest() + bytes(f"{image.shape}", "ascii")
         if key in self._cache:
             self._cache.move_to_end(key)
-            return self._cache[key]
+            return key, self._cache[key]
         x = _to_tensor(image, self.contract.input, tw, th)
         feats = self.runner.run({self.runner.input_names[0]: x})
         self.feature_runs += 1
         self._cache[key] = feats
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
-        return feats
+        return key, feats
 
     def flow_pair(self, image_ref: NDArray[np.uint8], image_cur: NDArray[np.uint8]) -> FlowPair:
         h, w = image_ref.shape[:2]
@@ -149,7 +146,7 @@ class OnnxFlow:
             names = self.runner.input_names
             raw = self.runner.run({names[0]: np.concatenate([a, b]), names[1]: np.concatenate([b, a])})[0]
         else:
-            ref, cur = self._features(image_ref, th, tw), self._features(image_cur, th, tw)
+            (ref_key, ref), (_, cur) = self._features(image_ref, th, tw), self._features(image_cur, th, tw)
             assert self.decoder.contract.flow is not None
             first, second = self.decoder.contract.flow.decoder_inputs()
             names = self.decoder.input_names
@@ -162,7 +159,7 @@ class OnnxFlow:
             ])  # (2, 2, th/s, tw/s): forward, backward  # fmt: skip
             # the reference image has now served both of its pairs, (previous, ref) and (ref, current):
             # a stream needs only its latest image cached (~60 MB for LiteFlowNet at 640×192)
-            self._cache.pop(self._key(image_ref), None)
+            self._cache.pop(ref_key, None)
         flow_spec = self.contract.flow
         assert flow_spec is not None
         fwd = self._to_working(raw[0], w, h, flow_spec.output_scale)

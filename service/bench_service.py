@@ -104,7 +104,7 @@ def _redis_url() -> str | None:
         return None
 
 
-def _as_sent(frames: list[Frame], encoding: str) -> tuple[list[Frame], list[tuple[bytes, bytes | None]]]:
+def _as_jpeg(frames: list[Frame]) -> tuple[list[Frame], list[tuple[bytes, bytes | None]]]:
     """The bytes a client sends per frame and the frames the service decodes from them: JPEG (quality
     95, what camera streams send) is re-encoded here and the in-process run tracks the decoded JPEG too,
     so both sides see the same pixels."""
@@ -127,7 +127,7 @@ def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> d
     frames = list(seq.frames(right=depth is DepthKind.STEREO))
     sent: list[tuple[bytes, bytes | None]] | None = None
     if encoding == "jpeg":
-        frames, sent = _as_sent(frames, encoding)
+        frames, sent = _as_jpeg(frames)
     elif encoding != "png":
         raise ValueError(f"encoding must be png or jpeg, not {encoding!r}")
     state, ref_xyz, pipeline_ms = OdometryState(), [], []

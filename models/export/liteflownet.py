@@ -264,6 +264,14 @@ class Regularization(nn.Module):
         return torch.cat([scale_x, scale_y], 1)
 
 
+def _image_pyramid(image: Tensor, feats: list[Tensor]) -> list[Tensor]:
+    """The image at each feature level (bilinear, ``align_corners=False``, each from the one above)."""
+    images = [image]
+    for feat in feats:
+        images.append(F.interpolate(images[-1], size=feat.shape[2:], mode="bilinear", align_corners=False))
+    return images[1:]
+
+
 # What ``features`` returns per image, 21 tensors: the image at levels 1…5 (0–4), the matching
 # projections (5–9), the sub-pixel projection at level 1 (10; at levels 2…5 it equals the matching one),
 # the sub-pixel first-image terms (11–15) and the regularisation first-image terms (16–20). The decoder
@@ -291,16 +299,14 @@ class LiteFlowNet(nn.Module):
         """What the decoder needs of one image (layout above; the image pyramid is bilinear,
         ``align_corners=False``)."""
         feats = self.moduleFeatures(image)[1:]
-        images = [image]
-        for feat in feats:
-            images.append(F.interpolate(images[-1], size=feat.shape[2:], mode="bilinear", align_corners=False))
+        images = _image_pyramid(image, feats)
         matching = [cast(Matching, m).moduleFeat(f) for m, f in zip(self.moduleMatching, feats, strict=True)]
         subpixel = cast(Subpixel, self.moduleSubpixel[0]).moduleFeat(feats[0])
         projected = [subpixel, *matching[1:]]
         sub_first = [cast(Subpixel, s).first_term(p) for s, p in zip(self.moduleSubpixel, projected, strict=True)]
         regs = self.moduleRegularization
         reg_first = [cast(Regularization, r).first_term(f) for r, f in zip(regs, feats, strict=True)]
-        return [*images[1:], *matching, subpixel, *sub_first, *reg_first]
+        return [*images, *matching, subpixel, *sub_first, *reg_first]
 
     def decode(self, first: list[Tensor], second: list[Tensor]) -> list[Tensor]:
         """Flows of levels 1…5 (finest first) from the ``FIRST_INPUTS`` of one image's ``features`` and
@@ -324,16 +330,12 @@ class LiteFlowNet(nn.Module):
     def forward_reference(self, first: Tensor, second: Tensor) -> list[Tensor]:
         """The same flows computed the reference's way, everything per pair (the PyTorch baseline)."""
         feats1, feats2 = self.moduleFeatures(first)[1:], self.moduleFeatures(second)[1:]
-        images1, images2 = [first], [second]
-        for feat in feats1:
-            size = feat.shape[2:]
-            images1.append(F.interpolate(images1[-1], size=size, mode="bilinear", align_corners=False))
-            images2.append(F.interpolate(images2[-1], size=size, mode="bilinear", align_corners=False))
+        images1, images2 = _image_pyramid(first, feats1), _image_pyramid(second, feats2)
         flow: Tensor | None = None
         outputs = []
         for i in range(len(self.LEVELS) - 1, -1, -1):
             flow = self.moduleMatching[i](feats1[i], feats2[i], flow)
             flow = self.moduleSubpixel[i](feats1[i], feats2[i], flow)
-            flow = self.moduleRegularization[i](images1[i + 1], images2[i + 1], feats1[i], flow)
+            flow = self.moduleRegularization[i](images1[i], images2[i], feats1[i], flow)
             outputs.append(flow * _BACKWARD_SCALE[self.LEVELS[i]])
         return outputs[::-1]

@@ -70,17 +70,6 @@ def start_service(port: int, redis_url: str | None,
     raise RuntimeError("the service did not start")
 
 
-def _metric_mean(client: DfvoClient, stage: str) -> float | None:
-    """Mean of one stage's histogram from the service's /metrics."""
-    total = count = None
-    for line in client.http.get("/metrics").text.splitlines():
-        if line.startswith(f'dfvo_stage_seconds_sum{{stage="{stage}"}}'):
-            total = float(line.split()[-1])
-        elif line.startswith(f'dfvo_stage_seconds_count{{stage="{stage}"}}'):
-            count = float(line.split()[-1])
-    return 1e3 * total / count if total is not None and count else None
-
-
 def bench_redis_and_port() -> tuple[str | None, int]:
     """An emptied benchmark Redis database (None without a server) and a free loopback port."""
     redis_url = _redis_url()
@@ -195,11 +184,16 @@ def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> d
                         a["timings_ms"]["service_state_load"] for a in answers[1:]
                     ),
                     "service_pipeline_ms_p50": statistics.median(served[1:]),
+                    "service_commit_ms_p50": statistics.median(a["timings_ms"]["service_commit"] for a in answers[1:]),
+                    "service_answer_ms_p50": statistics.median(a["timings_ms"]["service_answer"] for a in answers[1:]),
+                    # arrival → answer ready, less the pipeline; the rest of the overhead is the transport
+                    "service_side_overhead_ms_p50": statistics.median(
+                        a["timings_ms"]["service_overhead"] for a in answers[1:]
+                    ),
                     "pipeline_stages_ms_p50": statistics.median(
                         sum(v for k, v in a["timings_ms"].items() if not k.startswith("service_")) for a in answers[1:]
                     ),
                 }
-            report["service_commit_ms_mean"] = _metric_mean(c, "service_commit")
             straight = c.create_session(body)
             start = time.perf_counter()
             straight_xyz = [a["pose"]["translation"] for a in c.stream(straight, messages, window=2)]

@@ -456,7 +456,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from service.training import train_default_depth, train_default_flow
 
     shared, out = Path(args.shared), Path(args.out)
-    args.steps = args.steps or (1000 if args.network == "depth" else 3500)
+    args.steps = args.steps or (1000 if args.network == "depth" else 2400)
     if not (shared / "data").is_dir():
         raise SystemExit(f"dfvo train: {shared / 'data'} not found (the shared datasets are read in place)")
     provenance = {"recipe": f"dfvo train {args.network} --steps {args.steps} --seed {args.seed}",
@@ -674,7 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("network", choices=["depth", "flow"])
     tr.add_argument("--shared", default="../shared", help="folder holding data/ (read in place)")
     tr.add_argument("--out", required=True, help="folder for the state dict, training journal and ONNX file")
-    tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 3500)")
+    tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 2400)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=2)
     tr.set_defaults(func=cmd_train)

@@ -13,7 +13,7 @@ import uuid
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,7 @@ class FrameUpload:
     image: bytes
     right: bytes | None = None
     depth: bytes | None = None
+    received_at: float = field(default_factory=time.perf_counter)  # the moment all its bytes were in
 
 
 _DECODER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-decode")
@@ -294,10 +295,11 @@ class SessionManager:
             self._buckets[session_id] = (tokens - 1.0, now)
 
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
-        # decoding starts now, beside the store round trips below; its errors surface where they did
-        decoding = self._decode_async(upload)
         request, _ = self.request_of(session_id, owner)
         self._admit(session_id)
+        # a known session within its rate: decoding starts now, beside the store round trips below
+        # (its errors surface where they did); unknown sessions and throttled frames cost no decode
+        decoding = self._decode_async(upload)
         with self._locked(session_id):
             last = self._call(self.store.last, session_id)
             if last is not None and upload.frame_index <= last.frame_index:
@@ -337,14 +339,21 @@ class SessionManager:
             public.timings_ms["service_decode"] = 1e3 * (t_state - t_decode)
             public.timings_ms["service_state_load"] = 1e3 * (t_track - t_state)
             public.timings_ms["service_pipeline"] = 1e3 * (t_done - t_track)
+            t_public = time.perf_counter()
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
                                 public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
             t_commit = time.perf_counter()
             self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
-            self.metrics.stage.labels("service_commit").observe(time.perf_counter() - t_commit)
             self._states[session_id] = state
             if state.image_ref_work is not None:
                 self._advance_prepared(session_id, result.frame_index, state.image_ref_work)
+            # the service's own share: arrival → answer ready, less the pipeline (what a client waits
+            # beyond this is the transport); the commit follows the answer's other timings
+            now = time.perf_counter()
+            public.timings_ms["service_commit"] = 1e3 * (now - t_commit)
+            public.timings_ms["service_answer"] = 1e3 * (t_commit - t_public)
+            served_ms = 1e3 * (now - upload.received_at)
+            public.timings_ms["service_overhead"] = served_ms - public.timings_ms["service_pipeline"]
             return public
 
     def _advance_prepared(self, session_id: str, index: int, image_work: NDArray[np.uint8]) -> None:

@@ -209,9 +209,12 @@ def rendered_flow_pairs(n_scenes: int = 4, frames_per_scene: int = 16, seed: int
 def train_default_flow(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
     """The committed flow model's recipe: real consecutive pairs (self-supervised, with the DIS teacher)
     + rendered pairs with exact flow."""
-    from models.training.flow import FlowRecipe, train_flow
+    from models.registry import DEPTH_FILE, ZOO_DIR
+    from models.training.flow import FlowRecipe, encoder_state_from_onnx, train_flow
 
     data = shared / "data"
     recipe = FlowRecipe(steps=steps, seed=seed, threads=threads)
-    train_flow(real_flow_pairs(data), rendered_flow_pairs(seed=seed + 1), recipe, out_dir)  # type: ignore[arg-type]
+    encoder = encoder_state_from_onnx(ZOO_DIR / DEPTH_FILE)  # the shipped depth model's, frozen
+    train_flow(real_flow_pairs(data), rendered_flow_pairs(seed=seed + 1), recipe, out_dir,  # type: ignore[arg-type]
+               encoder)  # fmt: skip
     return out_dir / "flow.pt"

@@ -50,7 +50,7 @@ class FlowPairExample:
 
 @dataclass(frozen=True)
 class FlowRecipe:
-    steps: int = 3500
+    steps: int = 2400
     seed: int = 0
     lr: float = 1e-3
     pairs_per_batch: int = 4
@@ -60,11 +60,12 @@ class FlowRecipe:
     smoothness: float = 0.01
     consistency: float = 0.005
     rendered_supervision: float = 0.05
-    teacher_supervision: float = 0.05
+    teacher_supervision: float = 0.1
     threads: int = 2
     log_every: int = 50
     checkpoint_every: int = 250
     mask_after: int = 200
+    freeze_encoder: bool = True
 
 
 def _crops(examples: list[FlowPairExample], n: int, crop: tuple[int, int],
@@ -154,13 +155,32 @@ def _supervised(net: FlowNet, a: Tensor, b: Tensor, gt: Tensor) -> Tensor:
     return _level_epe(net.forward_all(a, b), gt)
 
 
+def encoder_state_from_onnx(path: Path) -> dict[str, Tensor]:
+    """The ``encoder.*`` weights of a depth model this project exported (its initialisers keep the
+    PyTorch names), keyed as the flow network's encoder expects them."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    return {
+        init.name.removeprefix("encoder."): torch.from_numpy(numpy_helper.to_array(init).copy())
+        for init in model.graph.initializer
+        if init.name.startswith("encoder.")
+    }
+
+
 def train_flow(real: list[FlowPairExample], rendered: list[FlowPairExample], recipe: FlowRecipe, out_dir: Path,
-               log: Callable[[str], None] = print) -> FlowNet:  # fmt: skip
-    """Train from scratch; writes ``flow.pt`` and ``flow_train.jsonl`` into ``out_dir``."""
+               encoder: dict[str, Tensor] | None = None, log: Callable[[str], None] = print) -> FlowNet:  # fmt: skip
+    """Train (the encoder from ``encoder``, e.g. the shipped depth model's, frozen per the recipe);
+    writes ``flow.pt`` and ``flow_train.jsonl`` into ``out_dir``."""
     torch.manual_seed(recipe.seed)
     torch.set_num_threads(recipe.threads)
     rng = np.random.default_rng(recipe.seed)
     net = FlowNet()
+    if encoder is not None:
+        net.encoder.load_state_dict(encoder, strict=True)
+        if recipe.freeze_encoder:
+            net.encoder.requires_grad_(False)
     def losses(step: int) -> tuple[Tensor, dict[str, Tensor]]:
         a, b, _, teacher = _crops(real, recipe.pairs_per_batch, recipe.crop, rng)
         parts = _unsupervised(net, a, b, step >= recipe.mask_after, teacher if recipe.teacher_supervision else None)

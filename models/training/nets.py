@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from typing import cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["DepthNet", "FlowNet", "count_parameters"]
+__all__ = ["DepthNet", "FlowNet", "cosine_cost_volume", "count_parameters", "warp"]
 
 
 def count_parameters(net: nn.Module) -> int:
@@ -72,16 +73,18 @@ class DepthNet(nn.Module):
         return torch.sigmoid(self.head(x))
 
 
-def _correlation(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
-    """Local cost volume: mean over channels of f1·shift(f2, d) for |dx|, |dy| ≤ radius."""
+def cosine_cost_volume(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
+    """Local cost volume: cosine similarity of f1 with shift(f2, d) for |dx|, |dy| ≤ radius
+    (channels ordered row by row, dy outer)."""
     _, _, h, w = f1.shape
+    f1, f2 = F.normalize(f1, dim=1), F.normalize(f2, dim=1)
     padded = F.pad(f2, (radius, radius, radius, radius))
     costs = [
-        (f1 * padded[:, :, dy : dy + h, dx : dx + w]).mean(1, keepdim=True)
+        (f1 * padded[:, :, dy : dy + h, dx : dx + w]).sum(1, keepdim=True)
         for dy in range(2 * radius + 1)
         for dx in range(2 * radius + 1)
     ]
-    return F.leaky_relu(torch.cat(costs, 1), 0.1)
+    return torch.cat(costs, 1)
 
 
 def warp(x: Tensor, flow: Tensor) -> Tensor:
@@ -96,45 +99,82 @@ def warp(x: Tensor, flow: Tensor) -> Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
+class _Level(nn.Module):
+    """One coarse-to-fine step at stride ``stride``.
+
+    Matching: a bank of ``patch``×``patch`` filters on the grey image pooled to this level, started as
+    zero-mean deltas (so the cosine similarity of two descriptors starts as the normalised cross-
+    correlation of the patches, a classic block matcher), then the soft-argmax of the cosine cost
+    volume within ±``radius`` (a sharpness learnt per level). Then a residual from the cost volume,
+    the first image's encoder features and the flow so far (zero at start)."""
+
+    def __init__(self, stride: int, c: int, radius: int, patch: int) -> None:
+        super().__init__()
+        d, k2 = (2 * radius + 1) ** 2, patch * patch
+        self.stride, self.radius = stride, radius
+        self.describe = nn.Conv2d(1, k2, patch, 1, patch // 2)
+        with torch.no_grad():
+            self.describe.weight.copy_(torch.eye(k2).reshape(k2, 1, patch, patch) - 1.0 / k2)
+            cast(Tensor, self.describe.bias).zero_()
+        self.log_sharpness = nn.Parameter(torch.tensor(math.log(30.0)))
+        self.residual = nn.Sequential(_conv(d + c + 2, 64), _conv(64, 48), _conv(48, 32), nn.Conv2d(32, 2, 3, 1, 1))
+        head = cast(nn.Conv2d, self.residual[-1])
+        nn.init.normal_(head.weight, std=1e-3)
+        nn.init.zeros_(cast(Tensor, head.bias))
+        offsets = torch.arange(-radius, radius + 1, dtype=torch.float32)
+        dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")
+        self.register_buffer("offsets", torch.stack([dx.reshape(-1), dy.reshape(-1)]).reshape(2, -1, 1, 1))
+
+    def forward(self, grey1: Tensor, grey2: Tensor, context1: Tensor, flow: Tensor) -> Tensor:
+        d1 = self.describe(F.avg_pool2d(grey1, self.stride))
+        d2 = self.describe(F.avg_pool2d(grey2, self.stride))
+        cost = cosine_cost_volume(d1, warp(d2, flow), self.radius)
+        p = torch.softmax(cost * self.log_sharpness.exp(), 1)
+        offsets = cast(Tensor, self.offsets)
+        flow = flow + torch.stack([(p * offsets[0]).sum(1), (p * offsets[1]).sum(1)], 1)
+        return flow + self.residual(torch.cat([cost, context1, flow], 1))
+
+
 class FlowNet(nn.Module):
-    """Coarse-to-fine flow (PWC-style: pyramid, warping, local correlation, residual estimators).
+    """Coarse-to-fine flow (PWC-style: pyramid, warping, local correlation, residual estimators),
+    matching by soft-argmax so that an untrained network already follows the images.
 
-    Input: two RGB images in [0,1]; output: flow of the first to the second at 1/4 resolution, in
-    pixels of that resolution."""
+    The context encoder has the depth network's shape, so it can start from (and stay frozen at) the
+    shipped depth model's encoder. Input: two RGB images in [0,1]; output: flow of the first to the
+    second at 1/4 resolution, in pixels of that resolution."""
 
-    def __init__(self, channels: tuple[int, ...] = (16, 32, 48, 64, 96), radius: int = 3) -> None:
+    def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 96, 128), radius: int = 3, patch: int = 9) -> None:
         super().__init__()
         self.encoder = _Encoder(channels)
-        self.radius = radius
-        d = (2 * radius + 1) ** 2
-        self.estimators = nn.ModuleList()
-        for c in channels[1:][::-1]:  # levels 5 (1/32) … 2 (1/4)
-            self.estimators.append(
-                nn.Sequential(_conv(d + c + 2, 64), _conv(64, 48), _conv(48, 32), nn.Conv2d(32, 2, 3, 1, 1))
-            )
+        strides = [2 ** (i + 1) for i in range(len(channels))]
+        self.levels = nn.ModuleList(
+            [_Level(s, c, radius, patch) for s, c in zip(strides[1:][::-1], channels[1:][::-1], strict=True)]
+        )  # 1/32 … 1/4
         self.refine = nn.Sequential(_conv(channels[1] + 2, 32), _conv(32, 32), nn.Conv2d(32, 2, 3, 1, 1))
-        heads = [cast(nn.Conv2d, cast(nn.Sequential, e)[-1]) for e in self.estimators]
-        for head in [*heads, cast(nn.Conv2d, self.refine[-1])]:  # start from zero flow
-            nn.init.normal_(head.weight, std=1e-3)
-            nn.init.zeros_(cast(torch.Tensor, head.bias))
+        head = cast(nn.Conv2d, self.refine[-1])
+        nn.init.normal_(head.weight, std=1e-3)
+        nn.init.zeros_(cast(Tensor, head.bias))
 
     def forward_all(self, image1: Tensor, image2: Tensor) -> list[Tensor]:
         """Flows at 1/32 … 1/4 (each in its own level's pixels), finest last."""
-        f1s, f2s = self.encoder(_grey(image1)), self.encoder(_grey(image2))
+        g1, g2 = _grey(image1), _grey(image2)
+        contexts = self.encoder(g1)[1:][::-1]
         flows: list[Tensor] = []
         flow: Tensor | None = None
-        for est, f1, f2 in zip(self.estimators, f1s[1:][::-1], f2s[1:][::-1], strict=True):
+        for level, context in zip(self.levels, contexts, strict=True):
             if flow is None:
-                flow = torch.zeros_like(f1[:, :2])
+                flow = torch.zeros_like(context[:, :2])
             else:
-                flow = 2.0 * F.interpolate(flow, size=f1.shape[2:], mode="bilinear", align_corners=False)
-            cost = _correlation(f1, warp(f2, flow), self.radius)
-            flow = flow + est(torch.cat([cost, f1, flow], 1))
+                flow = 2.0 * F.interpolate(flow, size=context.shape[2:], mode="bilinear", align_corners=False)
+            flow = level(g1, g2, context, flow)
             flows.append(flow)
         assert flow is not None
-        flow = flow + self.refine(torch.cat([f1s[1], flow], 1))
-        flows[-1] = flow
+        flows[-1] = flow + self.refine(torch.cat([self.encoder_finest(contexts), flow], 1))
         return flows
+
+    @staticmethod
+    def encoder_finest(contexts: list[Tensor]) -> Tensor:
+        return contexts[-1]
 
     def forward(self, image1: Tensor, image2: Tensor) -> Tensor:
         return self.forward_all(image1, image2)[-1]

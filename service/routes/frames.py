@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated
 
 from anyio import to_thread
@@ -60,6 +61,7 @@ async def post_frame(
     frame_index: Annotated[int, Query(ge=0, le=2**53, description="strictly increasing per session")],
     timestamp: Annotated[float | None, Query(allow_inf_nan=False, description="seconds")] = None,
 ) -> Response:
+    received_at = time.perf_counter()  # the service's overhead counts reading and parsing the body
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     right = depth = None
     if media in _IMAGE_TYPES:
@@ -84,7 +86,7 @@ async def post_frame(
         image, right, depth = parts["image"], parts.get("right"), parts.get("depth")
     else:
         raise UnsupportedMedia(f"content type {media or 'none'} is not image/jpeg, image/png or multipart/form-data")
-    upload = FrameUpload(frame_index, timestamp, image, right, depth)
+    upload = FrameUpload(frame_index, timestamp, image, right, depth, received_at)
     result = await to_thread.run_sync(manager.process, session_id, upload, owner)
     # serialised once, here: returning the model would have FastAPI validate it again (~1 ms a frame)
     return Response(result.model_dump_json(), media_type="application/json")

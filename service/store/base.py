@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import math
 import struct
 from collections.abc import Iterator
 from contextlib import AbstractContextManager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -23,22 +22,25 @@ class StoreUnavailableError(RuntimeError):
 
 @dataclass(frozen=True)
 class PoseRecord:
-    """One trajectory entry as stored: everything a client got back for that frame."""
+    """One trajectory entry as stored: everything a client got back for that frame.
+
+    A record read back from its compact form builds its response body only when ``result`` is asked
+    for (the per-frame path reads just the index and the pose of the newest record)."""
 
     frame_index: int
     timestamp: float | None
     pose_3x4: list[float]  # row-major T_w_c
-    result: dict[str, Any]  # the full per-frame response body
+    body: dict[str, Any] | None  # the full per-frame response body (None: built from ``compact`` on demand)
     relative_3x4: list[float] | None = None  # row-major T_ref_cur at full precision (else from the result)
+    compact: tuple[str, bytes] | None = field(default=None, repr=False, compare=False)  # (session id, bytes)
 
-    def to_json(self) -> str:
-        return json.dumps(asdict(self))
-
-    @classmethod
-    def from_json(cls, text: str | bytes) -> PoseRecord:
-        data = json.loads(text)
-        return cls(int(data["frame_index"]), data["timestamp"], list(data["pose_3x4"]), dict(data["result"]),
-                   data.get("relative_3x4"))  # fmt: skip
+    @property
+    def result(self) -> dict[str, Any]:
+        if self.body is None:
+            assert self.compact is not None, "a record has a body or its compact form"
+            object.__setattr__(self, "body", _result_of_compact(*self.compact))
+        assert self.body is not None
+        return self.body
 
     def to_compact(self) -> bytes:
         """~0.27 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
@@ -60,36 +62,41 @@ class PoseRecord:
 
     @classmethod
     def from_compact(cls, session_id: str, data: bytes) -> PoseRecord:
-        from service.schemas import poses_public
-
         values = _COMPACT.unpack_from(data)
         version, frame_index, stamp = values[:3]
         if version != _COMPACT_VERSION:
             raise ValueError(f"unknown trajectory record version {version}")
         poses = values[3:27]
-        scale, median, gric_e, gric_h = values[27:31]
-        counts = values[31:36]
-        method, state, source, metric = values[36:40]
-        reason = data[_COMPACT.size :].decode() or None
-        T, T_rel = np.eye(4), np.eye(4)
-        T[:3, :4] = np.array(poses[:12]).reshape(3, 4)
-        T_rel[:3, :4] = np.array(poses[12:]).reshape(3, 4)
+        return cls(int(frame_index), _opt(stamp), list(poses[:12]), None, list(poses[12:]), (session_id, data))
 
-        def opt(v: float) -> float | None:
-            return None if math.isnan(v) else float(v)
 
-        pose, relative = (p.model_dump() for p in poses_public(T, T_rel))
+def _opt(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
 
-        result = {
-            "session_id": session_id, "frame_index": int(frame_index), "timestamp": opt(stamp),
-            "pose": pose, "relative_pose": relative,
-            "tracking_state": _STATES[state], "method": _METHODS[method], "scale": opt(scale),
-            "scale_source": _SOURCES[source], "metric": bool(metric),
-            "diagnostics": {**dict(zip(_COUNTS, (int(c) for c in counts), strict=True)), "median_flow_px": opt(median),
-                            "gric_e": opt(gric_e), "gric_h": opt(gric_h), "reason": reason},
-            "timings_ms": {},
-        }  # fmt: skip
-        return cls(int(frame_index), opt(stamp), list(poses[:12]), result, list(poses[12:]))
+
+def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
+    from service.schemas import poses_public
+
+    values = _COMPACT.unpack_from(data)
+    frame_index, stamp = values[1:3]
+    poses = values[3:27]
+    scale, median, gric_e, gric_h = values[27:31]
+    counts = values[31:36]
+    method, state, source, metric = values[36:40]
+    reason = data[_COMPACT.size :].decode() or None
+    T, T_rel = np.eye(4), np.eye(4)
+    T[:3, :4] = np.array(poses[:12]).reshape(3, 4)
+    T_rel[:3, :4] = np.array(poses[12:]).reshape(3, 4)
+    pose, relative = (p.model_dump() for p in poses_public(T, T_rel))
+    return {
+        "session_id": session_id, "frame_index": int(frame_index), "timestamp": _opt(stamp),
+        "pose": pose, "relative_pose": relative,
+        "tracking_state": _STATES[state], "method": _METHODS[method], "scale": _opt(scale),
+        "scale_source": _SOURCES[source], "metric": bool(metric),
+        "diagnostics": {**dict(zip(_COUNTS, (int(c) for c in counts), strict=True)), "median_flow_px": _opt(median),
+                        "gric_e": _opt(gric_e), "gric_h": _opt(gric_h), "reason": reason},
+        "timings_ms": {},
+    }  # fmt: skip
 
 
 _COMPACT_VERSION = 2

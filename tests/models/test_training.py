@@ -6,6 +6,7 @@ import itertools
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -15,12 +16,14 @@ from dfvo_core import Intrinsics  # noqa: E402
 from dfvo_core.se3 import se3_inverse  # noqa: E402
 from dfvo_core.synthetic import StreetScene, flow_from_depth, street_trajectory  # noqa: E402
 from models.contract import ModelKind  # noqa: E402
+from models.registry import DEPTH_FILE, ZOO_DIR  # noqa: E402
 from models.runtime import open_model  # noqa: E402
 from models.sources import OnnxDepth  # noqa: E402
 from models.training.depth import DepthExample, DepthRecipe, StereoClip, train_depth  # noqa: E402
 from models.training.export import export_trained_depth, export_trained_flow  # noqa: E402
-from models.training.flow import FlowPairExample, FlowRecipe, train_flow  # noqa: E402
+from models.training.flow import FlowPairExample, FlowRecipe, encoder_state_from_onnx, train_flow  # noqa: E402
 from models.training.losses import photometric, ssim_distance  # noqa: E402
+from models.training.nets import FlowNet  # noqa: E402
 
 CAM = Intrinsics(fx=80.0, fy=80.0, cx=63.5, cy=31.5, width=128, height=64)
 
@@ -89,3 +92,26 @@ def test_flow_training_runs_and_exports_a_flow_pair_model(tmp_path: Path) -> Non
     x = np.random.default_rng(0).random((2, 3, 64, 128), dtype=np.float32)
     out = runner.run({runner.input_names[0]: x, runner.input_names[1]: x[::-1].copy()})[0]
     assert out.shape == (2, 2, 16, 32) and np.isfinite(out).all()
+
+
+def test_an_untrained_flow_network_already_follows_a_shift() -> None:
+    """The matching design: zero-mean patch descriptors and a soft-argmax cost volume start as a block
+    matcher, so training refines a working estimate instead of leaving the zero-flow minimum."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.random((96, 192)).astype(np.float32), (0, 0), 1.5)
+    a = texture[:, 16:144]
+    b = texture[:, 8:136]  # the second image sees the scene 8 px further right: flow (+8, 0)
+    first = torch.from_numpy(np.repeat(a[None, None], 3, 1).copy())
+    second = torch.from_numpy(np.repeat(b[None, None], 3, 1).copy())
+    torch.manual_seed(0)
+    with torch.no_grad():
+        flow = FlowNet()(first, second)[0].numpy() * 4.0  # 1/4 resolution → full-resolution pixels
+    inner = flow[:, 4:-4, 4:-4]
+    assert abs(float(np.median(inner[0])) - 8.0) < 1.5 and abs(float(np.median(inner[1]))) < 1.0
+
+
+def test_the_flow_encoder_loads_the_shipped_depth_encoder() -> None:
+    state = encoder_state_from_onnx(ZOO_DIR / DEPTH_FILE)
+    net = FlowNet()
+    net.encoder.load_state_dict(state, strict=True)  # names and shapes match the depth network's encoder
+    assert torch.equal(net.encoder.state_dict()["blocks.0.0.0.weight"], state["blocks.0.0.0.weight"])

@@ -37,7 +37,7 @@ def _builtin() -> dict[str, ModelSet]:
     depth = ZOO_DIR / DEPTH_FILE
     flow = ZOO_DIR / FLOW_FILE
     sets = {DEFAULT_SET: ModelSet(DEFAULT_SET, depth, None, "dfvo-depth-s depth network + DIS flow (measured best)")}
-    if flow.is_file():  # the project's flow network, once one is good enough to ship (models/zoo/README.md)
+    if flow.is_file():  # the project's flow network: an option, DIS gives better VO (models/zoo/README.md)
         sets["dfvo-s"] = ModelSet("dfvo-s", depth, flow, "dfvo-depth-s + dfvo-flow-s networks")
     return sets
 

@@ -1,7 +1,8 @@
 """``dfvo bench load``: concurrent sessions on loopback against the inference pool's own throughput.
 
 1. The pool alone: ``workers`` inference processes with the chosen model set, fed by as many streams
-   as there will be sessions, kept full; frames per second is the inference-bound throughput.
+   as there will be sessions, kept full; frames per second is the inference-bound throughput, measured
+   before and after (2) and averaged (the machine's speed drifts).
 2. The service (``dfvo serve`` with ``DFVO_WORKERS`` set, Redis when one answers): ``sessions``
    WebSocket clients stream the same frames at once; frames per second over all sessions, and that
    as a fraction of (1).
@@ -136,8 +137,16 @@ def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2
             model_dir = _random_dfvo_set(Path(tmp))
         report: dict[str, Any] = {"source": source, "sessions": sessions, "frames_per_session": frames,
                                   "workers": workers, "model_set": model_set}  # fmt: skip
-        report["pool_fps"] = _pool_throughput(model_dir, model_set, seq_frames, seq.camera, workers, sessions, frames)
+        def pool_fps() -> float:
+            return _pool_throughput(model_dir, model_set, seq_frames, seq.camera, workers, sessions, frames)
+
+        # the pool alone before and after the service run: this machine's speed drifts by tens of
+        # per cent within minutes, so the service is compared with the mean of the two
+        before = pool_fps()
         report |= _service_load(model_dir, model_set, seq, messages, sessions, workers)
+        after = pool_fps()
+    report["pool_fps_before_after"] = [before, after]
+    report["pool_fps"] = (before + after) / 2
     report["service_fraction_of_pool"] = report["service_fps"] / report["pool_fps"]
     return report
 

@@ -297,7 +297,9 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
         return 0
     print(f"dfvo bench load: {r['sessions']} sessions x {r['frames_per_session']} frames, model set "
           f"'{r['model_set']}', {r['workers']} inference workers, store {r['store']}")  # fmt: skip
-    print(f"  pool alone: {r['pool_fps']:.2f} frames/s; through the service: {r['service_fps']:.2f} frames/s "
+    print(f"  pool alone: {r['pool_fps']:.2f} frames/s (before/after: "
+          f"{r['pool_fps_before_after'][0]:.2f}/{r['pool_fps_before_after'][1]:.2f}); "
+          f"through the service: {r['service_fps']:.2f} frames/s "
           f"({100 * r['service_fraction_of_pool']:.1f} % of the pool)")  # fmt: skip
     print(f"  resident memory, service + workers: peak {r['rss_peak_mb_service_and_workers']:.0f} MB; "
           f"service process growth {r['service_process_growth_mb_per_session']:.1f} MB per session "

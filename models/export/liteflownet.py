@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.correlation import band_correlation
+
 __all__ = ["FIRST_INPUTS", "SECOND_INPUTS", "LiteFlowNet", "correlation", "correlation_by_shifts", "warp_backward"]
 
 # indexed by the feature-pyramid level of the reference (2 = half resolution … 6 = 1/32)
@@ -40,24 +42,14 @@ def _lrelu() -> nn.LeakyReLU:
 def correlation(first: Tensor, second: Tensor, stride: int) -> Tensor:
     """(B,49,⌈H/s⌉,⌈W/s⌉) cost volume: channel mean of ``first(y,x)·second(y+dy, x+dx)``.
 
-    Displacements (dy, dx) ∈ {−3…3}·stride, dy outer and dx inner; output positions at the stride.
-    Per dy one batched matrix product of each row of ``first`` with the shifted row of ``second``
-    (all x against all x'), of which the band x' − x ∈ {−3…3} is kept: a few wasted multiply-adds
-    instead of 49 copies of the feature map, about 3× faster on a CPU.
+    Displacements (dy, dx) ∈ {−3…3}·stride, dy outer and dx inner; output positions at the stride;
+    computed as ``models.correlation.band_correlation`` (batched matrix products, not 49 copies).
     """
     if stride > 1:
         # every displacement is a multiple of the stride, so all shifted samples lie on the stride grid
         # of ``second``: subsample once, then correlate at unit stride
         first, second = first[:, :, ::stride, ::stride], second[:, :, ::stride, ::stride]
-    b, c, h, w = first.shape
-    rows1 = first.permute(0, 2, 3, 1)  # (B,H,W,C)
-    rows2 = F.pad(second, (3, 3, 3, 3)).permute(0, 2, 1, 3)  # (B,H+6,C,W+6)
-    band = (torch.arange(w).view(w, 1) * (w + 7) + torch.arange(7).view(1, 7)).reshape(-1)  # (x, x + dx)
-    out = []
-    for dy in range(7):
-        products = torch.matmul(rows1, rows2[:, dy : dy + h]).reshape(b, h, w * (w + 6))
-        out.append(products.index_select(2, band).reshape(b, h, w, 7))
-    return torch.cat(out, 3).permute(0, 3, 1, 2) * (1.0 / c)
+    return band_correlation(first, second, 3) * (1.0 / first.shape[1])
 
 
 def correlation_by_shifts(first: Tensor, second: Tensor, stride: int) -> Tensor:

@@ -6,12 +6,13 @@ forward–backward consistency term on those pixels; plus supervision the projec
 rendered pairs with exact flow, and on the real pairs a teacher flow (OpenCV DIS, forward and backward,
 kept only where it is forward–backward consistent), both as end-point error at every level.
 
-Why a teacher: from scratch, with the photometric loss alone and a CPU's budget of steps, the network
-settles in the zero-flow minimum on real frames (a 300-step run: mean |flow| 0.07 px on a KITTI pair,
-selected-point EPE 58.9 px). The teacher is meant to pull it out of that minimum, the photometric term
-to refine it where the teacher is missing or wrong; measured so far (models/zoo/README.md), a few hundred
-CPU steps with it do not leave the zero-flow level on real pairs, so no flow model ships yet. Seeded; a
-number of steps ends training.
+Why the network starts as a block matcher (``nets.FlowNet``): from scratch, with these losses and a CPU's
+budget of a few hundred steps, earlier versions settled in the zero-flow minimum on real frames (a
+300-step run: mean |flow| 0.07 px on a KITTI pair; with the teacher, ~380 steps did not leave the
+zero-flow level either). Matching by soft-argmax over zero-mean patch descriptors gives a working flow
+before the first step, so the losses refine it instead of having to discover matching; the context
+encoder is the shipped depth model's, frozen (``encoder_state_from_onnx``). Seeded; a number of steps
+ends training.
 """
 
 from __future__ import annotations

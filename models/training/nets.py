@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.correlation import band_correlation
+
 __all__ = ["DepthNet", "FlowNet", "cosine_cost_volume", "count_parameters", "warp"]
 
 
@@ -76,15 +78,7 @@ class DepthNet(nn.Module):
 def cosine_cost_volume(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
     """Local cost volume: cosine similarity of f1 with shift(f2, d) for |dx|, |dy| ≤ radius
     (channels ordered row by row, dy outer)."""
-    _, _, h, w = f1.shape
-    f1, f2 = F.normalize(f1, dim=1), F.normalize(f2, dim=1)
-    padded = F.pad(f2, (radius, radius, radius, radius))
-    costs = [
-        (f1 * padded[:, :, dy : dy + h, dx : dx + w]).sum(1, keepdim=True)
-        for dy in range(2 * radius + 1)
-        for dx in range(2 * radius + 1)
-    ]
-    return torch.cat(costs, 1)
+    return band_correlation(F.normalize(f1, dim=1), F.normalize(f2, dim=1), radius)
 
 
 def warp(x: Tensor, flow: Tensor) -> Tensor:
@@ -123,15 +117,19 @@ class _Level(nn.Module):
         nn.init.zeros_(cast(Tensor, head.bias))
         offsets = torch.arange(-radius, radius + 1, dtype=torch.float32)
         dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")
-        self.register_buffer("offsets", torch.stack([dx.reshape(-1), dy.reshape(-1)]).reshape(2, -1, 1, 1))
+        rows = torch.stack([dx.reshape(-1), dy.reshape(-1), torch.ones(d)])
+        self.register_buffer("moments", rows.reshape(3, d, 1, 1), persistent=False)
 
     def forward(self, grey1: Tensor, grey2: Tensor, context1: Tensor, flow: Tensor) -> Tensor:
         d1 = self.describe(F.avg_pool2d(grey1, self.stride))
         d2 = self.describe(F.avg_pool2d(grey2, self.stride))
         cost = cosine_cost_volume(d1, warp(d2, flow), self.radius)
-        p = torch.softmax(cost * self.log_sharpness.exp(), 1)
-        offsets = cast(Tensor, self.offsets)
-        flow = flow + torch.stack([(p * offsets[0]).sum(1), (p * offsets[1]).sum(1)], 1)
+        # soft-argmax: Σ softmax(s·cost)·d as one 1×1 convolution of exp(s·cost − max) with the rows
+        # (dx, dy, 1), numerators over the normaliser (a channel softmax is slow in ONNX Runtime)
+        logits = cost * self.log_sharpness.exp()
+        weights = torch.exp(logits - logits.amax(1, keepdim=True))
+        moments = F.conv2d(weights, cast(Tensor, self.moments))
+        flow = flow + moments[:, :2] / moments[:, 2:]
         return flow + self.residual(torch.cat([cost, context1, flow], 1))
 
 

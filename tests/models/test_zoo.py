@@ -10,7 +10,7 @@ from dfvo_core.sources import StereoDepth
 from models.contract import ModelKind
 from models.registry import DEFAULT_SET, ZOO_DIR, model_sets
 from models.runtime import open_model
-from models.sources import OnnxDepth
+from models.sources import OnnxDepth, OnnxFlow
 from service.datasets import open_sequence
 from tests.conftest import shared
 
@@ -45,3 +45,22 @@ def test_default_depth_is_metric_on_a_held_out_kitti_frame() -> None:
     valid[:60] = False
     abs_rel = float(np.mean(np.abs(pred[valid] - ref[valid]) / ref[valid]))
     assert abs_rel < 0.3, abs_rel  # metric without any scaling
+
+
+@pytest.mark.shared_data
+def test_the_shipped_flow_network_is_accurate_where_the_tracker_looks() -> None:
+    """The ``dfvo-s`` set's flow on the KITTI flow pair: fb-consistent selected points within a few
+    pixels of the ground truth (DIS medium: 4.6 px), and far better than zero flow over all pixels."""
+    from service.bench_models import _epe, _grey, _selected_epe, read_kitti_flow
+    from service.datasets.base import read_image
+
+    flow_set = model_sets()["dfvo-s"]
+    assert flow_set.flow is not None and flow_set.flow.is_file()
+    net = OnnxFlow(flow_set.flow)
+    kitti = shared("flow/kitti_pair")
+    gt, valid = read_kitti_flow(kitti / "flow_gt.png")
+    a, b = _grey(read_image(kitti / "frame1.png")), _grey(read_image(kitti / "frame2.png"))
+    selected, n = _selected_epe(net, a, b, gt, valid)
+    assert n >= 20 and selected < 6.0, (selected, n)
+    zero = float(np.linalg.norm(gt, axis=-1)[valid].mean())
+    assert _epe(net.flow_pair(a, b).forward_hw2, gt, valid) < 0.5 * zero

@@ -167,12 +167,8 @@ class FlowNet(nn.Module):
             flow = level(g1, g2, context, flow)
             flows.append(flow)
         assert flow is not None
-        flows[-1] = flow + self.refine(torch.cat([self.encoder_finest(contexts), flow], 1))
+        flows[-1] = flow + self.refine(torch.cat([contexts[-1], flow], 1))  # the 1/4 context
         return flows
-
-    @staticmethod
-    def encoder_finest(contexts: list[Tensor]) -> Tensor:
-        return contexts[-1]
 
     def forward(self, image1: Tensor, image2: Tensor) -> Tensor:
         return self.forward_all(image1, image2)[-1]

@@ -76,6 +76,8 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         results = [post_png(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames[:4])]
         assert results[0]["method"] == "initial" and results[0]["tracking_state"] == "initialising"
         assert all(r["method"] == "essential" and r["tracking_state"] == "tracking" for r in results[1:])
+        t = results[1]["timings_ms"]  # the service's own share beside the pipeline's wall time
+        assert t["service_pipeline"] > 0 and 0 <= t["service_commit"] <= t["service_overhead"]
         # the default model set: metric scale from the shipped depth network
         assert results[2]["scale_source"] == "depth" and results[2]["metric"]
         again = post_png(c, sid, 2, stereo_frames[2][0])

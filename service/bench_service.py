@@ -185,7 +185,7 @@ def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> d
                     ),
                     "service_pipeline_ms_p50": statistics.median(served[1:]),
                     "service_commit_ms_p50": statistics.median(a["timings_ms"]["service_commit"] for a in answers[1:]),
-                    "service_answer_ms_p50": statistics.median(a["timings_ms"]["service_answer"] for a in answers[1:]),
+                    "service_record_ms_p50": statistics.median(a["timings_ms"]["service_record"] for a in answers[1:]),
                     # arrival → answer ready, less the pipeline; the rest of the overhead is the transport
                     "service_side_overhead_ms_p50": statistics.median(
                         a["timings_ms"]["service_overhead"] for a in answers[1:]

@@ -339,7 +339,7 @@ class SessionManager:
             public.timings_ms["service_decode"] = 1e3 * (t_state - t_decode)
             public.timings_ms["service_state_load"] = 1e3 * (t_track - t_state)
             public.timings_ms["service_pipeline"] = 1e3 * (t_done - t_track)
-            t_public = time.perf_counter()
+            t_record = time.perf_counter()
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
                                 public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
             t_commit = time.perf_counter()
@@ -351,7 +351,7 @@ class SessionManager:
             # beyond this is the transport); the commit follows the answer's other timings
             now = time.perf_counter()
             public.timings_ms["service_commit"] = 1e3 * (now - t_commit)
-            public.timings_ms["service_answer"] = 1e3 * (t_commit - t_public)
+            public.timings_ms["service_record"] = 1e3 * (t_commit - t_record)  # the trajectory entry built
             served_ms = 1e3 * (now - upload.received_at)
             public.timings_ms["service_overhead"] = served_ms - public.timings_ms["service_pipeline"]
             return public

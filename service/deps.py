@@ -35,6 +35,20 @@ def get_owner(request: HTTPConnection) -> str | None:
     return hashlib.sha256(token.encode()).hexdigest()[:16]
 
 
-ManagerDep = Annotated[SessionManager, Depends(get_manager)]
-OwnerDep = Annotated[str | None, Depends(get_owner)]
-SettingsDep = Annotated[Settings, Depends(get_settings)]
+# FastAPI runs a plain-function dependency in its thread pool (a thread hop per dependency and
+# request, ~0.3 ms each on two busy cores); these do no blocking work, so they run on the event loop
+async def _manager(request: HTTPConnection) -> SessionManager:
+    return get_manager(request)
+
+
+async def _owner(request: HTTPConnection) -> str | None:
+    return get_owner(request)
+
+
+async def _settings(request: HTTPConnection) -> Settings:
+    return get_settings(request)
+
+
+ManagerDep = Annotated[SessionManager, Depends(_manager)]
+OwnerDep = Annotated[str | None, Depends(_owner)]
+SettingsDep = Annotated[Settings, Depends(_settings)]

@@ -43,6 +43,7 @@ from service.runner import DIS_PRESETS, FlowKind
 from service.schemas import DepthMode, FlowMode, FramePublic, SessionCreate, result_to_public
 from service.settings import Settings
 from service.store import PoseRecord, SessionStore, StoreUnavailableError
+from service.store.base import FrameTxn, LockLostError
 
 __all__ = ["FrameUpload", "SessionManager", "decode_image"]
 
@@ -263,6 +264,21 @@ class SessionManager:
         finally:
             held.__exit__(None, None, None)
 
+    @contextmanager
+    def _frame_txn(self, session_id: str) -> Iterator[FrameTxn]:
+        """The session's lock for one frame, with its newest record (one round trip to Redis)."""
+        try:
+            txn = self.store.frame(session_id, self.settings.lock_timeout_s)
+            held = txn.__enter__()
+        except TimeoutError as exc:
+            raise SessionBusy(str(exc)) from exc
+        except StoreUnavailableError as exc:
+            raise StoreUnavailable(str(exc)) from exc
+        try:
+            yield held
+        finally:
+            txn.__exit__(None, None, None)  # releases the lock unless the commit did
+
     # -- frames
     def process(self, session_id: str, upload: FrameUpload, owner: str | None = None) -> FramePublic:
         start = time.perf_counter()
@@ -295,13 +311,13 @@ class SessionManager:
             self._buckets[session_id] = (tokens - 1.0, now)
 
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
+        # decoding starts at once, beside the store round trips below (its errors surface when the frame
+        # is built): an unknown session's or a throttled frame costs a decode (~3-7 ms), never the pipeline
+        decoding = self._decode_async(upload)
         request, _ = self.request_of(session_id, owner)
         self._admit(session_id)
-        # a known session within its rate: decoding starts now, beside the store round trips below
-        # (its errors surface where they did); unknown sessions and throttled frames cost no decode
-        decoding = self._decode_async(upload)
-        with self._locked(session_id):
-            last = self._call(self.store.last, session_id)
+        with self._frame_txn(session_id) as txn:
+            last = txn.last
             if last is not None and upload.frame_index <= last.frame_index:
                 seen = self._call(self.store.find, session_id, upload.frame_index)
                 if seen is None:
@@ -343,7 +359,10 @@ class SessionManager:
             record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
                                 public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
             t_commit = time.perf_counter()
-            self._call(self.store.commit, session_id, record, state.to_bytes(), self.settings.session_ttl_s)
+            try:
+                self._call(txn.commit, record, state.to_bytes(), self.settings.session_ttl_s)
+            except LockLostError as exc:
+                raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
             self._states[session_id] = state
             if state.image_ref_work is not None:
                 self._advance_prepared(session_id, result.frame_index, state.image_ref_work)

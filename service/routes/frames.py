@@ -10,6 +10,7 @@ from fastapi import APIRouter, Query, Request, Response
 
 from service.deps import ManagerDep, OwnerDep, SettingsDep
 from service.errors import InvalidFrame, PayloadTooLarge, UnsupportedMedia
+from service.multipart import MultipartError, parse_parts
 from service.schemas import FramePublic
 from service.sessions import FrameUpload
 
@@ -68,18 +69,9 @@ async def post_frame(
         image = await _read_body(request, settings.max_body_bytes)
     elif media == "multipart/form-data":
         body = await _read_body(request, settings.max_body_bytes)  # the limit holds before parsing
-
-        async def replay() -> dict[str, object]:
-            return {"type": "http.request", "body": body, "more_body": False}
-
-        parts: dict[str, bytes] = {}
         try:
-            async with Request(request.scope, replay).form(max_files=3, max_fields=3) as form:
-                for name in ("image", "right", "depth"):
-                    part = form.get(name)
-                    if part is not None and not isinstance(part, str):
-                        parts[name] = await part.read()
-        except Exception as exc:  # malformed multipart framing
+            parts = parse_parts(body, request.headers["content-type"], ("image", "right", "depth"))
+        except MultipartError as exc:
             raise InvalidFrame(f"malformed multipart body: {exc}") from exc
         if "image" not in parts:
             raise InvalidFrame("the multipart body needs a file part 'image'")

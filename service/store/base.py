@@ -13,11 +13,15 @@ import numpy as np
 
 from dfvo_core.types import ScaleSource, TrackingMethod, TrackingState
 
-__all__ = ["PoseRecord", "SessionStore", "StoreUnavailableError"]
+__all__ = ["FrameTxn", "LockLostError", "PoseRecord", "SessionStore", "StoreUnavailableError"]
 
 
 class StoreUnavailableError(RuntimeError):
     """The store cannot be reached; nothing was acknowledged."""
+
+
+class LockLostError(RuntimeError):
+    """The session's lock expired and another holder may have it: the frame was not committed."""
 
 
 @dataclass(frozen=True)
@@ -108,12 +112,22 @@ _STATES = [str(s) for s in TrackingState]
 _SOURCES = [str(s) for s in ScaleSource]
 
 
-class SessionStore(Protocol):
-    """Session metadata, the tracker-state checkpoint and the trajectory, per session id.
+class FrameTxn(Protocol):
+    """One frame of one session, under the session's lock (see :meth:`SessionStore.frame`).
 
-    ``commit`` stores a frame's pose and the state after it in one step: a client is answered only
-    after both are durable, so nothing acknowledged is lost.
+    ``last`` is the newest trajectory record when the lock was taken (read in the same round trip);
+    ``commit`` stores the frame's pose and the state after it and releases the lock, in one step and
+    only while the lock is still this holder's (else :class:`LockLostError`, nothing written): a
+    client is answered only after both are durable, so nothing acknowledged is lost.
     """
+
+    last: PoseRecord | None
+
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int) -> None: ...
+
+
+class SessionStore(Protocol):
+    """Session metadata, the tracker-state checkpoint and the trajectory, per session id."""
 
     backend: str
 
@@ -121,11 +135,15 @@ class SessionStore(Protocol):
     def meta(self, session_id: str) -> dict[str, Any] | None: ...
     def count(self) -> int: ...
     def state(self, session_id: str) -> bytes | None: ...
-    def commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int) -> None: ...
     def last(self, session_id: str) -> PoseRecord | None: ...
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None: ...
     def trajectory(self, session_id: str) -> Iterator[PoseRecord]: ...
     def reset(self, session_id: str) -> None: ...
     def delete(self, session_id: str) -> bool: ...
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]: ...
+    def frame(self, session_id: str, timeout_s: float) -> AbstractContextManager[FrameTxn]:
+        """The session's lock for one frame (``TimeoutError`` when another holder keeps it past
+        ``timeout_s``); leaving without a commit releases it."""
+        ...
+
     def ping(self) -> bool: ...

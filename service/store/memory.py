@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 from service.store.base import PoseRecord
@@ -46,7 +46,7 @@ class MemoryStore:
     def state(self, session_id: str) -> bytes | None:
         return self._state.get(session_id)
 
-    def commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int) -> None:
+    def _commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int) -> None:
         with self._guard:
             self._poses.setdefault(session_id, []).append(record)
             self._state[session_id] = state
@@ -80,8 +80,22 @@ class MemoryStore:
             lock = self._locks.setdefault(session_id, threading.Lock())
         return _Held(lock, timeout_s)
 
+    @contextmanager
+    def frame(self, session_id: str, timeout_s: float) -> Iterator[_MemoryFrame]:
+        with self.lock(session_id, timeout_s):
+            yield _MemoryFrame(self, session_id)
+
     def ping(self) -> bool:
         return True
+
+
+class _MemoryFrame:
+    def __init__(self, store: MemoryStore, session_id: str) -> None:
+        self.store, self.session_id = store, session_id
+        self.last = store.last(session_id)
+
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int) -> None:
+        self.store._commit(self.session_id, record, state, ttl_s)
 
 
 class _Held:

@@ -2,21 +2,27 @@
 
 Keys per session ``s`` (all expire together after the idle TTL):
 ``dfvo:s:meta`` (JSON), ``dfvo:s:state`` (tracker checkpoint bytes), ``dfvo:s:traj`` (a Redis Stream,
-one entry per frame, field ``r`` = the pose record JSON), ``dfvo:s:lock`` (per-session lock for
-replicas taking turns). A frame is committed with one MULTI/EXEC: pose and state together.
+one entry per frame, field ``r`` = the compact pose record), ``dfvo:s:lock`` (per-session lock for
+replicas taking turns, holding its holder's random token).
+
+A frame costs two round trips: taking the lock reads the newest record in the same pipeline, and one
+script commits pose and state and releases the lock atomically, only while the lock still holds the
+caller's token (a replica whose lock expired cannot overwrite its successor's frames).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import time
+import uuid
 from collections.abc import Iterator
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 import redis
 
-from service.store.base import PoseRecord, StoreUnavailableError
+from service.store.base import LockLostError, PoseRecord, StoreUnavailableError
 
 __all__ = ["RedisStore"]
 
@@ -28,12 +34,34 @@ def _k(session_id: str, what: str) -> str:
     return f"{_PREFIX}{session_id}:{what}"
 
 
+# The state blob (~0.6 MB) is SET under a key of the holder's own first, in the same MULTI as this
+# script, which moves it into place (RENAME: no copy) only while the lock holds the token: a blob
+# passed to a script as an argument is copied twice (~1.5 ms more per frame).
+# KEYS: lock, traj, state, meta, staged state; ARGV: token, record, ttl (s). 1 = committed, 0 = lock lost
+_COMMIT = """
+if redis.call('get', KEYS[1]) ~= ARGV[1] then
+  redis.call('del', KEYS[5])
+  return 0
+end
+redis.call('rename', KEYS[5], KEYS[3])
+redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
+for i = 2, 4 do redis.call('expire', KEYS[i], ARGV[3]) end
+redis.call('del', KEYS[1])
+return 1
+"""
+# KEYS: lock; ARGV: token
+_RELEASE = "if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) end return 0"
+_RETRY_S = 0.02  # polling interval while another holder has the lock
+
+
 class RedisStore:
     backend = "redis"
 
     def __init__(self, url: str) -> None:
         self.url = url
         self.r = redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=2.0, retry_on_timeout=True)
+        self._commit = self.r.register_script(_COMMIT)
+        self._release = self.r.register_script(_RELEASE)
 
     def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
         try:
@@ -42,10 +70,6 @@ class RedisStore:
             raise StoreUnavailableError(f"Redis at {self.url} is unreachable: {exc}") from exc
         except redis.exceptions.TimeoutError as exc:
             raise StoreUnavailableError(f"Redis at {self.url} timed out: {exc}") from exc
-
-    def _touch(self, pipe: Any, session_id: str, ttl_s: int) -> None:
-        for what in ("meta", "state", "traj"):
-            pipe.expire(_k(session_id, what), ttl_s)
 
     def create(self, session_id: str, meta: dict[str, Any], ttl_s: int) -> None:
         pipe = self.r.pipeline(transaction=True)
@@ -70,16 +94,35 @@ class RedisStore:
         raw = self._call(self.r.get, _k(session_id, "state"))
         return None if raw is None else bytes(raw)
 
-    def commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int) -> None:
-        pipe = self.r.pipeline(transaction=True)
-        pipe.xadd(_k(session_id, "traj"), {"r": record.to_compact()})
-        pipe.set(_k(session_id, "state"), state)
-        self._touch(pipe, session_id, ttl_s)
-        self._call(pipe.execute)
-
     def last(self, session_id: str) -> PoseRecord | None:
-        entries = self._call(self.r.xrevrange, _k(session_id, "traj"), count=1)
+        return self._newest(session_id, self._call(self.r.xrevrange, _k(session_id, "traj"), count=1))
+
+    @staticmethod
+    def _newest(session_id: str, entries: list[Any]) -> PoseRecord | None:
         return PoseRecord.from_compact(session_id, entries[0][1][b"r"]) if entries else None
+
+    @contextmanager
+    def frame(self, session_id: str, timeout_s: float) -> Iterator[_RedisFrame]:
+        lock, token = _k(session_id, "lock"), uuid.uuid4().hex
+        expiry_ms = int(1000 * max(60.0, 2 * timeout_s))  # a holder that dies frees the session after this
+        deadline = time.monotonic() + timeout_s
+        while True:
+            pipe = self.r.pipeline(transaction=False)
+            pipe.set(lock, token, nx=True, px=expiry_ms)
+            pipe.xrevrange(_k(session_id, "traj"), count=1)  # runs after the SET: read under the lock if taken
+            taken, entries = self._call(pipe.execute)
+            if taken:
+                break
+            if time.monotonic() > deadline:
+                raise TimeoutError("the session is busy with another frame (another replica holds it)")
+            time.sleep(_RETRY_S)
+        txn = _RedisFrame(self, session_id, token, self._newest(session_id, entries))
+        try:
+            yield txn
+        finally:
+            if not txn.committed:  # released by the commit otherwise; a dead Redis frees it by expiry
+                with contextlib.suppress(redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
+                    self._release(keys=[lock], args=[token])
 
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None:
         for record in self.trajectory(session_id):
@@ -117,6 +160,32 @@ class RedisStore:
             return bool(self.r.ping())
         except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
             return False
+
+
+class _RedisFrame:
+    def __init__(self, store: RedisStore, session_id: str, token: str, last: PoseRecord | None) -> None:
+        self.store, self.session_id, self.token, self.last = store, session_id, token, last
+        self.committed = False
+
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int) -> None:
+        staged = _k(self.session_id, f"state:{self.token}")
+        keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [staged]
+        args: list[str | bytes | int] = [self.token, record.to_compact(), ttl_s]
+        for attempt in range(2):
+            # EVALSHA directly: a Script object in a pipeline costs a SCRIPT EXISTS round trip per call
+            pipe = self.store.r.pipeline(transaction=True)
+            pipe.set(staged, state, ex=ttl_s)
+            pipe.evalsha(self.store._commit.sha, len(keys), *keys, *args)
+            try:
+                _, done = self.store._call(pipe.execute)
+                break
+            except redis.exceptions.NoScriptError:  # a restarted Redis forgot it: load it, commit again
+                if attempt:
+                    raise
+                self.store._call(self.store.r.script_load, _COMMIT)
+        if not done:
+            raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
+        self.committed = True
 
 
 class _RedisLock:

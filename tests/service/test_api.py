@@ -169,6 +169,60 @@ def test_bad_input_gets_clear_errors(store: SessionStore, stereo_frames: list[tu
         assert r.status_code == 422 and "right" in r.json()["detail"]
 
 
+def test_malformed_multipart_bodies(store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    """Truncated, without a boundary, without an image part: 422 with the reason; well-formed: 200."""
+    with client_for(store) as c:
+        options = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": 0.5}
+        stereo = c.post("/sessions", json=options).json()["id"]
+        pair = {"image": ("l.png", stereo_frames[1][0], "image/png"), "right": ("r.png", stereo_frames[1][1])}
+        request = c.build_request("POST", f"/sessions/{stereo}/frames", params={"frame_index": 1}, files=pair)
+        body, media = request.read(), request.headers["content-type"]
+        for content, kind, why in (
+            (body[:-40], media, "closing boundary"),
+            (body, "multipart/form-data", "boundary"),
+            (body.replace(b'name="image"', b'name="other"'), media, "needs a file part 'image'"),
+        ):
+            r = c.post(f"/sessions/{stereo}/frames", params={"frame_index": 1}, content=content,
+                       headers={"content-type": kind})  # fmt: skip
+            assert r.status_code == 422 and why in r.json()["detail"], (why, r.text)
+        r = c.post(f"/sessions/{stereo}/frames", params={"frame_index": 1}, content=body,
+                   headers={"content-type": media})  # fmt: skip
+        assert r.status_code == 200 and r.json()["frame_index"] == 1
+
+
+def test_frame_commit_is_fenced_by_the_lock(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    """A holder whose lock expired (and was taken by another replica) cannot commit: nothing is
+    written and the client is told to send the frame again; the lock and the newest record come in
+    one round trip, the commit releases the lock."""
+    from service.store.base import LockLostError, PoseRecord
+    from service.store.redis_store import RedisStore
+
+    store = redis_store()
+    assert isinstance(store, RedisStore)
+    with client_for(store) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        first = post_png(c, sid, 0, stereo_frames[0][0])
+    record = store.last(sid)
+    assert record is not None and record.frame_index == 0
+    later = PoseRecord(1, 0.1, record.pose_3x4, dict(first, frame_index=1), record.relative_3x4)
+    with store.frame(sid, timeout_s=1.0) as txn:
+        assert txn.last is not None and txn.last.frame_index == 0
+        with pytest.raises(TimeoutError), store.frame(sid, timeout_s=0.1):  # a second holder waits, gives up
+            pass
+        store.r.set(f"dfvo:{sid}:lock", "someone-else")  # our lock expired and another replica took it
+        with pytest.raises(LockLostError):
+            txn.commit(later, b"state", 60)
+    assert store.last(sid).frame_index == 0 and store.state(sid) != b"state"  # type: ignore[union-attr]
+    assert store.r.get(f"dfvo:{sid}:lock") == b"someone-else"  # not released by the loser
+    store.r.delete(f"dfvo:{sid}:lock")
+    store.r.script_flush()  # what a restarted Redis forgets: the commit loads its script again
+    with store.frame(sid, timeout_s=1.0) as txn:
+        txn.commit(later, b"state", 60)
+    assert store.last(sid).frame_index == 1 and store.state(sid) == b"state"  # type: ignore[union-attr]
+    assert store.r.get(f"dfvo:{sid}:lock") is None and store.r.ttl(f"dfvo:{sid}:meta") > 0
+    assert sorted(store.r.keys(f"dfvo:{sid}:*")) == [f"dfvo:{sid}:{k}".encode() for k in ("meta", "state", "traj")]
+
+
 def test_session_limit(store: SessionStore) -> None:
     with client_for(store, max_sessions=1) as c:
         assert c.post("/sessions", json={"camera": CAMERA}).status_code == 201

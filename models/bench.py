@@ -22,7 +22,7 @@ import numpy as np
 from dfvo_core import Intrinsics
 from dfvo_core.frames import FramePreparer, PreparedFrame
 from dfvo_core.synthetic import StreetScene, street_trajectory
-from models.runtime import Precision, RuntimeOptions, fast_path_support
+from models.runtime import Engine, Precision, RuntimeOptions, exact_engine, fast_path_support
 from models.sources import OnnxDepth, OnnxFlow
 
 __all__ = ["bench_inference"]
@@ -95,7 +95,8 @@ def bench_inference(
                 width, height, frames, d_path, f_path, threads, fast_ok, flow_net if have_torch else None, depth_net
             )
     main = report["resolutions"].get("640x192") or next(iter(report["resolutions"].values()))
-    report |= {k: main[k] for k in ("depth_ms", "flow_ms", "total_ms", "fast_total_ms", "torch_total_ms")}
+    report |= {k: main[k] for k in ("depth_ms", "flow_ms", "total_ms", "fast_total_ms", "torch_total_ms",
+                                    "exact_engine", "ort_total_ms")}  # fmt: skip
     return report
 
 
@@ -106,6 +107,9 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
         "exact": (OnnxDepth(depth_path, RuntimeOptions(Precision.EXACT, threads)),
                   OnnxFlow(flow_path, RuntimeOptions(Precision.EXACT, threads))),
     }  # fmt: skip
+    if exact_engine() is not Engine.ONNXRUNTIME:  # the exact path on ONNX Runtime beside it
+        ort = RuntimeOptions(Precision.EXACT, threads, engine=Engine.ONNXRUNTIME)
+        paths["ort"] = (OnnxDepth(depth_path, ort), OnnxFlow(flow_path, ort))
     if fast_ok:
         paths["fast"] = (
             OnnxDepth(depth_path, RuntimeOptions(Precision.FAST, threads)),
@@ -142,14 +146,19 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
         "fast_depth_ms": med("fast", "depth") if "fast" in paths else None,
         "fast_flow_ms": med("fast", "flow") if "fast" in paths else None,
         "fast_total_ms": total("fast") if "fast" in paths else None,
+        "exact_engine": paths["exact"][1].runner.backend,
+        "ort_depth_ms": med("ort", "depth") if "ort" in paths else None,
+        "ort_flow_ms": med("ort", "flow") if "ort" in paths else None,
+        "ort_total_ms": total("ort") if "ort" in paths else None,
         "torch_depth_ms": med("torch", "depth"), "torch_flow_ms": med("torch", "flow"),
         "torch_total_ms": total("torch"),
         "frames": n,
     }  # fmt: skip
-    if "fast" in paths:
-        diffs = [np.linalg.norm(a - b, axis=2).mean() for a, b in zip(flows["exact"], flows["fast"], strict=True)]
-        out["fast_vs_exact_flow_epe_px"] = float(np.mean(diffs))
-    for key in ("total_ms", "fast_total_ms"):
+    for other in ("fast", "ort"):
+        if other in paths:
+            diffs = [np.linalg.norm(a - b, axis=2).mean() for a, b in zip(flows["exact"], flows[other], strict=True)]
+            out[f"{other}_vs_exact_flow_epe_px"] = float(np.mean(diffs))
+    for key in ("total_ms", "fast_total_ms", "ort_total_ms"):
         if out[key] and out["torch_total_ms"]:
             out[key.replace("total_ms", "speedup_vs_torch").lstrip("_")] = out["torch_total_ms"] / out[key]
     return out

@@ -1,13 +1,17 @@
-"""Model runners: ONNX Runtime (the exact FP32 path) and OpenVINO with BF16 (the fast path).
+"""Model runners: ONNX Runtime and OpenVINO, for the exact (FP32) and the fast (BF16) path.
 
 ``open_model`` loads a file, reads and checks its contract against the graph, and returns a runner.
-The fast path is used only where the CPU has native BF16 (AVX-512 BF16 or AMX); ``fast_path_support``
-says whether it is available and why not.
+The exact path runs FP32 with parity to PyTorch: on OpenVINO's CPU plugin when it is installed and no
+ONNX Runtime GPU provider is (its JIT convolutions run the DF-VO decoders ~1.3x faster than ONNX Runtime's
+on these CPUs: ``dfvo bench inference`` prints both), else on ONNX Runtime. The fast path is OpenVINO
+with BF16, only where the CPU has native BF16 (AVX-512 BF16 or AMX); ``fast_path_support`` says whether
+it is available and why not. ``exact_engine`` says which engine the exact path uses here.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -18,7 +22,16 @@ from numpy.typing import NDArray
 
 from models.contract import ContractError, ModelContract, ModelKind
 
-__all__ = ["Precision", "Runner", "RuntimeOptions", "default_providers", "fast_path_support", "open_model"]
+__all__ = [
+    "Engine",
+    "Precision",
+    "Runner",
+    "RuntimeOptions",
+    "default_providers",
+    "exact_engine",
+    "fast_path_support",
+    "open_model",
+]
 
 
 class Precision(StrEnum):
@@ -32,6 +45,22 @@ def default_providers() -> tuple[str, ...]:
     return (*[p for p in names if p != "CPUExecutionProvider"], "CPUExecutionProvider")
 
 
+class Engine(StrEnum):
+    """Which runtime runs the exact path (``DFVO_EXACT_ENGINE``; the fast path is always OpenVINO)."""
+
+    AUTO = "auto"  # OpenVINO FP32 on CPU when installed and no ONNX Runtime GPU provider is; else ONNX Runtime
+    ONNXRUNTIME = "onnxruntime"
+    OPENVINO = "openvino"
+
+
+def _engine_from_env() -> Engine:
+    value = os.environ.get("DFVO_EXACT_ENGINE", "auto")
+    try:
+        return Engine(value)
+    except ValueError:
+        raise ValueError(f"DFVO_EXACT_ENGINE={value!r}: use one of {', '.join(e.value for e in Engine)}") from None
+
+
 @dataclass(frozen=True)
 class RuntimeOptions:
     precision: Precision = Precision.EXACT
@@ -39,6 +68,26 @@ class RuntimeOptions:
     # ONNX Runtime execution providers in order of preference, those not installed skipped; CPU always
     # last. ``DFVO_PROVIDERS`` (comma-separated) overrides for every process (workers inherit it).
     providers: tuple[str, ...] = field(default_factory=default_providers)
+    engine: Engine = field(default_factory=_engine_from_env)
+
+
+def _has_openvino() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def exact_engine(options: RuntimeOptions | None = None) -> Engine:
+    """The engine of the exact path under ``options``: ONNX Runtime or OpenVINO (never ``auto``)."""
+    options = options or RuntimeOptions()
+    if options.engine is not Engine.AUTO:
+        return options.engine
+    import onnxruntime as ort
+
+    gpu = [p for p in options.providers if p != "CPUExecutionProvider" and p in ort.get_available_providers()]
+    return Engine.OPENVINO if _has_openvino() and not gpu else Engine.ONNXRUNTIME
 
 
 class Runner(Protocol):
@@ -57,9 +106,7 @@ def fast_path_support() -> tuple[bool, str]:
         flags = ""
     if "avx512_bf16" not in flags and "amx_bf16" not in flags:
         return False, "this CPU has no native BF16 (avx512_bf16 / amx_bf16)"
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
+    if not _has_openvino():
         return False, "the openvino package is not installed (pip install 'dfvo[fast]')"
     return True, "BF16 via OpenVINO (" + ("AMX" if "amx_bf16" in flags else "AVX-512 BF16") + ")"
 
@@ -122,49 +169,72 @@ class _OrtRunner:
 
 
 class _OpenVinoRunner:
-    """OpenVINO CPU with BF16 inference precision; each input-shape signature is compiled once with
-    static shapes (a dynamic batch costs ~25 % on the flow decoder)."""
+    """OpenVINO CPU at FP32 (exact) or BF16 (fast) inference precision. Each input-shape signature is
+    compiled once with static shapes (a dynamic batch costs ~25 % on the flow decoder). Inputs are read
+    in place (copying the decoder's cached feature tensors in cost ~15 % of a BF16 frame). Large outputs
+    (the flow features graph's ~60 MB) are handed out without a copy: such a call runs on an infer request
+    of its own, whose output tensors the returned arrays keep alive; small ones are copied out of a pooled
+    request. Safe to run from several threads."""
 
-    backend = "openvino-bf16"
+    _SHARE_OUTPUTS_BYTES = 4 << 20
 
-    def __init__(self, path: Path, options: RuntimeOptions, contract: ModelContract, input_names: list[str]) -> None:
+    def __init__(self, path: Path, options: RuntimeOptions, contract: ModelContract, input_names: list[str],
+                 precision: str) -> None:  # fmt: skip
         import openvino as ov
 
         self.core = ov.Core()
         self.path = path
-        self.config = {"INFERENCE_PRECISION_HINT": "bf16", "PERFORMANCE_HINT": "LATENCY"}
+        self.backend = f"openvino-{precision}"
+        self.config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
         if options.threads:
             self.config["INFERENCE_NUM_THREADS"] = str(options.threads)
         self.contract = contract
         self.input_names = input_names
-        self._compiled: dict[tuple[tuple[int, ...], ...], tuple[Any, Any]] = {}
+        # per input-shape signature: the compiled model, whether its outputs are shared, idle requests
+        self._compiled: dict[tuple[tuple[int, ...], ...], tuple[Any, bool, list[Any]]] = {}
+        self._lock = threading.Lock()
 
-    def _request(self, feeds: dict[str, NDArray[np.float32]]) -> tuple[Any, Any]:
-        key = tuple(tuple(feeds[name].shape) for name in self.input_names)
-        if key not in self._compiled:
-            model = self.core.read_model(str(self.path))
-            model.reshape({name: list(shape) for name, shape in zip(self.input_names, key, strict=True)})
-            compiled = self.core.compile_model(model, "CPU", self.config)
-            self._compiled[key] = (compiled, compiled.create_infer_request())
-        return self._compiled[key]
+    def _compiled_for(self, key: tuple[tuple[int, ...], ...]) -> tuple[Any, bool, list[Any]]:
+        with self._lock:
+            if key not in self._compiled:
+                model = self.core.read_model(str(self.path))
+                model.reshape({name: list(shape) for name, shape in zip(self.input_names, key, strict=True)})
+                compiled = self.core.compile_model(model, "CPU", self.config)
+                out_bytes = sum(4 * int(np.prod(o.get_shape())) for o in compiled.outputs)
+                self._compiled[key] = (compiled, out_bytes > self._SHARE_OUTPUTS_BYTES, [])
+            return self._compiled[key]
 
     def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]:
-        compiled, request = self._request(feeds)
-        result = request.infer(feeds)
-        return [np.asarray(result[o]) for o in compiled.outputs]
+        compiled, share, idle = self._compiled_for(tuple(tuple(feeds[name].shape) for name in self.input_names))
+        if share:
+            result = compiled.create_infer_request().infer(feeds, share_inputs=True, share_outputs=True)
+            return [np.asarray(result[o]) for o in compiled.outputs]
+        with self._lock:
+            request = idle.pop() if idle else compiled.create_infer_request()
+        try:
+            result = request.infer(feeds, share_inputs=True)  # outputs are copies: the request is reused
+            return [np.asarray(result[o]) for o in compiled.outputs]
+        finally:
+            with self._lock:
+                idle.append(request)
 
 
 def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runner:
-    """Load and check a model file; ``precision`` picks ONNX Runtime FP32 or OpenVINO BF16."""
+    """Load and check a model file; ``precision`` picks the exact (FP32) or the fast (BF16) path."""
     options = options or RuntimeOptions()
     path = Path(path)
     if not path.is_file():
         raise ContractError(f"{path}: no such model file")
-    exact = _OrtRunner(path, options)  # always: it validates the contract against the graph
+    ort_runner = _OrtRunner(path, options)  # always: it validates the contract against the graph
     wants_fast = options.precision is Precision.FAST or (options.precision is Precision.AUTO and fast_path_support()[0])
-    if not wants_fast:
-        return exact
-    ok, reason = fast_path_support()
-    if not ok:
-        raise ContractError(f"fast path requested but unavailable: {reason}")
-    return _OpenVinoRunner(path, options, exact.contract, exact.input_names)
+    if wants_fast:
+        ok, reason = fast_path_support()
+        if not ok:
+            raise ContractError(f"fast path requested but unavailable: {reason}")
+        return _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, "bf16")
+    engine = exact_engine(options)
+    if engine is Engine.OPENVINO:
+        if not _has_openvino():
+            raise ContractError("exact engine 'openvino' requested but the openvino package is not installed")
+        return _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, "f32")
+    return ort_runner

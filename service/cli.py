@@ -122,6 +122,10 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         f"{', translation length from ground truth' if gt_norms is not None else ''}",
         file=sys.stderr,
     )
+    runners = [getattr(src, "runner", None) for src in (vo.depth_source, vo.flow_source)]
+    engines = sorted({r.backend for r in runners if r is not None})
+    if engines:  # which inference path runs here (what the machine supports decides for auto)
+        print(f"  networks: {args.precision} path on {', '.join(engines)}", file=sys.stderr)
     out = Path(args.out)
     pool = None
     if args.workers:
@@ -602,7 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["exact", "fast", "auto"],
         default="exact",
-        help="exact: FP32 ONNX Runtime; fast: BF16 OpenVINO where the CPU has it; auto: fast if possible",
+        help="exact: FP32 (OpenVINO on CPU when installed, else ONNX Runtime; DFVO_EXACT_ENGINE picks); "
+        "fast: BF16 OpenVINO where the CPU has it; auto: fast if possible",
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)

@@ -3,16 +3,44 @@ from pathlib import Path
 import pytest
 
 from models.contract import ContractError, ModelContract, ModelKind
-from models.runtime import open_model
+from models.runtime import Engine, RuntimeOptions, exact_engine, open_model
 from tests.models.conftest import contract_json, depth_model, flow_pair_model, save
 
 
 def test_good_models_load(tiny_models: dict[str, Path]) -> None:
-    runner = open_model(tiny_models["depth"])
+    runner = open_model(tiny_models["depth"], RuntimeOptions(engine=Engine.ONNXRUNTIME))
     assert (
         runner.contract.kind is ModelKind.DEPTH and runner.input_names == ["image"] and runner.backend == "onnxruntime"
     )
     assert open_model(tiny_models["flow_features"]).contract.flow is not None
+    # the exact path's engine: OpenVINO (FP32) on CPU when it is installed, else ONNX Runtime
+    expected = "openvino-f32" if exact_engine() is Engine.OPENVINO else "onnxruntime"
+    assert open_model(tiny_models["depth"]).backend == expected
+
+
+def test_exact_engine_choice(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert exact_engine(RuntimeOptions(engine=Engine.ONNXRUNTIME)) is Engine.ONNXRUNTIME
+    assert exact_engine(RuntimeOptions(engine=Engine.OPENVINO)) is Engine.OPENVINO
+    monkeypatch.setenv("DFVO_EXACT_ENGINE", "onnxruntime")
+    assert RuntimeOptions().engine is Engine.ONNXRUNTIME
+    monkeypatch.setenv("DFVO_EXACT_ENGINE", "tensorflow")
+    with pytest.raises(ValueError, match="DFVO_EXACT_ENGINE='tensorflow': use one of auto, onnxruntime, openvino"):
+        RuntimeOptions()
+
+
+def test_openvino_shared_outputs_stay_valid(tiny_models: dict[str, Path]) -> None:
+    """Outputs handed out without a copy are not overwritten by later calls."""
+    pytest.importorskip("openvino", reason="needs the 'fast' extra")
+    import numpy as np
+
+    runner = open_model(tiny_models["depth"], RuntimeOptions(engine=Engine.OPENVINO))
+    runner._SHARE_OUTPUTS_BYTES = 0  # type: ignore[attr-defined]  # this small model's outputs, shared too
+    x = np.random.default_rng(0).random((1, 3, 32, 64), dtype=np.float32)
+    first = runner.run({"image": x})[0]
+    kept = first.copy()
+    for k in range(3):
+        runner.run({"image": x * (k + 2)})
+    assert np.array_equal(first, kept)
 
 
 def test_sidecar_contract(tmp_path: Path) -> None:

@@ -100,3 +100,31 @@ def test_checkpoints_convert_and_run_in_onnx_runtime(tmp_path: Path) -> None:
     assert pair.backward_hw2[-1, -1] / 2 == pytest.approx(expected[1, :, -1, -1], rel=1e-3, abs=1e-4)
     depth = OnnxDepth(tmp_path / "onnx" / "depth_128x64.onnx")
     assert depth.contract.depth is not None and depth.contract.depth.multiplier == 5.4
+    _exact_engines_agree(tmp_path / "onnx", a, b)
+
+
+def _exact_engines_agree(folder: Path, a: np.ndarray, b: np.ndarray) -> None:
+    """The exact path on OpenVINO (FP32) equals it on ONNX Runtime, also from several threads at once."""
+    pytest.importorskip("openvino", reason="the OpenVINO exact engine needs the 'fast' extra")
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dfvo_core import Frame, Intrinsics
+    from dfvo_core.frames import FramePreparer
+    from models.runtime import Engine, RuntimeOptions
+
+    engines = {e: RuntimeOptions(engine=e) for e in (Engine.ONNXRUNTIME, Engine.OPENVINO)}
+    flows = {e: OnnxFlow(folder / "flow_features_128x64.onnx", o) for e, o in engines.items()}
+    depths = {e: OnnxDepth(folder / "depth_128x64.onnx", o) for e, o in engines.items()}
+    assert flows[Engine.OPENVINO].runner.backend == "openvino-f32"
+    assert depths[Engine.ONNXRUNTIME].runner.backend == "onnxruntime"
+    ref = flows[Engine.ONNXRUNTIME].flow_pair(a, b)
+    scale = float(np.abs(ref.forward_hw2).max())
+    with ThreadPoolExecutor(4) as pool:  # one network, concurrent calls (the service shares networks)
+        pairs = list(pool.map(lambda _: flows[Engine.OPENVINO].flow_pair(a, b), range(4)))
+    for pair in pairs:
+        assert np.abs(pair.forward_hw2 - ref.forward_hw2).max() <= 1e-5 * scale
+        assert np.abs(pair.backward_hw2 - ref.backward_hw2).max() <= 1e-5 * scale
+    frame = FramePreparer(Intrinsics(100.0, 100.0, 63.5, 31.5, 128, 64), (128, 64)).prepare(Frame(0, a))
+    d_ort, d_ov = (depths[e].depth(frame) for e in engines)
+    assert d_ort is not None and d_ov is not None
+    assert np.abs(d_ov - d_ort).max() <= 1e-5 * float(np.abs(d_ort).max())

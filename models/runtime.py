@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -95,7 +96,14 @@ class Runner(Protocol):
     input_names: list[str]
     backend: str
 
-    def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]: ...
+    def run(self, feeds: Mapping[str, Any]) -> list[NDArray[np.float32]]:
+        """Outputs as arrays; ``feeds`` are arrays, or what ``run_intermediate`` of this runtime gave."""
+        ...
+
+    def run_intermediate(self, feeds: Mapping[str, Any]) -> list[Any]:
+        """Outputs that only feed another graph of this runtime (the flow features for the decoder),
+        in the runtime's own form."""
+        ...
 
 
 def fast_path_support() -> tuple[bool, str]:
@@ -164,8 +172,11 @@ class _OrtRunner:
         self.input_names = [name for name, _ in ins]
         self.providers = self.session.get_providers()
 
-    def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]:
-        return [np.asarray(o) for o in self.session.run(None, feeds)]
+    def run(self, feeds: Mapping[str, Any]) -> list[NDArray[np.float32]]:
+        return [np.asarray(o) for o in self.session.run(None, dict(feeds))]
+
+    def run_intermediate(self, feeds: Mapping[str, Any]) -> list[Any]:
+        return list(self.run(feeds))
 
 
 class _OpenVinoRunner:
@@ -174,7 +185,9 @@ class _OpenVinoRunner:
     in place (copying the decoder's cached feature tensors in cost ~15 % of a BF16 frame). Large outputs
     (the flow features graph's ~60 MB) are handed out without a copy: such a call runs on an infer request
     of its own, whose output tensors the returned arrays keep alive; small ones are copied out of a pooled
-    request. Safe to run from several threads."""
+    request. At BF16 the flow features cross from the features graph to the decoder as BF16 tensors (the
+    precision they were computed in): no FP32 round trip and half the memory (~8 % of a fast frame); the
+    image pyramid stays FP32. Safe to run from several threads."""
 
     _SHARE_OUTPUTS_BYTES = 4 << 20
 
@@ -190,33 +203,65 @@ class _OpenVinoRunner:
             self.config["INFERENCE_NUM_THREADS"] = str(options.threads)
         self.contract = contract
         self.input_names = input_names
+        self._bf16_features = precision == "bf16" and contract.kind in (ModelKind.FLOW_FEATURES, ModelKind.FLOW_DECODER)
         # per input-shape signature: the compiled model, whether its outputs are shared, idle requests
         self._compiled: dict[tuple[tuple[int, ...], ...], tuple[Any, bool, list[Any]]] = {}
         self._lock = threading.Lock()
 
+    @staticmethod
+    def _is_feature(port: Any) -> bool:
+        """A feature tensor (more than 3 channels), not an image of the pyramid."""
+        shape = port.get_partial_shape()
+        return bool(len(shape) == 4 and shape[1].is_static and shape[1].get_length() > 3)
+
     def _compiled_for(self, key: tuple[tuple[int, ...], ...]) -> tuple[Any, bool, list[Any]]:
         with self._lock:
             if key not in self._compiled:
+                import openvino as ov
+                from openvino.preprocess import PrePostProcessor
+
                 model = self.core.read_model(str(self.path))
                 model.reshape({name: list(shape) for name, shape in zip(self.input_names, key, strict=True)})
+                if self._bf16_features:
+                    ppp = PrePostProcessor(model)
+                    features = self.contract.kind is ModelKind.FLOW_FEATURES
+                    for i, port in enumerate(model.outputs if features else model.inputs):
+                        if self._is_feature(port):
+                            (ppp.output(i) if features else ppp.input(i)).tensor().set_element_type(ov.Type.bf16)
+                    model = ppp.build()
                 compiled = self.core.compile_model(model, "CPU", self.config)
                 out_bytes = sum(4 * int(np.prod(o.get_shape())) for o in compiled.outputs)
                 self._compiled[key] = (compiled, out_bytes > self._SHARE_OUTPUTS_BYTES, [])
             return self._compiled[key]
 
-    def run(self, feeds: dict[str, NDArray[np.float32]]) -> list[NDArray[np.float32]]:
-        compiled, share, idle = self._compiled_for(tuple(tuple(feeds[name].shape) for name in self.input_names))
+    def _key(self, feeds: Mapping[str, Any]) -> tuple[tuple[int, ...], ...]:
+        return tuple(tuple(int(d) for d in feeds[name].shape) for name in self.input_names)
+
+    def run(self, feeds: Mapping[str, Any]) -> list[NDArray[np.float32]]:
+        compiled, share, idle = self._compiled_for(self._key(feeds))
         if share:
-            result = compiled.create_infer_request().infer(feeds, share_inputs=True, share_outputs=True)
+            result = compiled.create_infer_request().infer(dict(feeds), share_inputs=True, share_outputs=True)
             return [np.asarray(result[o]) for o in compiled.outputs]
         with self._lock:
             request = idle.pop() if idle else compiled.create_infer_request()
         try:
-            result = request.infer(feeds, share_inputs=True)  # outputs are copies: the request is reused
+            result = request.infer(dict(feeds), share_inputs=True)  # outputs are copies: the request is reused
             return [np.asarray(result[o]) for o in compiled.outputs]
         finally:
             with self._lock:
                 idle.append(request)
+
+    def run_intermediate(self, feeds: Mapping[str, Any]) -> list[Any]:
+        compiled, share, _ = self._compiled_for(self._key(feeds))
+        if not (share and self._bf16_features):
+            return list(self.run(feeds))
+        request = compiled.create_infer_request()  # its own: the tensors handed out stay valid
+        result = request.infer(dict(feeds), share_inputs=True, share_outputs=True)
+        # BF16 tensors as OpenVINO tensors (NumPy has no bfloat16), the FP32 images as arrays
+        return [
+            request.get_output_tensor(i) if self._is_feature(o) else np.asarray(result[o])
+            for i, o in enumerate(compiled.outputs)
+        ]
 
 
 def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runner:

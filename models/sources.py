@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -115,7 +116,7 @@ class OnnxFlow:
         elif contract.kind is not ModelKind.FLOW_PAIR:
             raise ContractError(f"{path.name}: contract field 'kind' is wrong: need a flow model, got {contract.kind}")
         self.contract = contract
-        self._cache: OrderedDict[bytes, list[F32]] = OrderedDict()
+        self._cache: OrderedDict[bytes, list[Any]] = OrderedDict()  # the runtime's own tensors
         self._cache_size = cache_size
         self.feature_runs = 0  # how often features were computed (tests and benchmarks read it)
 
@@ -123,14 +124,14 @@ class OnnxFlow:
         spec = self.contract.input
         return (spec.height, spec.width) if spec.width and spec.height else network_size(h, w)
 
-    def _features(self, image: NDArray[np.uint8], th: int, tw: int) -> tuple[bytes, list[F32]]:
+    def _features(self, image: NDArray[np.uint8], th: int, tw: int) -> tuple[bytes, list[Any]]:
         """(cache key, feature tensors) of one image."""
         key = hashlib.blake2b(image.tobytes(), digest_size=16).digest() + bytes(f"{image.shape}", "ascii")
         if key in self._cache:
             self._cache.move_to_end(key)
             return key, self._cache[key]
         x = _to_tensor(image, self.contract.input, tw, th)
-        feats = self.runner.run({self.runner.input_names[0]: x})
+        feats = self.runner.run_intermediate({self.runner.input_names[0]: x})
         self.feature_runs += 1
         self._cache[key] = feats
         while len(self._cache) > self._cache_size:

@@ -128,3 +128,16 @@ def _exact_engines_agree(folder: Path, a: np.ndarray, b: np.ndarray) -> None:
     d_ort, d_ov = (depths[e].depth(frame) for e in engines)
     assert d_ort is not None and d_ov is not None
     assert np.abs(d_ov - d_ort).max() <= 1e-5 * float(np.abs(d_ort).max())
+    # the fast path (BF16, feature tensors handed between its graphs as BF16) stays close to exact
+    from models.runtime import Precision, fast_path_support
+
+    if not fast_path_support()[0]:
+        return
+    fast = OnnxFlow(folder / "flow_features_128x64.onnx", RuntimeOptions(Precision.FAST))
+    assert fast.runner.backend == "openvino-bf16"
+    first = fast.flow_pair(a, b)
+    second = fast.flow_pair(b, a)  # b's BF16 features from the cache
+    for got, want in ((first.forward_hw2, ref.forward_hw2), (first.backward_hw2, ref.backward_hw2),
+                      (second.forward_hw2, ref.backward_hw2), (second.backward_hw2, ref.forward_hw2)):  # fmt: skip
+        assert np.abs(got - want).max() <= 0.05 * scale
+    assert fast.feature_runs == 3  # a, b, then a again (a stream keeps only its latest image)

@@ -198,7 +198,9 @@ class _OpenVinoRunner:
         self.core = ov.Core()
         self.path = path
         self.backend = f"openvino-{precision}"
-        self.config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
+        # no pinning: worker processes would each pin their threads to the same first cores
+        # (dfvo bench load, two workers on two cores: 0.87 frames/s pinned, 1.77 not)
+        self.config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": "NO"}
         if options.threads:
             self.config["INFERENCE_NUM_THREADS"] = str(options.threads)
         self.contract = contract

@@ -198,11 +198,13 @@ class _OpenVinoRunner:
         self.core = ov.Core()
         self.path = path
         self.backend = f"openvino-{precision}"
-        # no pinning: worker processes would each pin their threads to the same first cores
-        # (dfvo bench load, two workers on two cores: 0.87 frames/s pinned, 1.77 not)
-        self.config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": "NO"}
+        self.config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
         if options.threads:
             self.config["INFERENCE_NUM_THREADS"] = str(options.threads)
+            if options.threads < (os.cpu_count() or 1):
+                # a share of the cores (pool workers): unpinned, else every worker pins its threads to the
+                # same first cores (dfvo bench load, two workers on two cores: 0.87 frames/s pinned, 1.77 not)
+                self.config["ENABLE_CPU_PINNING"] = "NO"
         self.contract = contract
         self.input_names = input_names
         self._bf16_features = precision == "bf16" and contract.kind in (ModelKind.FLOW_FEATURES, ModelKind.FLOW_DECODER)

@@ -10,6 +10,7 @@ directions and for the next frame.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections import OrderedDict
 from pathlib import Path
@@ -42,24 +43,40 @@ def resize_align_corners(image: F32, width: int, height: int) -> F32:
     h, w = image.shape[:2]
     if (h, w) == (height, width):
         return image
+    map_x, map_y = _align_corners_maps(h, w, width, height)
+    return np.asarray(cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _align_corners_maps(h: int, w: int, width: int, height: int) -> tuple[F32, F32]:
     xs = np.linspace(0.0, w - 1.0, width, dtype=np.float32)
     ys = np.linspace(0.0, h - 1.0, height, dtype=np.float32)
     map_x, map_y = np.meshgrid(xs, ys)
-    return np.asarray(cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float32)
+    map_x.flags.writeable = map_y.flags.writeable = False  # shared between calls
+    return map_x, map_y
 
 
 def _to_tensor(image: NDArray[np.uint8], spec: InputSpec, width: int, height: int) -> F32:
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
     rgb = image[:, :, ::-1] if spec.channel_order == "RGB" else image  # frames are BGR
-    x = np.ascontiguousarray(rgb, dtype=np.float32) * np.float32(spec.scale)
-    if spec.resize is ResizeMode.BILINEAR_ALIGN_CORNERS:
-        x = resize_align_corners(x, width, height)
-    elif (x.shape[1], x.shape[0]) != (width, height):
-        interp = cv2.INTER_LANCZOS4 if spec.resize is ResizeMode.LANCZOS else cv2.INTER_AREA
-        x = np.asarray(cv2.resize(x, (width, height), interpolation=interp), np.float32)
-    x = np.asarray((x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32), np.float32)
-    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+    if (rgb.shape[1], rgb.shape[0]) == (width, height):
+        # no resize (the working size is the network's): straight to planar, scaled in place
+        x = np.empty((1, 3, height, width), np.float32)
+        x[0] = rgb.transpose(2, 0, 1)
+        x *= np.float32(spec.scale)
+    else:
+        hwc = np.ascontiguousarray(rgb, dtype=np.float32) * np.float32(spec.scale)
+        if spec.resize is ResizeMode.BILINEAR_ALIGN_CORNERS:
+            hwc = resize_align_corners(hwc, width, height)
+        else:
+            interp = cv2.INTER_LANCZOS4 if spec.resize is ResizeMode.LANCZOS else cv2.INTER_AREA
+            hwc = np.asarray(cv2.resize(hwc, (width, height), interpolation=interp), np.float32)
+        x = np.ascontiguousarray(hwc.transpose(2, 0, 1)[None])
+    if any(spec.mean) or any(s != 1.0 for s in spec.std):  # (x − 0) / 1 is x exactly: skipped
+        mean = np.asarray(spec.mean, np.float32).reshape(1, 3, 1, 1)
+        x = np.asarray((x - mean) / np.asarray(spec.std, np.float32).reshape(1, 3, 1, 1), np.float32)
+    return x
 
 
 class OnnxDepth:

@@ -154,11 +154,12 @@ def _check_graph(contract: ModelContract, path: Path, inputs: list[tuple[str, li
 class _OrtRunner:
     backend = "onnxruntime"
 
-    def __init__(self, path: Path, options: RuntimeOptions) -> None:
+    def __init__(self, path: Path, options: RuntimeOptions, optimise: bool = True) -> None:
         import onnxruntime as ort
 
         so = ort.SessionOptions()
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        level = ort.GraphOptimizationLevel
+        so.graph_optimization_level = level.ORT_ENABLE_ALL if optimise else level.ORT_DISABLE_ALL
         so.intra_op_num_threads = options.threads or (os.cpu_count() or 1)
         available = set(ort.get_available_providers())
         providers = [p for p in options.providers if p in available] or ["CPUExecutionProvider"]
@@ -208,8 +209,7 @@ class _OpenVinoRunner:
         self.contract = contract
         self.input_names = input_names
         self._bf16_features = precision == "bf16" and contract.kind in (ModelKind.FLOW_FEATURES, ModelKind.FLOW_DECODER)
-        # per input-shape signature: the compiled model, whether its outputs are shared, idle requests
-        self._compiled: dict[tuple[tuple[int, ...], ...], tuple[Any, bool, list[Any]]] = {}
+        self._compiled: dict[tuple[tuple[int, ...], ...], _Compiled] = {}  # per input-shape signature
         self._lock = threading.Lock()
 
     @staticmethod
@@ -218,7 +218,8 @@ class _OpenVinoRunner:
         shape = port.get_partial_shape()
         return bool(len(shape) == 4 and shape[1].is_static and shape[1].get_length() > 3)
 
-    def _compiled_for(self, key: tuple[tuple[int, ...], ...]) -> tuple[Any, bool, list[Any]]:
+    def _compiled_for(self, feeds: Mapping[str, Any]) -> _Compiled:
+        key = tuple(tuple(int(d) for d in feeds[name].shape) for name in self.input_names)
         with self._lock:
             if key not in self._compiled:
                 import openvino as ov
@@ -226,46 +227,60 @@ class _OpenVinoRunner:
 
                 model = self.core.read_model(str(self.path))
                 model.reshape({name: list(shape) for name, shape in zip(self.input_names, key, strict=True)})
+                features = self.contract.kind is ModelKind.FLOW_FEATURES
+                bf16 = [False] * len(model.outputs)
                 if self._bf16_features:
                     ppp = PrePostProcessor(model)
-                    features = self.contract.kind is ModelKind.FLOW_FEATURES
                     for i, port in enumerate(model.outputs if features else model.inputs):
                         if self._is_feature(port):
                             (ppp.output(i) if features else ppp.input(i)).tensor().set_element_type(ov.Type.bf16)
                     model = ppp.build()
+                    bf16 = [features and self._is_feature(o) for o in model.outputs]
                 compiled = self.core.compile_model(model, "CPU", self.config)
                 out_bytes = sum(4 * int(np.prod(o.get_shape())) for o in compiled.outputs)
-                self._compiled[key] = (compiled, out_bytes > self._SHARE_OUTPUTS_BYTES, [])
+                self._compiled[key] = _Compiled(compiled, out_bytes > self._SHARE_OUTPUTS_BYTES, bf16)
             return self._compiled[key]
 
-    def _key(self, feeds: Mapping[str, Any]) -> tuple[tuple[int, ...], ...]:
-        return tuple(tuple(int(d) for d in feeds[name].shape) for name in self.input_names)
+    @staticmethod
+    def _infer_shared(compiled: _Compiled, feeds: Mapping[str, Any]) -> tuple[Any, Any]:
+        """(request, result) on an infer request of its own: what it hands out stays valid."""
+        request = compiled.model.create_infer_request()
+        return request, request.infer(dict(feeds), share_inputs=True, share_outputs=True)
 
     def run(self, feeds: Mapping[str, Any]) -> list[NDArray[np.float32]]:
-        compiled, share, idle = self._compiled_for(self._key(feeds))
-        if share:
-            result = compiled.create_infer_request().infer(dict(feeds), share_inputs=True, share_outputs=True)
-            return [np.asarray(result[o]) for o in compiled.outputs]
+        compiled = self._compiled_for(feeds)
+        if compiled.share_outputs:
+            _, result = self._infer_shared(compiled, feeds)
+            return [np.asarray(result[o]) for o in compiled.model.outputs]
         with self._lock:
-            request = idle.pop() if idle else compiled.create_infer_request()
+            request = compiled.idle.pop() if compiled.idle else compiled.model.create_infer_request()
         try:
             result = request.infer(dict(feeds), share_inputs=True)  # outputs are copies: the request is reused
-            return [np.asarray(result[o]) for o in compiled.outputs]
+            return [np.asarray(result[o]) for o in compiled.model.outputs]
         finally:
             with self._lock:
-                idle.append(request)
+                compiled.idle.append(request)
 
     def run_intermediate(self, feeds: Mapping[str, Any]) -> list[Any]:
-        compiled, share, _ = self._compiled_for(self._key(feeds))
-        if not (share and self._bf16_features):
+        compiled = self._compiled_for(feeds)
+        if not (compiled.share_outputs and any(compiled.bf16_outputs)):
             return list(self.run(feeds))
-        request = compiled.create_infer_request()  # its own: the tensors handed out stay valid
-        result = request.infer(dict(feeds), share_inputs=True, share_outputs=True)
+        request, result = self._infer_shared(compiled, feeds)
         # BF16 tensors as OpenVINO tensors (NumPy has no bfloat16), the FP32 images as arrays
         return [
-            request.get_output_tensor(i) if self._is_feature(o) else np.asarray(result[o])
-            for i, o in enumerate(compiled.outputs)
+            request.get_output_tensor(i) if bf16 else np.asarray(result[o])
+            for i, (o, bf16) in enumerate(zip(compiled.model.outputs, compiled.bf16_outputs, strict=True))
         ]
+
+
+@dataclass
+class _Compiled:
+    """One input-shape signature of an OpenVINO model."""
+
+    model: Any  # the compiled model
+    share_outputs: bool  # outputs handed out without a copy (each call on a request of its own)
+    bf16_outputs: list[bool]  # per output: a BF16 tensor for the next graph (the flow features)
+    idle: list[Any] = field(default_factory=list)  # requests free to reuse (calls that copy outputs out)
 
 
 def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runner:
@@ -274,14 +289,15 @@ def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runne
     path = Path(path)
     if not path.is_file():
         raise ContractError(f"{path}: no such model file")
-    ort_runner = _OrtRunner(path, options)  # always: it validates the contract against the graph
     wants_fast = options.precision is Precision.FAST or (options.precision is Precision.AUTO and fast_path_support()[0])
+    engine = Engine.OPENVINO if wants_fast else exact_engine(options)
+    # always: ONNX Runtime validates the contract against the graph (unoptimised when it will not run it)
+    ort_runner = _OrtRunner(path, options, optimise=engine is Engine.ONNXRUNTIME)
     if wants_fast:
         ok, reason = fast_path_support()
         if not ok:
             raise ContractError(f"fast path requested but unavailable: {reason}")
         return _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, "bf16")
-    engine = exact_engine(options)
     if engine is Engine.OPENVINO:
         if not _has_openvino():
             raise ContractError("exact engine 'openvino' requested but the openvino package is not installed")

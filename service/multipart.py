@@ -24,36 +24,40 @@ def parse_parts(body: bytes, content_type: str, names: tuple[str, ...], max_part
         raise MultipartError("the content type has no boundary")
     wanted = {n.encode(): n for n in names}
     parts: dict[str, bytes] = {}
-    header: list[bytes] = [b"", b""]  # field, value of the header being read
-    name: list[bytes | None] = [None]
+    field = value = b""  # the header being read
+    name: bytes | None = None  # of the part being read
     chunks: list[bytes] = []
-    count = [0]
+    count = 0
 
     def on_part_begin() -> None:
-        count[0] += 1
-        if count[0] > max_parts:
+        nonlocal name, count
+        count += 1
+        if count > max_parts:
             raise MultipartError(f"more than {max_parts} parts")
-        name[0] = None
+        name = None
         chunks.clear()
 
     def on_header_field(data: bytes, start: int, end: int) -> None:
-        header[0] += data[start:end]
+        nonlocal field
+        field += data[start:end]
 
     def on_header_value(data: bytes, start: int, end: int) -> None:
-        header[1] += data[start:end]
+        nonlocal value
+        value += data[start:end]
 
     def on_header_end() -> None:
-        if header[0].lower() == b"content-disposition":
-            name[0] = parse_options_header(header[1])[1].get(b"name")
-        header[0] = header[1] = b""
+        nonlocal field, value, name
+        if field.lower() == b"content-disposition":
+            name = parse_options_header(value)[1].get(b"name")
+        field = value = b""
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
-        if name[0] in wanted:
+        if name in wanted:
             chunks.append(data[start:end])
 
     def on_part_end() -> None:
-        if name[0] in wanted:
-            parts[wanted[name[0]]] = b"".join(chunks)
+        if name in wanted:
+            parts[wanted[name]] = b"".join(chunks)
 
     parser = MultipartParser(
         boundary,

@@ -12,10 +12,10 @@ import time
 import uuid
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -46,6 +46,8 @@ from service.store import PoseRecord, SessionStore, StoreUnavailableError
 from service.store.base import FrameTxn, LockLostError
 
 __all__ = ["FrameUpload", "SessionManager", "decode_image"]
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,21 @@ def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -
     if image.ndim == 3 and image.shape[2] == 4:
         image = image[:, :, :3]
     return np.ascontiguousarray(image, dtype=np.uint8)
+
+
+@contextmanager
+def _held(lock: AbstractContextManager[T]) -> Iterator[T]:
+    """Enter a store lock, a busy lock and a store failure as HTTP errors; always left."""
+    try:
+        value = lock.__enter__()
+    except TimeoutError as exc:
+        raise SessionBusy(str(exc)) from exc
+    except StoreUnavailableError as exc:
+        raise StoreUnavailable(str(exc)) from exc
+    try:
+        yield value
+    finally:
+        lock.__exit__(None, None, None)
 
 
 class SessionManager:
@@ -249,35 +266,14 @@ class SessionManager:
         self._prepared.pop(session_id, None)
         self._ahead.pop(session_id, None)
 
-    @contextmanager
-    def _locked(self, session_id: str) -> Iterator[None]:
+    def _locked(self, session_id: str) -> AbstractContextManager[None]:
         """The session's lock (Redis-backed across replicas); busy and store failures become HTTP errors."""
-        try:
-            held = self.store.lock(session_id, self.settings.lock_timeout_s)
-            held.__enter__()
-        except TimeoutError as exc:
-            raise SessionBusy(str(exc)) from exc
-        except StoreUnavailableError as exc:
-            raise StoreUnavailable(str(exc)) from exc
-        try:
-            yield
-        finally:
-            held.__exit__(None, None, None)
+        return _held(self.store.lock(session_id, self.settings.lock_timeout_s))
 
-    @contextmanager
-    def _frame_txn(self, session_id: str) -> Iterator[FrameTxn]:
-        """The session's lock for one frame, with its newest record (one round trip to Redis)."""
-        try:
-            txn = self.store.frame(session_id, self.settings.lock_timeout_s)
-            held = txn.__enter__()
-        except TimeoutError as exc:
-            raise SessionBusy(str(exc)) from exc
-        except StoreUnavailableError as exc:
-            raise StoreUnavailable(str(exc)) from exc
-        try:
-            yield held
-        finally:
-            txn.__exit__(None, None, None)  # releases the lock unless the commit did
+    def _frame_txn(self, session_id: str) -> AbstractContextManager[FrameTxn]:
+        """The session's lock for one frame, with its newest record (one round trip to Redis); the
+        commit releases it, else leaving does."""
+        return _held(self.store.frame(session_id, self.settings.lock_timeout_s))
 
     # -- frames
     def process(self, session_id: str, upload: FrameUpload, owner: str | None = None) -> FramePublic:

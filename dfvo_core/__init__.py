@@ -8,7 +8,7 @@ from dfvo_core.camera import Intrinsics, Undistorter
 from dfvo_core.config import DfvoConfig
 from dfvo_core.errors import ConfigError, DfvoError, FrameOrderError, InvalidInputError, StateError
 from dfvo_core.frames import Frame, FramePreparer, PreparedFrame
-from dfvo_core.odometry import OdometryState, VisualOdometry
+from dfvo_core.odometry import Measurement, OdometryState, VisualOdometry
 from dfvo_core.state import TrackerState
 from dfvo_core.tracker import FrameObservation, Tracker
 from dfvo_core.types import (
@@ -33,6 +33,7 @@ __all__ = [
     "FrameResult",
     "Intrinsics",
     "InvalidInputError",
+    "Measurement",
     "OdometryState",
     "PreparedFrame",
     "ScaleSource",

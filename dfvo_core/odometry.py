@@ -6,8 +6,9 @@ holds the tracker state and the previous working image (what the flow of the nex
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,7 +22,7 @@ from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
 from dfvo_core.tracker import FrameObservation, Tracker
 from dfvo_core.types import FlowPair, FrameResult, StageClock
 
-__all__ = ["OdometryState", "VisualOdometry"]
+__all__ = ["Measurement", "OdometryState", "VisualOdometry"]
 
 
 @dataclass(frozen=True)
@@ -29,11 +30,23 @@ class OdometryState:
     tracker: TrackerState = field(default_factory=TrackerState)
     image_ref_work: NDArray[np.uint8] | None = None  # working-size image of the last frame
 
-    def to_bytes(self) -> bytes:
+    def _parts(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
         meta, arrays = self.tracker.to_parts()
         if self.image_ref_work is not None:
             arrays = {**arrays, "image_ref_work": self.image_ref_work}
-        return encode_arrays({"tracker": meta}, arrays)
+        return {"tracker": meta}, arrays
+
+    def to_bytes(self) -> bytes:
+        return encode_arrays(*self._parts())
+
+    def rest_bytes(self, stored: Mapping[str, NDArray[Any]]) -> bytes | None:
+        """This state's encoding less the arrays ``stored`` (a :meth:`Measurement.checkpoint_arrays`
+        segment written before it): ``encode_arrays({}, stored) + rest`` decodes to this state. None
+        when this state does not hold exactly those arrays (the same objects): encode it whole."""
+        meta, arrays = self._parts()
+        if any(arrays.get(name) is not value for name, value in stored.items()):
+            return None
+        return encode_arrays(meta, {name: a for name, a in arrays.items() if name not in stored})
 
     @classmethod
     def from_bytes(cls, data: bytes) -> OdometryState:
@@ -42,6 +55,25 @@ class OdometryState:
             raise StateError("odometry state is incomplete: no tracker part")
         image = arrays.pop("image_ref_work", None)
         return cls(TrackerState.from_parts(meta["tracker"], arrays), image)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What a frame's depth and flow stages measured, before tracking."""
+
+    prepared: PreparedFrame
+    depth_work_hw: NDArray[np.float32] | None  # valid metric depth at the working size (0 = invalid)
+    flow: FlowPair | None  # previous → this frame and back, at the working size
+    timings_ms: dict[str, float]
+
+    def checkpoint_arrays(self) -> dict[str, NDArray[Any]]:
+        """The arrays the state after this frame holds (its working image, its metric depth): most of
+        the checkpoint's bytes, known before tracking (a service stores them while it tracks; see
+        :meth:`OdometryState.rest_bytes`)."""
+        arrays: dict[str, NDArray[Any]] = {"image_ref_work": self.prepared.image_work}
+        if self.depth_work_hw is not None:
+            arrays["depth_ref_hw"] = self.depth_work_hw
+        return arrays
 
 
 class VisualOdometry:
@@ -66,6 +98,10 @@ class VisualOdometry:
 
     def process(self, state: OdometryState, frame: Frame) -> tuple[OdometryState, FrameResult]:
         """Prepare → measure depth and flow → track, for one frame."""
+        return self.track(state, self.measure(state, frame), frame.translation_norm_m)
+
+    def measure(self, state: OdometryState, frame: Frame) -> Measurement:
+        """Prepare the frame and measure its depth and its flow from the previous frame."""
         self.check_order(state, frame.index)
         clock = StageClock()
         with clock.stage("prepare"):
@@ -78,7 +114,19 @@ class VisualOdometry:
         if state.image_ref_work is not None:
             with clock.stage("flow"):
                 flow = self.flow_source.flow_pair(state.image_ref_work, prepared.image_work)
-        return self.track(state, prepared, depth, flow, frame.translation_norm_m, clock.ms)
+        return self.measurement(prepared, depth, flow, clock.ms)
+
+    def measurement(
+        self,
+        prepared: PreparedFrame,
+        depth_hw: NDArray[np.floating] | None,
+        flow: FlowPair | None,
+        timings_ms: dict[str, float] | None = None,
+    ) -> Measurement:
+        """A frame's depth (at any resolution) and flow measured elsewhere (e.g. in an inference pool,
+        possibly ahead of time), ready for :meth:`track`."""
+        depth = None if depth_hw is None else self.tracker.valid_depth(self.preparer.depth_to_work(depth_hw))
+        return Measurement(prepared, depth, flow, dict(timings_ms or {}))
 
     def check_order(self, state: OdometryState, index: int) -> None:
         """Raise the tracker's ordering error before any expensive work."""
@@ -86,21 +134,14 @@ class VisualOdometry:
             self.tracker.step(state.tracker, FrameObservation(index))
 
     def track(
-        self,
-        state: OdometryState,
-        prepared: PreparedFrame,
-        depth_hw: NDArray[np.floating] | None,
-        flow: FlowPair | None,
-        translation_norm_m: float | None = None,
-        timings_ms: dict[str, float] | None = None,
+        self, state: OdometryState, measured: Measurement, translation_norm_m: float | None = None
     ) -> tuple[OdometryState, FrameResult]:
-        """The geometry of one frame, from depth (at any resolution) and flow measured elsewhere
-        (e.g. in an inference pool, possibly ahead of time)."""
-        depth = None if depth_hw is None else self.preparer.depth_to_work(depth_hw)
-        obs = FrameObservation(prepared.index, prepared.timestamp, flow, depth, translation_norm_m)
+        """The geometry of one frame from its measurement."""
+        p = measured.prepared
+        obs = FrameObservation(p.index, p.timestamp, measured.flow, measured.depth_work_hw, translation_norm_m, True)
         tracker_state, result = self.tracker.step(state.tracker, obs)
-        result = replace(result, timings_ms={**(timings_ms or {}), **result.timings_ms})
-        return OdometryState(tracker_state, prepared.image_work), result
+        result = replace(result, timings_ms={**measured.timings_ms, **result.timings_ms})
+        return OdometryState(tracker_state, p.image_work), result
 
     def run(self, frames: Iterable[Frame], state: OdometryState | None = None) -> Iterator[FrameResult]:
         """Track a sequence; yields one result per frame."""

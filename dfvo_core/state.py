@@ -1,7 +1,9 @@
 """Tracker state as an explicit value with a versioned bytes encoding (no pickle).
 
-Layout: ``b"DFVO-STATE"``, a format byte, a 4-byte little-endian header length, a JSON header,
-then the arrays named in the header, raw or zlib-compressed (per array), in header order.
+Layout of a segment: ``b"DFVO-STATE"``, a format byte, a 4-byte little-endian header length, a JSON
+header, then the arrays named in the header, raw or zlib-compressed (per array), in header order. An
+encoded value is one segment or several back to back (a store may write a state's bulk early and
+append the rest): decoding merges their arrays and meta, in order.
 """
 
 from __future__ import annotations
@@ -99,26 +101,37 @@ def encode_arrays(meta: dict[str, Any], arrays: dict[str, NDArray[Any]], compres
 
 
 def decode_arrays(data: bytes) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
-    """Inverse of :func:`encode_arrays`; raises :class:`StateError` on anything malformed."""
-    head = len(_MAGIC) + 5
-    if len(data) < head or not data.startswith(_MAGIC):
-        raise StateError("not a dfvo state (bad magic)")
-    version, hlen = struct.unpack("<BI", data[len(_MAGIC) : head])
+    """Inverse of :func:`encode_arrays` (of one or more segments back to back); raises
+    :class:`StateError` on anything malformed."""
+    meta: dict[str, Any] = {}
+    arrays: dict[str, NDArray[Any]] = {}
+    offset = 0
+    while True:
+        offset = _decode_segment(data, offset, meta, arrays)
+        if offset == len(data):
+            return meta, arrays
+
+
+def _decode_segment(data: bytes, offset: int, meta: dict[str, Any], arrays: dict[str, NDArray[Any]]) -> int:
+    """Decode the segment at ``offset`` into ``meta`` and ``arrays``; returns where it ends."""
+    head = offset + len(_MAGIC) + 5
+    if len(data) < head or not data.startswith(_MAGIC, offset):
+        raise StateError("not a dfvo state (bad magic)" if offset == 0 else "corrupt dfvo state: trailing bytes")
+    version, hlen = struct.unpack("<BI", data[head - 5 : head])
     if version != _VERSION:
         raise StateError(f"unsupported state version {version}")
     try:
         header = json.loads(data[head : head + hlen])
         offset = head + hlen
-        arrays: dict[str, NDArray[Any]] = {}
         for spec in header["arrays"]:
             blob = data[offset : offset + spec["nbytes"]]
+            if len(blob) != spec["nbytes"]:
+                raise ValueError(f"array {spec['name']!r} is cut short")
             offset += spec["nbytes"]
             payload = zlib.decompress(blob) if spec.get("codec", "zlib") == "zlib" else blob
             arr = np.frombuffer(payload, dtype=np.dtype(spec["dtype"]))
             arrays[spec["name"]] = arr.reshape(spec["shape"]).copy()
-    except (ValueError, KeyError, TypeError, zlib.error) as exc:
+        meta.update(header["meta"])
+    except (ValueError, KeyError, TypeError, AttributeError, zlib.error) as exc:
         raise StateError(f"corrupt dfvo state: {exc}") from exc
-    if offset != len(data):
-        raise StateError("corrupt dfvo state: trailing or missing bytes")
-    meta: dict[str, Any] = header["meta"]
-    return meta, arrays
+    return offset

@@ -44,7 +44,8 @@ class FrameObservation:
     """Inputs of one frame at the working resolution.
 
     ``flow`` is ref→cur/cur→ref (None on the first frame); ``depth_hw`` is metric depth of cur (0 or NaN
-    = invalid; None = no depth); ``translation_norm_m`` overrides the translation length (``--gt-scale``).
+    = invalid; None = no depth); ``translation_norm_m`` overrides the translation length (``--gt-scale``);
+    ``depth_checked``: ``depth_hw`` is already :meth:`Tracker.valid_depth`'s output (kept as it is).
     """
 
     frame_index: int
@@ -52,6 +53,7 @@ class FrameObservation:
     flow: FlowPair | None = None
     depth_hw: NDArray[np.floating] | None = None
     translation_norm_m: float | None = None
+    depth_checked: bool = False
 
 
 @dataclass(frozen=True)
@@ -73,11 +75,15 @@ class Tracker:
         self.config = config or DfvoConfig()
         self.K = camera.K
 
+    def valid_depth(self, depth_hw: NDArray[np.floating]) -> NDArray[np.float32]:
+        """Depth as the tracker uses and keeps it: 0 outside the configured crop and range."""
+        return valid_depth(depth_hw, self.config.depth)
+
     def step(self, state: TrackerState, obs: FrameObservation) -> tuple[TrackerState, FrameResult]:
         self._check(state, obs)
         clock = StageClock()
         counts: dict[str, int | float | None] = {}
-        depth = None if obs.depth_hw is None else valid_depth(obs.depth_hw, self.config.depth)
+        depth = obs.depth_hw if obs.depth_checked or obs.depth_hw is None else self.valid_depth(obs.depth_hw)
         if not state.started:
             motion = _Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE)
             return self._finish(state, obs, depth, motion, counts, clock)

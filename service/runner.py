@@ -156,7 +156,8 @@ def pooled_results(vo: VisualOdometry, frames: Iterator[Frame], pool: InferenceP
         submit_next()
         measured = future.result(timeout=600)
         timings = {"prepare": prep_ms, **measured.timings_ms}
-        state, result = vo.track(state, prepared, measured.depth_hw, measured.flow, frame.translation_norm_m, timings)
+        state, result = vo.track(state, vo.measurement(prepared, measured.depth_hw, measured.flow, timings),
+                                 frame.translation_norm_m)  # fmt: skip
         yield result
 
 

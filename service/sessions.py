@@ -10,10 +10,10 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import AbstractContextManager, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -21,9 +21,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core import DfvoConfig, DfvoError, Frame, FrameResult, Intrinsics, OdometryState, VisualOdometry
+from dfvo_core import DfvoConfig, DfvoError, Frame, Intrinsics, Measurement, OdometryState, VisualOdometry
 from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
 from dfvo_core.sources.base import DepthSource, FlowSource
+from dfvo_core.state import encode_arrays
 from models.contract import ContractError
 from models.pool import InferenceError, InferencePool, InferenceResult, PoolBusyError
 from models.registry import DEFAULT_SET, ModelSet, UnknownModelSetError, model_sets, resolve_model_set
@@ -50,6 +51,10 @@ __all__ = ["FrameUpload", "SessionManager", "decode_image"]
 T = TypeVar("T")
 
 
+Decoding = Mapping[str, "Future[NDArray[Any]]"]  # part (image, right, depth) → its image, being decoded
+_PARTS = {"image": "image", "right": "right image", "depth": "depth image"}  # part → how errors name it
+
+
 @dataclass(frozen=True)
 class FrameUpload:
     frame_index: int
@@ -58,9 +63,14 @@ class FrameUpload:
     right: bytes | None = None
     depth: bytes | None = None
     received_at: float = field(default_factory=time.perf_counter)  # the moment all its bytes were in
+    # set by SessionManager.receive: the decodes already running (else processing starts them)
+    decoding: Decoding | None = field(default=None, repr=False, compare=False)
 
 
 _DECODER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-decode")
+# stages a frame's checkpoint while it is tracked (not the decoder threads: a frame read ahead may be
+# decoding there)
+_ENCODER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dfvo-encode")
 
 
 def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -> NDArray[Any]:
@@ -116,6 +126,12 @@ class SessionManager:
         self._networks: dict[tuple[str, str], object] = {}
         self._validated: set[tuple[str, str]] = set()
         self._buckets: dict[str, tuple[float, float]] = {}  # session → (tokens, last refill)
+        # session → (its stored request, parsed): validating the options costs ~0.3 ms a frame
+        self._requests: dict[str, tuple[dict[str, Any], SessionCreate]] = {}
+        # session → when this process last used it: what a session left to expire in the store
+        # (never deleted) still holds here is dropped once it has been idle for the TTL
+        self._used: dict[str, float] = {}
+        self._next_sweep = time.monotonic()
         self._rate_lock = threading.Lock()
         self._model_dir = Path(settings.model_dir) if settings.model_dir else None
 
@@ -130,6 +146,7 @@ class SessionManager:
             self.store.create(session_id, meta, self.settings.session_ttl_s)
         except StoreUnavailableError as exc:
             raise StoreUnavailable(str(exc)) from exc
+        self._touch(session_id)
         return session_id
 
     def request_of(self, session_id: str, owner: str | None = None) -> tuple[SessionCreate, dict[str, Any]]:
@@ -137,7 +154,11 @@ class SessionManager:
         meta = self._call(self.store.meta, session_id)
         if meta is None or (meta.get("owner") is not None and meta.get("owner") != owner):
             raise SessionNotFound(f"no session {session_id} (never created, deleted or expired)")
-        return SessionCreate.model_validate(meta["request"]), meta
+        cached = self._requests.get(session_id)
+        if cached is None or cached[0] != meta["request"]:  # the store stays the truth
+            cached = (meta["request"], SessionCreate.model_validate(meta["request"]))
+            self._requests[session_id] = cached
+        return cached[1], meta
 
     def _build(self, session_id: str, request: SessionCreate) -> VisualOdometry:
         cam = request.camera
@@ -234,9 +255,28 @@ class SessionManager:
         self.request_of(session_id, owner)
         if not self._call(self.store.delete, session_id):
             raise SessionNotFound(f"no session {session_id}")
+        self._drop(session_id)
+
+    def _drop(self, session_id: str) -> None:
+        """Everything this process keeps of a session."""
         self._pipelines.pop(session_id, None)
         self._forget(session_id)
         self._buckets.pop(session_id, None)
+        self._requests.pop(session_id, None)
+        self._used.pop(session_id, None)
+
+    def _touch(self, session_id: str) -> None:
+        """Mark a session used; at most once a minute, drop the sessions idle here for the TTL (their
+        keys in the store have expired by then unless another replica kept them alive: those are
+        rebuilt from the store on their next frame)."""
+        now = time.monotonic()
+        self._used[session_id] = now
+        if now < self._next_sweep:
+            return
+        self._next_sweep = now + 60.0
+        idle = [sid for sid, t in list(self._used.items()) if now - t > self.settings.session_ttl_s]
+        for sid in idle:
+            self._drop(sid)
 
     def cached_bytes(self, session_id: str) -> int:
         """Bytes of the arrays this process keeps for a session: the checkpoint state, the last
@@ -276,6 +316,17 @@ class SessionManager:
         return _held(self.store.frame(session_id, self.settings.lock_timeout_s))
 
     # -- frames
+    def decode(self, part: str, data: bytes) -> Future[NDArray[Any]]:
+        """Start decoding one part of a frame (``image``, ``right`` or ``depth``) in the decoder threads."""
+        return _DECODER.submit(decode_image, data, _PARTS[part], self.settings.max_pixels, part == "depth")
+
+    def receive(self, upload: FrameUpload) -> FrameUpload:
+        """The frame with all its images decoding (those of ``upload.decoding`` already are): routes
+        call this the moment a frame's bytes are in, so decoding runs beside the hop to a worker thread
+        and the store round trips. Decoding errors surface when the frame is processed; a frame of an
+        unknown session costs a decode (~3-9 ms of CPU), never the pipeline."""
+        return replace(upload, decoding=self._decode_async(upload))
+
     def process(self, session_id: str, upload: FrameUpload, owner: str | None = None) -> FramePublic:
         start = time.perf_counter()
         try:
@@ -307,10 +358,9 @@ class SessionManager:
             self._buckets[session_id] = (tokens - 1.0, now)
 
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
-        # decoding starts at once, beside the store round trips below (its errors surface when the frame
-        # is built): an unknown session's or a throttled frame costs a decode (~3-7 ms), never the pipeline
-        decoding = self._decode_async(upload)
+        decoding = self._decode_async(upload)  # those receive started, else all now
         request, _ = self.request_of(session_id, owner)
+        self._touch(session_id)
         self._admit(session_id)
         with self._frame_txn(session_id) as txn:
             last = txn.last
@@ -339,34 +389,45 @@ class SessionManager:
             t_track = time.perf_counter()
             try:
                 if self.settings.workers:
-                    state, result = self._track_pooled(session_id, request, vo, state, frame)
+                    measured = self._measure_pooled(session_id, request, vo, state, frame)
                 else:
-                    state, result = vo.process(state, frame)
+                    measured = vo.measure(state, frame)
+                # the checkpoint's bulk (this frame's image and depth) goes to the store while the
+                # geometry runs: the commit after it carries a few hundred bytes
+                bulk = measured.checkpoint_arrays()
+                staging = _ENCODER.submit(lambda: txn.stage(encode_arrays({}, bulk)))
+                try:
+                    state, result = vo.track(state, measured, frame.translation_norm_m)
+                finally:
+                    staged = staging.exception() is None  # waits: nothing staged outlives the lock
             except DfvoError as exc:
                 raise InvalidFrame(str(exc)) from exc
             t_done = time.perf_counter()
+            record = PoseRecord.of_result(session_id, result)
+            t_commit = time.perf_counter()
+            rest = state.rest_bytes(bulk) if staged else None  # a failed stage: the whole state now
+            ttl = self.settings.session_ttl_s
+            # the commit's round trip runs while the answer is built (~0.5 ms each)
+            checkpoint, after_staged = (rest, True) if rest is not None else (state.to_bytes(), False)
+            committing = _ENCODER.submit(self._call, txn.commit, record, checkpoint, ttl, after_staged)
             public = result_to_public(session_id, result)
-            # the service's own stages beside the tracker's (the commit's time is in /metrics only);
-            # service_pipeline is the wall time of the pipeline call, what `dfvo run` spends on the frame
+            # the service's own stages beside the tracker's; service_pipeline is the wall time of the
+            # pipeline, what `dfvo run` spends on the frame
             public.timings_ms["service_decode"] = 1e3 * (t_state - t_decode)
             public.timings_ms["service_state_load"] = 1e3 * (t_track - t_state)
             public.timings_ms["service_pipeline"] = 1e3 * (t_done - t_track)
-            t_record = time.perf_counter()
-            record = PoseRecord(result.frame_index, result.timestamp, result.T_w_cur[:3].ravel().tolist(),
-                                public.model_dump(mode="json"), result.T_ref_cur[:3].ravel().tolist())  # fmt: skip
-            t_commit = time.perf_counter()
             try:
-                self._call(txn.commit, record, state.to_bytes(), self.settings.session_ttl_s)
+                committing.result()
             except LockLostError as exc:
                 raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
             self._states[session_id] = state
             if state.image_ref_work is not None:
                 self._advance_prepared(session_id, result.frame_index, state.image_ref_work)
             # the service's own share: arrival → answer ready, less the pipeline (what a client waits
-            # beyond this is the transport); the commit follows the answer's other timings
+            # beyond this is the transport)
             now = time.perf_counter()
             public.timings_ms["service_commit"] = 1e3 * (now - t_commit)
-            public.timings_ms["service_record"] = 1e3 * (t_commit - t_record)  # the trajectory entry built
+            public.timings_ms["service_record"] = 1e3 * (t_commit - t_done)  # the trajectory entry built
             served_ms = 1e3 * (now - upload.received_at)
             public.timings_ms["service_overhead"] = served_ms - public.timings_ms["service_pipeline"]
             return public
@@ -420,8 +481,8 @@ class SessionManager:
             ahead.pop(stale)
         self._prepared[session_id] = (upload.frame_index, prepared.image_work)
 
-    def _track_pooled(self, session_id: str, request: SessionCreate, vo: VisualOdometry, state: OdometryState,
-                      frame: Frame) -> tuple[OdometryState, FrameResult]:  # fmt: skip
+    def _measure_pooled(self, session_id: str, request: SessionCreate, vo: VisualOdometry, state: OdometryState,
+                        frame: Frame) -> Measurement:  # fmt: skip
         vo.check_order(state, frame.index)
         ahead = self._ahead.get(session_id, {}).pop(frame.index, None)
         ref_index = state.tracker.frame_index
@@ -440,34 +501,30 @@ class SessionManager:
         except InferenceError as exc:
             raise SessionBusy(f"inference failed ({exc}); the frame was not committed, send it again") from exc
         self._advance_prepared(session_id, frame.index, prepared.image_work)
-        return vo.track(state, prepared, measured.depth_hw, measured.flow, frame.translation_norm_m,
-                        measured.timings_ms)  # fmt: skip
+        return vo.measurement(prepared, measured.depth_hw, measured.flow, measured.timings_ms)
 
     def close(self) -> None:
         for pool in self._pools.values():
             pool.close()
         self._pools.clear()
 
-    def _decode_async(self, upload: FrameUpload) -> dict[str, Future[NDArray[Any]]]:
-        limit = self.settings.max_pixels
-        parts = {"image": upload.image, "right image": upload.right}
-        out = {what: _DECODER.submit(decode_image, data, what, limit)
-               for what, data in parts.items() if data is not None}  # fmt: skip
-        if upload.depth is not None:
-            out["depth image"] = _DECODER.submit(decode_image, upload.depth, "depth image", limit, True)
-        return out
+    def _decode_async(self, upload: FrameUpload) -> Decoding:
+        """The decodes of all the upload's parts: those it has started, the others started now."""
+        started = upload.decoding or {}
+        parts = {"image": upload.image, "right": upload.right, "depth": upload.depth}
+        return {part: started[part] if part in started else self.decode(part, data)
+                for part, data in parts.items() if data is not None}  # fmt: skip
 
-    def _frame(self, request: SessionCreate, upload: FrameUpload,
-               decoding: dict[str, Future[NDArray[Any]]] | None = None) -> Frame:  # fmt: skip
+    def _frame(self, request: SessionCreate, upload: FrameUpload, decoding: Decoding | None = None) -> Frame:
         # the decodes run in parallel (OpenCV releases the GIL): PNG inflate is most of the decode time
-        decoding = decoding or self._decode_async(upload)
+        decoding = self._decode_async(upload) if decoding is None else decoding
         right = None
         depth = None
         if request.depth is DepthMode.STEREO:
             if upload.right is None:
                 raise InvalidFrame("this session has depth 'stereo': send the right image as multipart part 'right'")
             image = decoding["image"].result()
-            right = decoding["right image"].result()
+            right = decoding["right"].result()
             if right.shape[:2] != image.shape[:2]:
                 raise InvalidFrame(
                     f"right image is {right.shape[1]}x{right.shape[0]}, left is {image.shape[1]}x{image.shape[0]}"
@@ -477,7 +534,7 @@ class SessionManager:
         if request.depth is DepthMode.IMAGE:
             if upload.depth is None:
                 raise InvalidFrame("this session has depth 'image': send the depth image as multipart part 'depth'")
-            depth = decoding["depth image"].result().astype(np.float32) / request.depth_scale
+            depth = decoding["depth"].result().astype(np.float32) / request.depth_scale
         cam = request.camera
         if image.shape[:2] != (cam.height, cam.width):
             raise InvalidFrame(

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import time
-from typing import Annotated
+from collections.abc import Callable
+from concurrent.futures import Future
+from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Query, Request, Response
 
 from service.deps import ManagerDep, OwnerDep, SettingsDep
 from service.errors import InvalidFrame, PayloadTooLarge, UnsupportedMedia
-from service.multipart import MultipartError, parse_parts
+from service.multipart import MultipartError, PartsReader
 from service.schemas import FramePublic
 from service.sessions import FrameUpload
 
@@ -39,7 +41,8 @@ _BODY_DOC = {
 }
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+async def _read_body(request: Request, limit: int, sink: Callable[[bytes], None] | None = None) -> bytes:
+    """The body (or, with ``sink``, each chunk handed to it as it arrives); 413 past ``limit`` bytes."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(f"the body has {declared} bytes, the limit is {limit}")
@@ -48,7 +51,10 @@ async def _read_body(request: Request, limit: int) -> bytes:
         size += len(chunk)
         if size > limit:
             raise PayloadTooLarge(f"the body exceeds the limit of {limit} bytes")
-        chunks.append(chunk)
+        if sink is None:
+            chunks.append(chunk)
+        else:
+            sink(chunk)
     return b"".join(chunks)
 
 
@@ -65,12 +71,18 @@ async def post_frame(
     received_at = time.perf_counter()  # the service's overhead counts reading and parsing the body
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     right = depth = None
+    decoding: dict[str, Future[Any]] = {}
     if media in _IMAGE_TYPES:
         image = await _read_body(request, settings.max_body_bytes)
     elif media == "multipart/form-data":
-        body = await _read_body(request, settings.max_body_bytes)  # the limit holds before parsing
+        # parsed as it arrives: each part starts decoding once its closing boundary is in
+        def arrived(part: str, data: bytes) -> None:
+            decoding[part] = manager.decode(part, data)
+
         try:
-            parts = parse_parts(body, request.headers["content-type"], ("image", "right", "depth"))
+            reader = PartsReader(request.headers["content-type"], ("image", "right", "depth"), arrived)
+            await _read_body(request, settings.max_body_bytes, reader.write)
+            parts = reader.finish()
         except MultipartError as exc:
             raise InvalidFrame(f"malformed multipart body: {exc}") from exc
         if "image" not in parts:
@@ -78,7 +90,7 @@ async def post_frame(
         image, right, depth = parts["image"], parts.get("right"), parts.get("depth")
     else:
         raise UnsupportedMedia(f"content type {media or 'none'} is not image/jpeg, image/png or multipart/form-data")
-    upload = FrameUpload(frame_index, timestamp, image, right, depth, received_at)
+    upload = manager.receive(FrameUpload(frame_index, timestamp, image, right, depth, received_at, decoding))
     result = await to_thread.run_sync(manager.process, session_id, upload, owner)
     # serialised once, here: returning the model would have FastAPI validate it again (~1 ms a frame)
     return Response(result.model_dump_json(), media_type="application/json")

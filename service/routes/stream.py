@@ -60,7 +60,8 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
             except ProtocolError as exc:
                 await queue.put((CLOSE["unsupported"], str(exc)[:120]))
                 return
-            upload = FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth)
+            # decoding starts now, while earlier frames are still processed
+            upload = manager.receive(FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth))
             if settings.workers:  # lookahead inference needs a pool; without one, no thread hop
                 await to_thread.run_sync(manager.prefetch, session_id, upload, owner)
             await queue.put(upload)

@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dfvo_core.types import ScaleSource, TrackingMethod, TrackingState
+from dfvo_core.types import FrameResult, ScaleSource, TrackingMethod, TrackingState
 
 __all__ = ["FrameTxn", "LockLostError", "PoseRecord", "SessionStore", "StoreUnavailableError"]
 
@@ -46,9 +46,21 @@ class PoseRecord:
         assert self.body is not None
         return self.body
 
+    @classmethod
+    def of_result(cls, session_id: str, r: FrameResult) -> PoseRecord:
+        """The record of a tracked frame, straight from the tracker's result (its response body is
+        built from the compact form when asked for, as for a record read back from a store)."""
+        pose, rel = r.T_w_cur[:3].ravel().tolist(), r.T_ref_cur[:3].ravel().tolist()
+        fields = {"scale": r.scale, "method": str(r.method), "tracking_state": str(r.state),
+                  "scale_source": str(r.scale_source), "metric": r.metric, "diagnostics": r.diagnostics()}  # fmt: skip
+        data = cls(r.frame_index, r.timestamp, pose, fields, rel).to_compact()
+        return cls(r.frame_index, r.timestamp, pose, None, rel, (session_id, data))
+
     def to_compact(self) -> bytes:
         """~0.27 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
         fallback reason's text; per-stage timings are not kept."""
+        if self.compact is not None:
+            return self.compact[1]
         r = self.result
         d = r["diagnostics"]
         rel = self.relative_3x4 or [v for row in r["relative_pose"]["T_w_c"][:3] for v in row]
@@ -119,11 +131,17 @@ class FrameTxn(Protocol):
     ``commit`` stores the frame's pose and the state after it and releases the lock, in one step and
     only while the lock is still this holder's (else :class:`LockLostError`, nothing written): a
     client is answered only after both are durable, so nothing acknowledged is lost.
+
+    ``stage`` writes the bulk of the coming checkpoint (its arrays, known before tracking) under this
+    holder's own key, invisible to readers, while the frame is still being tracked; a commit with
+    ``staged=True`` then appends ``state`` to it, and only that small rest crosses on the answer's
+    path. Leaving without a commit drops what was staged.
     """
 
     last: PoseRecord | None
 
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int) -> None: ...
+    def stage(self, bulk: bytes) -> None: ...
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None: ...
 
 
 class SessionStore(Protocol):

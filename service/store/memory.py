@@ -93,8 +93,16 @@ class _MemoryFrame:
     def __init__(self, store: MemoryStore, session_id: str) -> None:
         self.store, self.session_id = store, session_id
         self.last = store.last(session_id)
+        self._bulk: bytes | None = None
 
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int) -> None:
+    def stage(self, bulk: bytes) -> None:
+        self._bulk = bulk
+
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
+        if staged:
+            if self._bulk is None:
+                raise ValueError("commit(staged=True) needs a stage() first")
+            state = self._bulk + state
         self.store._commit(self.session_id, record, state, ttl_s)
 
 

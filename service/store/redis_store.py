@@ -5,9 +5,11 @@ Keys per session ``s`` (all expire together after the idle TTL):
 one entry per frame, field ``r`` = the compact pose record), ``dfvo:s:lock`` (per-session lock for
 replicas taking turns, holding its holder's random token).
 
-A frame costs two round trips: taking the lock reads the newest record in the same pipeline, and one
-script commits pose and state and releases the lock atomically, only while the lock still holds the
-caller's token (a replica whose lock expired cannot overwrite its successor's frames).
+A frame costs three round trips: taking the lock reads the newest record in the same pipeline; while
+the frame is tracked, the bulk of its checkpoint (~0.6 MB of arrays) is staged under the holder's own
+key; then one script appends the rest of the checkpoint, moves it into place, adds the pose and
+releases the lock atomically, only while the lock still holds the caller's token (a replica whose
+lock expired cannot overwrite its successor's frames). Only the last carries the answer's latency.
 """
 
 from __future__ import annotations
@@ -34,14 +36,20 @@ def _k(session_id: str, what: str) -> str:
     return f"{_PREFIX}{session_id}:{what}"
 
 
-# The state blob (~0.6 MB) is SET under a key of the holder's own first, in the same MULTI as this
-# script, which moves it into place (RENAME: no copy) only while the lock holds the token: a blob
-# passed to a script as an argument is copied twice (~1.5 ms more per frame).
-# KEYS: lock, traj, state, meta, staged state; ARGV: token, record, ttl (s). 1 = committed, 0 = lock lost
+# The state blob (~0.6 MB) is SET under a key of the holder's own first (staged while the frame is
+# tracked, or in the same MULTI as this script), which the script moves into place (RENAME: no copy)
+# only while the lock holds the token: a blob passed to a script as an argument is copied twice
+# (~1.5 ms more per frame). A staged bulk gets the checkpoint's rest appended (a few hundred bytes).
+# KEYS: lock, traj, state, meta, staged state; ARGV: token, record, ttl (s), rest ('' = none).
+# 1 = committed, 0 = lock lost, -1 = the staged bulk is gone
 _COMMIT = """
 if redis.call('get', KEYS[1]) ~= ARGV[1] then
   redis.call('del', KEYS[5])
   return 0
+end
+if ARGV[4] ~= '' then
+  if redis.call('exists', KEYS[5]) == 0 then return -1 end
+  redis.call('append', KEYS[5], ARGV[4])
 end
 redis.call('rename', KEYS[5], KEYS[3])
 redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
@@ -49,8 +57,12 @@ for i = 2, 4 do redis.call('expire', KEYS[i], ARGV[3]) end
 redis.call('del', KEYS[1])
 return 1
 """
-# KEYS: lock; ARGV: token
-_RELEASE = "if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) end return 0"
+# KEYS: lock, staged state; ARGV: token
+_RELEASE = """
+redis.call('del', KEYS[2])
+if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) end
+return 0
+"""
 _RETRY_S = 0.02  # polling interval while another holder has the lock
 
 
@@ -116,13 +128,13 @@ class RedisStore:
             if time.monotonic() > deadline:
                 raise TimeoutError("the session is busy with another frame (another replica holds it)")
             time.sleep(_RETRY_S)
-        txn = _RedisFrame(self, session_id, token, self._newest(session_id, entries))
+        txn = _RedisFrame(self, session_id, token, self._newest(session_id, entries), expiry_ms)
         try:
             yield txn
         finally:
             if not txn.committed:  # released by the commit otherwise; a dead Redis frees it by expiry
                 with contextlib.suppress(redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
-                    self._release(keys=[lock], args=[token])
+                    self._release(keys=[lock, txn.staged_key], args=[token])
 
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None:
         for record in self.trajectory(session_id):
@@ -163,26 +175,37 @@ class RedisStore:
 
 
 class _RedisFrame:
-    def __init__(self, store: RedisStore, session_id: str, token: str, last: PoseRecord | None) -> None:
+    def __init__(self, store: RedisStore, session_id: str, token: str, last: PoseRecord | None,
+                 expiry_ms: int) -> None:  # fmt: skip
         self.store, self.session_id, self.token, self.last = store, session_id, token, last
+        self.staged_key = _k(session_id, f"state:{token}")
+        self.expiry_ms = expiry_ms
         self.committed = False
 
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int) -> None:
-        staged = _k(self.session_id, f"state:{self.token}")
-        keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [staged]
-        args: list[str | bytes | int] = [self.token, record.to_compact(), ttl_s]
+    def stage(self, bulk: bytes) -> None:
+        # lives no longer than the lock: a holder that dies leaves nothing behind for long
+        self.store._call(self.store.r.set, self.staged_key, bulk, px=self.expiry_ms)
+
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
+        keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
+        args: list[str | bytes | int] = [self.token, record.to_compact(), ttl_s, state if staged else b""]
+        if staged and not state:
+            raise ValueError("a staged commit needs the checkpoint's rest")
         for attempt in range(2):
             # EVALSHA directly: a Script object in a pipeline costs a SCRIPT EXISTS round trip per call
-            pipe = self.store.r.pipeline(transaction=True)
-            pipe.set(staged, state, ex=ttl_s)
+            pipe = self.store.r.pipeline(transaction=not staged)
+            if not staged:
+                pipe.set(self.staged_key, state, ex=ttl_s)
             pipe.evalsha(self.store._commit.sha, len(keys), *keys, *args)
             try:
-                _, done = self.store._call(pipe.execute)
+                done = self.store._call(pipe.execute)[-1]
                 break
             except redis.exceptions.NoScriptError:  # a restarted Redis forgot it: load it, commit again
                 if attempt:
                     raise
                 self.store._call(self.store.r.script_load, _COMMIT)
+        if done == -1:
+            raise LockLostError(f"the staged checkpoint of session {self.session_id} is gone (Redis restarted?)")
         if not done:
             raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
         self.committed = True

@@ -223,6 +223,46 @@ def test_frame_commit_is_fenced_by_the_lock(stereo_frames: list[tuple[bytes, byt
     assert sorted(store.r.keys(f"dfvo:{sid}:*")) == [f"dfvo:{sid}:{k}".encode() for k in ("meta", "state", "traj")]
 
 
+def test_staged_checkpoint_becomes_the_state_only_with_its_commit(
+    store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]
+) -> None:
+    """A frame's checkpoint bulk is staged while it is tracked and appended to by the commit; a frame
+    that fails after staging, or whose lock was lost, leaves nothing of it."""
+    from dfvo_core import OdometryState
+    from service.store.base import LockLostError, PoseRecord
+    from service.store.redis_store import RedisStore
+
+    with client_for(store) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        post_png(c, sid, 0, stereo_frames[0][0])
+        second = post_png(c, sid, 1, stereo_frames[1][0])
+    before = store.state(sid)
+    assert before is not None and OdometryState.from_bytes(before).tracker.frame_index == 1  # staged + rest
+    record = store.last(sid)
+    assert record is not None
+    later = PoseRecord(2, 0.2, record.pose_3x4, dict(second, frame_index=2), record.relative_3x4)
+    with pytest.raises(RuntimeError), store.frame(sid, timeout_s=1.0) as txn:
+        txn.stage(b"bulk of a frame that fails")
+        raise RuntimeError("tracking failed")
+    assert store.state(sid) == before and store.last(sid).frame_index == 1  # type: ignore[union-attr]
+    with store.frame(sid, timeout_s=1.0) as txn:
+        txn.stage(b"bulk+")
+        assert store.state(sid) == before  # invisible until the commit
+        txn.commit(later, b"rest", 60, staged=True)
+    assert store.state(sid) == b"bulk+rest" and store.last(sid).frame_index == 2  # type: ignore[union-attr]
+    if isinstance(store, RedisStore):
+        keys = [f"dfvo:{sid}:{k}".encode() for k in ("meta", "state", "traj")]
+        assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys
+        lost = PoseRecord(3, 0.3, record.pose_3x4, dict(second, frame_index=3), record.relative_3x4)
+        with store.frame(sid, timeout_s=1.0) as txn:
+            txn.stage(b"bulk of a frame whose lock expired")
+            store.r.set(f"dfvo:{sid}:lock", "someone-else")
+            with pytest.raises(LockLostError):
+                txn.commit(lost, b"rest", 60, staged=True)
+        store.r.delete(f"dfvo:{sid}:lock")
+        assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys and store.state(sid) == b"bulk+rest"
+
+
 def test_session_limit(store: SessionStore) -> None:
     with client_for(store, max_sessions=1) as c:
         assert c.post("/sessions", json={"camera": CAMERA}).status_code == 201

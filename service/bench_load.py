@@ -19,6 +19,7 @@ import statistics
 import tempfile
 import threading
 import time
+from collections import deque
 from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
@@ -94,14 +95,16 @@ def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], came
         # warm-up: one frame per stream (first runs allocate)
         for s in range(streams):
             pool.infer(f"s{s}", prepared[1], prepared[0].image_work, timeout_s=300)
+        # kept full, as the service's clients keep it (two frames in flight per stream, no barrier
+        # between rounds: a round's slowest frame would leave workers idle)
         start = time.perf_counter()
-        futures: list[Future[Any]] = []
-        for k in range(1, frames_per_stream + 1):
-            for s in range(streams):  # each stream has one frame in flight at a time, like a client
-                futures.append(pool.submit(f"s{s}", prepared[k], prepared[k - 1].image_work))
-            for f in futures:
-                f.result(timeout=300)
-            futures.clear()
+        jobs = deque((f"s{s}", k) for k in range(1, frames_per_stream + 1) for s in range(streams))
+        in_flight: deque[Future[Any]] = deque()
+        while jobs or in_flight:
+            while jobs and len(in_flight) < 2 * streams:
+                stream, k = jobs.popleft()
+                in_flight.append(pool.submit(stream, prepared[k], prepared[k - 1].image_work))
+            in_flight.popleft().result(timeout=300)
         return streams * frames_per_stream / (time.perf_counter() - start)
     finally:
         pool.close()

@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field, replace
@@ -110,8 +110,10 @@ def _held(lock: AbstractContextManager[T]) -> Iterator[T]:
 
 
 class SessionManager:
-    def __init__(self, store: SessionStore, settings: Settings, metrics: ServiceMetrics | None = None) -> None:
+    def __init__(self, store: SessionStore, settings: Settings, metrics: ServiceMetrics | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
         self.store = store
+        self._clock = clock  # seconds, for rate limits and idle sessions
         self.settings = settings
         self.metrics = metrics or ServiceMetrics()
         self._pipelines: dict[str, VisualOdometry] = {}
@@ -131,7 +133,7 @@ class SessionManager:
         # session → when this process last used it: what a session left to expire in the store
         # (never deleted) still holds here is dropped once it has been idle for the TTL
         self._used: dict[str, float] = {}
-        self._next_sweep = time.monotonic()
+        self._next_sweep = clock()
         self._rate_lock = threading.Lock()
         self._model_dir = Path(settings.model_dir) if settings.model_dir else None
 
@@ -269,7 +271,7 @@ class SessionManager:
         """Mark a session used; at most once a minute, drop the sessions idle here for the TTL (their
         keys in the store have expired by then unless another replica kept them alive: those are
         rebuilt from the store on their next frame)."""
-        now = time.monotonic()
+        now = self._clock()
         self._used[session_id] = now
         if now < self._next_sweep:
             return
@@ -348,7 +350,7 @@ class SessionManager:
         rate = self.settings.max_fps
         if rate is None:
             return
-        now = time.monotonic()
+        now = self._clock()
         with self._rate_lock:
             tokens, last = self._buckets.get(session_id, (2.0 * rate, now))
             tokens = min(2.0 * rate, tokens + (now - last) * rate)

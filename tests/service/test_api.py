@@ -263,6 +263,28 @@ def test_staged_checkpoint_becomes_the_state_only_with_its_commit(
         assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys and store.state(sid) == b"bulk+rest"
 
 
+def test_sessions_left_to_expire_are_dropped_from_the_process(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+    """What a process keeps of a session never deleted goes once it has been idle for the TTL; the
+    session itself (still in the store) carries on from the store."""
+    from service.schemas import SessionCreate
+    from service.sessions import FrameUpload, SessionManager
+
+    now = [1000.0]
+    manager = SessionManager(MemoryStore(), Settings(session_ttl_s=10), clock=lambda: now[0])
+    request = SessionCreate.model_validate({"camera": CAMERA})
+    sid = manager.create(request)
+    first = manager.process(sid, FrameUpload(0, None, stereo_frames[0][0]))
+    caches = (manager._pipelines, manager._states, manager._requests, manager._used)
+    assert all(sid in c for c in caches)
+    now[0] += 30.0  # idle for longer than the TTL
+    assert all(sid in c for c in caches)  # swept at most once a minute
+    now[0] += 31.0
+    other = manager.create(request)  # any use of the manager sweeps
+    assert not any(sid in c for c in caches) and other in manager._pipelines
+    second = manager.process(sid, FrameUpload(1, None, stereo_frames[1][0]))
+    assert second.frame_index == 1 and first.frame_index == 0 and not second.replayed
+
+
 def test_session_limit(store: SessionStore) -> None:
     with client_for(store, max_sessions=1) as c:
         assert c.post("/sessions", json={"camera": CAMERA}).status_code == 201

@@ -112,6 +112,42 @@ def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_
     assert len(traj) == 10 and all(np.allclose(x.T_w_c, y.T_w_c) for x, y in zip(traj, ref, strict=True))
 
 
+def test_client_posts_frames_on_one_connection_across_a_service_restart(demo: list[StreamMessage]) -> None:
+    """POST through the client gives the WebSocket's poses; an error answer is a ServiceResponseError;
+    the same client goes on after the service was killed and restarted (its connection died)."""
+    from service.client import ServiceResponseError
+    from tests.service.test_api import redis_store
+
+    redis_store()  # skips without a Redis server; flushes db 15
+    url = "redis://127.0.0.1:6379/15"
+    port = _free_port()
+    client = DfvoClient(f"http://127.0.0.1:{port}")
+    proc = start_service(port, url)
+    try:
+        over_ws = list(client.stream(client.create_session(BODY), demo))
+        sid = client.create_session(BODY)
+        posted = [client.post_frame(sid, m) for m in demo[:5]]
+        with pytest.raises(ServiceResponseError) as err:
+            client.post_frame(sid, StreamMessage(5, None, b"not an image", demo[5].right))
+        assert err.value.status == 422 and err.value.body["error"] == "invalid_frame"
+        assert client.post_frame(sid, demo[4])["replayed"]
+        mono = client.create_session({"camera": BODY["camera"]})  # one image: a raw PNG body
+        assert client.post_frame(mono, StreamMessage(0, None, demo[0].image))["frame_index"] == 0
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    proc = start_service(port, url)
+    try:
+        posted += [client.post_frame(sid, m) for m in demo[5:]]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        client.close()
+    assert [p["frame_index"] for p in posted] == list(range(10))
+    for a, b in zip(over_ws, posted, strict=True):
+        assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)
+
+
 def test_inference_workers_with_lookahead_give_the_same_trajectory(demo: list[StreamMessage]) -> None:
     requests: list[int] = []
 

@@ -68,9 +68,10 @@ class FrameUpload:
 
 
 _DECODER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-decode")
-# stages a frame's checkpoint while it is tracked (not the decoder threads: a frame read ahead may be
-# decoding there)
-_ENCODER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dfvo-encode")
+# stages a frame's checkpoint while it is tracked and commits it while the answer is built (not the
+# decoder threads: a frame read ahead may be decoding there); two, so that one session's staging does
+# not hold up another's commit
+_STORE_WRITES = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-store")
 
 
 def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -> NDArray[Any]:
@@ -397,7 +398,7 @@ class SessionManager:
                 # the checkpoint's bulk (this frame's image and depth) goes to the store while the
                 # geometry runs: the commit after it carries a few hundred bytes
                 bulk = measured.checkpoint_arrays()
-                staging = _ENCODER.submit(lambda: txn.stage(encode_arrays({}, bulk)))
+                staging = _STORE_WRITES.submit(lambda: txn.stage(encode_arrays({}, bulk)))
                 try:
                     state, result = vo.track(state, measured, frame.translation_norm_m)
                 finally:
@@ -411,7 +412,7 @@ class SessionManager:
             ttl = self.settings.session_ttl_s
             # the commit's round trip runs while the answer is built (~0.5 ms each)
             checkpoint, after_staged = (rest, True) if rest is not None else (state.to_bytes(), False)
-            committing = _ENCODER.submit(self._call, txn.commit, record, checkpoint, ttl, after_staged)
+            committing = _STORE_WRITES.submit(self._call, txn.commit, record, checkpoint, ttl, after_staged)
             public = result_to_public(session_id, result)
             # the service's own stages beside the tracker's; service_pipeline is the wall time of the
             # pipeline, what `dfvo run` spends on the frame

@@ -12,7 +12,9 @@ Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-pro
   rest: the resumed trajectory against the uninterrupted one;
 * throughput of one WebSocket stream with two frames in flight (with ``DFVO_WORKERS`` > 0 the next
   frame's inference overlaps the current frame's geometry);
-* memory: the service's resident set, and per session the Redis bytes of the state and per frame.
+* memory: the service's resident set, and per session the Redis bytes of the state and per frame;
+* the decode floor: one frame's first image decoded on one thread here, as the service decodes it (the
+  pipeline cannot start before it, so no service design takes that much off the overhead).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from service.datasets import open_sequence
 from service.protocol import StreamMessage
 from service.runner import DepthKind, FlowKind, build_odometry
 from service.schemas import CameraIn
+from service.sessions import decode_image
 
 __all__ = ["bench_redis_and_port", "bench_service", "start_service"]
 
@@ -108,6 +111,16 @@ def _as_jpeg(frames: list[Frame]) -> tuple[list[Frame], list[tuple[bytes, bytes 
     return seen, sent
 
 
+def _decode_floor_ms(images: list[bytes]) -> float:
+    """p50 over the frames of decoding one image on one thread, what the service does with it."""
+    times = []
+    for data in images:
+        start = time.perf_counter()
+        decode_image(data, "image", 1 << 30)
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
 def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> dict[str, Any]:
     """``encoding``: ``png`` sends the dataset's own files as they are; ``jpeg`` re-encodes them."""
     seq = open_sequence(source)
@@ -145,7 +158,8 @@ def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> d
     report: dict[str, Any] = {"source": source, "encoding": encoding, "frames": len(frames),
                               "bytes_per_frame": statistics.median(len(a) + len(b or b"") for a, b in sent),
                               "store": "redis" if redis_url else "memory",
-                              "pipeline_ms_p50": statistics.median(pipeline_ms[1:])}  # fmt: skip
+                              "pipeline_ms_p50": statistics.median(pipeline_ms[1:]),
+                              "decode_floor_ms_p50": _decode_floor_ms([left for left, _ in sent])}  # fmt: skip
     proc = start_service(port, redis_url)
     try:
         with DfvoClient(url) as c:

@@ -361,7 +361,7 @@ class SessionManager:
             self._buckets[session_id] = (tokens - 1.0, now)
 
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
-        decoding = self._decode_async(upload)  # those receive started, else all now
+        upload = self.receive(upload)  # decoding: what the route started, the rest now
         request, _ = self.request_of(session_id, owner)
         self._touch(session_id)
         self._admit(session_id)
@@ -376,7 +376,7 @@ class SessionManager:
                 return FramePublic.model_validate({**seen.result, "replayed": True})
             vo = self._pipeline(session_id, request)
             t_decode = time.perf_counter()
-            frame = self._frame(request, upload, decoding)
+            frame = self._frame(request, upload)
             t_state = time.perf_counter()
             cached = self._states.get(session_id)
             if (
@@ -518,9 +518,9 @@ class SessionManager:
         return {part: started[part] if part in started else self.decode(part, data)
                 for part, data in parts.items() if data is not None}  # fmt: skip
 
-    def _frame(self, request: SessionCreate, upload: FrameUpload, decoding: Decoding | None = None) -> Frame:
+    def _frame(self, request: SessionCreate, upload: FrameUpload) -> Frame:
         # the decodes run in parallel (OpenCV releases the GIL): PNG inflate is most of the decode time
-        decoding = self._decode_async(upload) if decoding is None else decoding
+        decoding = self._decode_async(upload)  # the decodes already started, the others now
         right = None
         depth = None
         if request.depth is DepthMode.STEREO:

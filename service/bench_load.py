@@ -4,8 +4,10 @@
    as there will be sessions, kept full; frames per second is the inference-bound throughput, measured
    before and after (2) and averaged (the machine's speed drifts).
 2. The service (``dfvo serve`` with ``DFVO_WORKERS`` set, Redis when one answers): ``sessions``
-   WebSocket clients stream the same frames at once; frames per second over all sessions, and that
-   as a fraction of (1).
+   WebSocket clients stream the same frames at once; frames per second over all sessions from the
+   moment every session's first frame is answered (a session's start, depth only, is left out as the
+   pool's warm-up is), and that as a fraction of (1). Where the cores went: CPU per frame of the
+   service process and of its workers, against the pool's workers alone.
 3. Memory during (2), sampled: the resident set of the service and its worker processes together,
    the service process's growth per session, and Redis bytes per session (state) and per frame.
 
@@ -15,6 +17,7 @@ Without a model set the DF-VO architectures with random weights are exported at 
 
 from __future__ import annotations
 
+import os
 import statistics
 import tempfile
 import threading
@@ -55,6 +58,15 @@ def _tree_rss_mb(pid: int) -> float:
     return sum(_rss_mb(p) for p in {pid, *_descendants(pid)})
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) a process has used."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _rss_mb(pid: int) -> float:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -81,7 +93,8 @@ def _random_dfvo_set(folder: Path) -> Path:
 
 
 def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], camera: Any, workers: int,
-                     streams: int, frames_per_stream: int) -> float:  # fmt: skip
+                     streams: int, frames_per_stream: int) -> tuple[float, float]:  # fmt: skip
+    """(frames per second, the workers' CPU ms per frame)."""
     from dfvo_core.frames import FramePreparer
     from models.pool import InferencePool, SourceSpec
 
@@ -97,6 +110,7 @@ def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], came
             pool.infer(f"s{s}", prepared[1], prepared[0].image_work, timeout_s=300)
         # kept full, as the service's clients keep it (two frames in flight per stream, no barrier
         # between rounds: a round's slowest frame would leave workers idle)
+        cpu_before = sum(_cpu_s(p) for p in pool.worker_pids)
         start = time.perf_counter()
         jobs = deque((f"s{s}", k) for k in range(1, frames_per_stream + 1) for s in range(streams))
         in_flight: deque[Future[Any]] = deque()
@@ -105,7 +119,9 @@ def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], came
                 stream, k = jobs.popleft()
                 in_flight.append(pool.submit(stream, prepared[k], prepared[k - 1].image_work))
             in_flight.popleft().result(timeout=300)
-        return streams * frames_per_stream / (time.perf_counter() - start)
+        elapsed = time.perf_counter() - start
+        cpu_ms = 1e3 * (sum(_cpu_s(p) for p in pool.worker_pids) - cpu_before) / (streams * frames_per_stream)
+        return streams * frames_per_stream / elapsed, cpu_ms
     finally:
         pool.close()
 
@@ -140,7 +156,7 @@ def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2
             model_dir = _random_dfvo_set(Path(tmp))
         report: dict[str, Any] = {"source": source, "sessions": sessions, "frames_per_session": frames,
                                   "workers": workers, "model_set": model_set}  # fmt: skip
-        def pool_fps() -> float:
+        def pool_fps() -> tuple[float, float]:
             return _pool_throughput(model_dir, model_set, seq_frames, seq.camera, workers, sessions, frames)
 
         # the pool alone before and after the service run: this machine's speed drifts by tens of
@@ -148,8 +164,9 @@ def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2
         before = pool_fps()
         report |= _service_load(model_dir, model_set, seq, messages, sessions, workers)
         after = pool_fps()
-    report["pool_fps_before_after"] = [before, after]
-    report["pool_fps"] = (before + after) / 2
+    report["pool_fps_before_after"] = [before[0], after[0]]
+    report["pool_workers_cpu_ms_per_frame"] = (before[1] + after[1]) / 2
+    report["pool_fps"] = (before[0] + after[0]) / 2
     report["service_fraction_of_pool"] = report["service_fps"] / report["pool_fps"]
     return report
 
@@ -184,22 +201,35 @@ def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[Stre
         sampler.start()
         errors: list[str] = []
         counts = [0] * sessions
+        # a session's first frame is a start-up cost (depth only, no flow), as the pool's warm-up is:
+        # every session's first frame is answered before the clock starts
+        started = threading.Barrier(sessions + 1, timeout=600)
+        first_s = [0.0] * sessions
 
         def run(i: int) -> None:
             with DfvoClient(url) as client:
-                for answer in client.stream(ids[i], messages, window=2):
+                t0 = time.perf_counter()
+                first = list(client.stream(ids[i], messages[:1]))
+                first_s[i] = time.perf_counter() - t0
+                errors.extend(str(a) for a in first if "error" in a)
+                started.wait()
+                for answer in client.stream(ids[i], messages[1:], window=2):
                     if "error" in answer:
                         errors.append(str(answer))
                     else:
                         counts[i] += 1
 
         threads = [threading.Thread(target=run, args=(i,)) for i in range(sessions)]
-        start = time.perf_counter()
         for t in threads:
             t.start()
+        started.wait()
+        workers_pids = _descendants(proc.pid)
+        cpu_before = _cpu_s(proc.pid), sum(_cpu_s(p) for p in workers_pids)
+        start = time.perf_counter()
         for t in threads:
             t.join()
         elapsed = time.perf_counter() - start
+        cpu_after = _cpu_s(proc.pid), sum(_cpu_s(p) for p in workers_pids)
         main_after = _rss_mb(proc.pid)
         with DfvoClient(url) as c:
             out["cached_mb_per_session"] = float(
@@ -207,9 +237,16 @@ def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[Stre
             )
         stop.set()
         sampler.join()
-        # the first frame of a session needs no flow: count the timed frames after it
-        out["service_fps"] = sum(max(n - 1, 0) for n in counts) / elapsed
+        out["service_fps"] = sum(counts) / elapsed
         out["frames_answered"] = sum(counts)
+        out["first_frame_s_p50"] = statistics.median(first_s)  # four at once: depth of each
+        # where the two cores went: the service process (routes, decode, geometry, store) against
+        # the inference workers, per answered frame
+        out["service_process_cpu_ms_per_frame"] = 1e3 * (cpu_after[0] - cpu_before[0]) / max(sum(counts), 1)
+        out["workers_cpu_ms_per_frame"] = 1e3 * (cpu_after[1] - cpu_before[1]) / max(sum(counts), 1)
+        out["cpu_utilisation"] = (cpu_after[0] - cpu_before[0] + cpu_after[1] - cpu_before[1]) / (
+            elapsed * (os.cpu_count() or 1)
+        )
         out["errors"] = errors[:5]
         out["rss_peak_mb_service_and_workers"] = max(samples) if samples else None
         out["rss_median_mb_service_and_workers"] = statistics.median(samples) if samples else None

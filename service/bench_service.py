@@ -193,6 +193,7 @@ def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> d
                     "overhead_ms_p50": statistics.median(overhead),
                     "latency_minus_offline_pipeline_ms_p50": statistics.median(vs_offline),
                     # where the overhead goes, measured inside the service
+                    "service_admit_ms_p50": statistics.median(a["timings_ms"]["service_admit"] for a in answers[1:]),
                     "service_decode_ms_p50": statistics.median(a["timings_ms"]["service_decode"] for a in answers[1:]),
                     "service_state_load_ms_p50": statistics.median(
                         a["timings_ms"]["service_state_load"] for a in answers[1:]

@@ -44,7 +44,7 @@ from service.runner import DIS_PRESETS, FlowKind
 from service.schemas import DepthMode, FlowMode, FramePublic, SessionCreate, result_to_public
 from service.settings import Settings
 from service.store import PoseRecord, SessionStore, StoreUnavailableError
-from service.store.base import FrameTxn, LockLostError
+from service.store.base import FrameTxn, LockLostError, SessionMissingError
 
 __all__ = ["FrameUpload", "SessionManager", "decode_image"]
 
@@ -68,9 +68,8 @@ class FrameUpload:
 
 
 _DECODER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-decode")
-# stages a frame's checkpoint while it is tracked and commits it while the answer is built (not the
-# decoder threads: a frame read ahead may be decoding there); two, so that one session's staging does
-# not hold up another's commit
+# stages a frame's checkpoint while it is tracked (not the decoder threads: a frame read ahead may be
+# decoding there); two, so that one session's staging does not hold up another's
 _STORE_WRITES = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dfvo-store")
 
 
@@ -104,6 +103,8 @@ def _held(lock: AbstractContextManager[T]) -> Iterator[T]:
         raise SessionBusy(str(exc)) from exc
     except StoreUnavailableError as exc:
         raise StoreUnavailable(str(exc)) from exc
+    except SessionMissingError as exc:
+        raise SessionNotFound(f"no session {exc} (never created, deleted or expired)") from exc
     try:
         yield value
     finally:
@@ -155,13 +156,16 @@ class SessionManager:
     def request_of(self, session_id: str, owner: str | None = None) -> tuple[SessionCreate, dict[str, Any]]:
         """The session's options; another key's session is reported as unknown (no existence leak)."""
         meta = self._call(self.store.meta, session_id)
+        return self._request(session_id, meta, owner), meta
+
+    def _request(self, session_id: str, meta: dict[str, Any] | None, owner: str | None) -> SessionCreate:
         if meta is None or (meta.get("owner") is not None and meta.get("owner") != owner):
             raise SessionNotFound(f"no session {session_id} (never created, deleted or expired)")
         cached = self._requests.get(session_id)
         if cached is None or cached[0] != meta["request"]:  # the store stays the truth
             cached = (meta["request"], SessionCreate.model_validate(meta["request"]))
             self._requests[session_id] = cached
-        return cached[1], meta
+        return cached[1]
 
     def _build(self, session_id: str, request: SessionCreate) -> VisualOdometry:
         cam = request.camera
@@ -314,8 +318,8 @@ class SessionManager:
         return _held(self.store.lock(session_id, self.settings.lock_timeout_s))
 
     def _frame_txn(self, session_id: str) -> AbstractContextManager[FrameTxn]:
-        """The session's lock for one frame, with its newest record (one round trip to Redis); the
-        commit releases it, else leaving does."""
+        """The session's lock for one frame, with its metadata and newest record (one round trip to
+        Redis; an unknown session is 404 at once); the commit releases it, else leaving does."""
         return _held(self.store.frame(session_id, self.settings.lock_timeout_s))
 
     # -- frames
@@ -362,10 +366,10 @@ class SessionManager:
 
     def _process(self, session_id: str, upload: FrameUpload, owner: str | None) -> FramePublic:
         upload = self.receive(upload)  # decoding: what the route started, the rest now
-        request, _ = self.request_of(session_id, owner)
-        self._touch(session_id)
-        self._admit(session_id)
         with self._frame_txn(session_id) as txn:
+            request = self._request(session_id, txn.meta, owner)
+            self._touch(session_id)
+            self._admit(session_id)
             last = txn.last
             if last is not None and upload.frame_index <= last.frame_index:
                 seen = self._call(self.store.find, session_id, upload.frame_index)
@@ -410,19 +414,25 @@ class SessionManager:
             t_commit = time.perf_counter()
             rest = state.rest_bytes(bulk) if staged else None  # a failed stage: the whole state now
             ttl = self.settings.session_ttl_s
-            # the commit's round trip runs while the answer is built (~0.5 ms each)
-            checkpoint, after_staged = (rest, True) if rest is not None else (state.to_bytes(), False)
-            committing = _STORE_WRITES.submit(self._call, txn.commit, record, checkpoint, ttl, after_staged)
-            public = result_to_public(session_id, result)
+            # the commit's round trip runs while the answer is built (~0.5 ms each), in this thread
+            pending = self._call(txn.send_commit, record, rest, ttl) if rest is not None else None
+            try:
+                public = result_to_public(session_id, result)
+            finally:
+                try:
+                    if pending is not None:
+                        self._call(pending.wait)
+                    else:
+                        self._call(txn.commit, record, state.to_bytes(), ttl)
+                except LockLostError as exc:
+                    raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
             # the service's own stages beside the tracker's; service_pipeline is the wall time of the
-            # pipeline, what `dfvo run` spends on the frame
+            # pipeline, what `dfvo run` spends on the frame; service_admit: arrival → the lock held with
+            # the session's options and newest pose (the hop to this thread, the lock's round trip)
+            public.timings_ms["service_admit"] = 1e3 * (t_decode - upload.received_at)
             public.timings_ms["service_decode"] = 1e3 * (t_state - t_decode)
             public.timings_ms["service_state_load"] = 1e3 * (t_track - t_state)
             public.timings_ms["service_pipeline"] = 1e3 * (t_done - t_track)
-            try:
-                committing.result()
-            except LockLostError as exc:
-                raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
             self._states[session_id] = state
             if state.image_ref_work is not None:
                 self._advance_prepared(session_id, result.frame_index, state.image_ref_work)

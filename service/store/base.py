@@ -13,11 +13,23 @@ import numpy as np
 
 from dfvo_core.types import FrameResult, ScaleSource, TrackingMethod, TrackingState
 
-__all__ = ["FrameTxn", "LockLostError", "PoseRecord", "SessionStore", "StoreUnavailableError"]
+__all__ = [
+    "FrameTxn",
+    "LockLostError",
+    "PendingCommit",
+    "PoseRecord",
+    "SessionMissingError",
+    "SessionStore",
+    "StoreUnavailableError",
+]
 
 
 class StoreUnavailableError(RuntimeError):
     """The store cannot be reached; nothing was acknowledged."""
+
+
+class SessionMissingError(LookupError):
+    """The session has no metadata (never created, deleted or expired)."""
 
 
 class LockLostError(RuntimeError):
@@ -127,7 +139,8 @@ _SOURCES = [str(s) for s in ScaleSource]
 class FrameTxn(Protocol):
     """One frame of one session, under the session's lock (see :meth:`SessionStore.frame`).
 
-    ``last`` is the newest trajectory record when the lock was taken (read in the same round trip);
+    ``meta`` is the session's metadata and ``last`` its newest trajectory record when the lock was
+    taken (read in the same round trip);
     ``commit`` stores the frame's pose and the state after it and releases the lock, in one step and
     only while the lock is still this holder's (else :class:`LockLostError`, nothing written): a
     client is answered only after both are durable, so nothing acknowledged is lost.
@@ -138,10 +151,22 @@ class FrameTxn(Protocol):
     path. Leaving without a commit drops what was staged.
     """
 
+    meta: dict[str, Any]
     last: PoseRecord | None
 
     def stage(self, bulk: bytes) -> None: ...
     def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None: ...
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> PendingCommit:
+        """The staged commit (``commit(record, rest, ttl_s, staged=True)``) sent now and finished by
+        :meth:`PendingCommit.wait`: its round trip runs while the caller goes on in the same thread
+        (building the answer), with no second thread to hand the work to. ``wait`` must be called."""
+        ...
+
+
+class PendingCommit(Protocol):
+    def wait(self) -> None:
+        """Until the commit is durable; :class:`LockLostError` when it was refused (nothing written)."""
+        ...
 
 
 class SessionStore(Protocol):
@@ -161,7 +186,8 @@ class SessionStore(Protocol):
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]: ...
     def frame(self, session_id: str, timeout_s: float) -> AbstractContextManager[FrameTxn]:
         """The session's lock for one frame (``TimeoutError`` when another holder keeps it past
-        ``timeout_s``); leaving without a commit releases it."""
+        ``timeout_s``, :class:`SessionMissingError` at once when the session has no metadata);
+        leaving without a commit releases it."""
         ...
 
     def ping(self) -> bool: ...

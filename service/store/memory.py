@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
-from service.store.base import PoseRecord
+from service.store.base import PoseRecord, SessionMissingError
 
 __all__ = ["MemoryStore"]
 
@@ -82,16 +82,21 @@ class MemoryStore:
 
     @contextmanager
     def frame(self, session_id: str, timeout_s: float) -> Iterator[_MemoryFrame]:
+        if self.meta(session_id) is None:
+            raise SessionMissingError(session_id)
         with self.lock(session_id, timeout_s):
-            yield _MemoryFrame(self, session_id)
+            meta = self.meta(session_id)  # deleted while waiting for the lock
+            if meta is None:
+                raise SessionMissingError(session_id)
+            yield _MemoryFrame(self, session_id, meta)
 
     def ping(self) -> bool:
         return True
 
 
 class _MemoryFrame:
-    def __init__(self, store: MemoryStore, session_id: str) -> None:
-        self.store, self.session_id = store, session_id
+    def __init__(self, store: MemoryStore, session_id: str, meta: dict[str, Any]) -> None:
+        self.store, self.session_id, self.meta = store, session_id, meta
         self.last = store.last(session_id)
         self._bulk: bytes | None = None
 
@@ -104,6 +109,15 @@ class _MemoryFrame:
                 raise ValueError("commit(staged=True) needs a stage() first")
             state = self._bulk + state
         self.store._commit(self.session_id, record, state, ttl_s)
+
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _Done:
+        self.commit(record, rest, ttl_s, staged=True)
+        return _Done()
+
+
+class _Done:
+    def wait(self) -> None:
+        return None
 
 
 class _Held:

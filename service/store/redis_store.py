@@ -24,7 +24,7 @@ from typing import Any
 
 import redis
 
-from service.store.base import LockLostError, PoseRecord, StoreUnavailableError
+from service.store.base import LockLostError, PoseRecord, SessionMissingError, StoreUnavailableError
 
 __all__ = ["RedisStore"]
 
@@ -119,16 +119,24 @@ class RedisStore:
         expiry_ms = int(1000 * max(60.0, 2 * timeout_s))  # a holder that dies frees the session after this
         deadline = time.monotonic() + timeout_s
         while True:
+            # one round trip: the lock, then (read under it when taken) the metadata and newest record
             pipe = self.r.pipeline(transaction=False)
             pipe.set(lock, token, nx=True, px=expiry_ms)
-            pipe.xrevrange(_k(session_id, "traj"), count=1)  # runs after the SET: read under the lock if taken
-            taken, entries = self._call(pipe.execute)
+            pipe.get(_k(session_id, "meta"))
+            pipe.xrevrange(_k(session_id, "traj"), count=1)
+            taken, raw_meta, entries = self._call(pipe.execute)
+            if raw_meta is None:
+                if taken:  # a session that does not exist holds nothing
+                    with contextlib.suppress(redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
+                        self._release(keys=[lock, _k(session_id, f"state:{token}")], args=[token])
+                raise SessionMissingError(session_id)
             if taken:
                 break
             if time.monotonic() > deadline:
                 raise TimeoutError("the session is busy with another frame (another replica holds it)")
             time.sleep(_RETRY_S)
-        txn = _RedisFrame(self, session_id, token, self._newest(session_id, entries), expiry_ms)
+        meta = dict(json.loads(raw_meta))
+        txn = _RedisFrame(self, session_id, token, meta, self._newest(session_id, entries), expiry_ms)
         try:
             yield txn
         finally:
@@ -175,9 +183,9 @@ class RedisStore:
 
 
 class _RedisFrame:
-    def __init__(self, store: RedisStore, session_id: str, token: str, last: PoseRecord | None,
-                 expiry_ms: int) -> None:  # fmt: skip
-        self.store, self.session_id, self.token, self.last = store, session_id, token, last
+    def __init__(self, store: RedisStore, session_id: str, token: str, meta: dict[str, Any],
+                 last: PoseRecord | None, expiry_ms: int) -> None:  # fmt: skip
+        self.store, self.session_id, self.token, self.meta, self.last = store, session_id, token, meta, last
         self.staged_key = _k(session_id, f"state:{token}")
         self.expiry_ms = expiry_ms
         self.committed = False
@@ -204,11 +212,49 @@ class _RedisFrame:
                 if attempt:
                     raise
                 self.store._call(self.store.r.script_load, _COMMIT)
+        self._check(done)
+
+    def _check(self, done: int) -> None:
         if done == -1:
             raise LockLostError(f"the staged checkpoint of session {self.session_id} is gone (Redis restarted?)")
         if not done:
             raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
         self.committed = True
+
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _PendingCommit:
+        if not rest:
+            raise ValueError("a staged commit needs the checkpoint's rest")
+        keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
+        pool = self.store.r.connection_pool
+        conn = pool.get_connection()
+        try:
+            self.store._call(conn.send_command, "EVALSHA", self.store._commit.sha, len(keys), *keys,
+                             self.token, record.to_compact(), ttl_s, rest)  # fmt: skip
+        except BaseException:
+            pool.release(conn)
+            raise
+        return _PendingCommit(self, conn, (record, rest, ttl_s))
+
+
+class _PendingCommit:
+    """A commit script sent on a connection taken from the pool, its reply not read yet."""
+
+    def __init__(self, txn: _RedisFrame, conn: Any, args: tuple[PoseRecord, bytes, int]) -> None:
+        self.txn, self.conn, self.args = txn, conn, args
+
+    def wait(self) -> None:
+        store = self.txn.store
+        try:
+            done = store._call(self.conn.read_response)
+        except redis.exceptions.NoScriptError:  # a restarted Redis forgot the script: nothing ran
+            store.r.connection_pool.release(self.conn)
+            self.txn.commit(*self.args, staged=True)  # loads it and commits
+            return
+        except BaseException:
+            store.r.connection_pool.release(self.conn)
+            raise
+        store.r.connection_pool.release(self.conn)
+        self.txn._check(done)
 
 
 class _RedisLock:

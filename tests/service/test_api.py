@@ -248,19 +248,55 @@ def test_staged_checkpoint_becomes_the_state_only_with_its_commit(
     with store.frame(sid, timeout_s=1.0) as txn:
         txn.stage(b"bulk+")
         assert store.state(sid) == before  # invisible until the commit
-        txn.commit(later, b"rest", 60, staged=True)
+        pending = txn.send_commit(later, b"rest", 60)  # sent; the caller goes on, then waits
+        pending.wait()
     assert store.state(sid) == b"bulk+rest" and store.last(sid).frame_index == 2  # type: ignore[union-attr]
     if isinstance(store, RedisStore):
         keys = [f"dfvo:{sid}:{k}".encode() for k in ("meta", "state", "traj")]
         assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys
         lost = PoseRecord(3, 0.3, record.pose_3x4, dict(second, frame_index=3), record.relative_3x4)
+        for send in (True, False):
+            with store.frame(sid, timeout_s=1.0) as txn:
+                txn.stage(b"bulk of a frame whose lock expired")
+                store.r.set(f"dfvo:{sid}:lock", "someone-else")
+                with pytest.raises(LockLostError):
+                    txn.send_commit(lost, b"rest", 60).wait() if send else txn.commit(lost, b"rest", 60, staged=True)
+            store.r.delete(f"dfvo:{sid}:lock")
+            assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys and store.state(sid) == b"bulk+rest"
+        store.r.script_flush()  # a restarted Redis forgot the script: the sent commit loads it, commits
         with store.frame(sid, timeout_s=1.0) as txn:
-            txn.stage(b"bulk of a frame whose lock expired")
-            store.r.set(f"dfvo:{sid}:lock", "someone-else")
-            with pytest.raises(LockLostError):
-                txn.commit(lost, b"rest", 60, staged=True)
-        store.r.delete(f"dfvo:{sid}:lock")
-        assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys and store.state(sid) == b"bulk+rest"
+            txn.stage(b"bulk2+")
+            txn.send_commit(lost, b"rest", 60).wait()
+        assert store.state(sid) == b"bulk2+rest" and store.last(sid).frame_index == 3  # type: ignore[union-attr]
+        assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys
+        # every connection the commits took went back to the pool
+        assert not store.r.connection_pool._in_use_connections
+
+
+def test_frame_lock_reads_the_metadata_and_refuses_unknown_sessions(store: SessionStore) -> None:
+    """Taking a frame's lock reads the session's metadata in the same round trip; a session that was
+    never created or was deleted is refused at once (no wait for a lock) and holds nothing after."""
+    import time
+
+    from service.store.base import SessionMissingError
+    from service.store.redis_store import RedisStore
+
+    with client_for(store) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        with store.frame(sid, timeout_s=1.0) as txn:
+            assert txn.meta["request"]["camera"]["fx"] == CAMERA["fx"] and txn.last is None
+            start = time.monotonic()
+            with pytest.raises(SessionMissingError), store.frame("f" * 32, timeout_s=5.0):
+                pass
+            assert time.monotonic() - start < 1.0
+        assert c.delete(f"/sessions/{sid}").status_code == 204
+        with pytest.raises(SessionMissingError), store.frame(sid, timeout_s=5.0):
+            pass
+        r = c.post(f"/sessions/{sid}/frames", params={"frame_index": 0}, content=b"\x89PNG",
+                   headers={"content-type": "image/png"})  # fmt: skip
+        assert r.status_code == 404 and r.json()["error"] == "session_not_found"
+    if isinstance(store, RedisStore):
+        assert store.r.keys(f"dfvo:{sid}:*") == [] and store.r.keys(f"dfvo:{'f' * 32}:*") == []
 
 
 def test_sessions_left_to_expire_are_dropped_from_the_process(stereo_frames: list[tuple[bytes, bytes]]) -> None:

@@ -226,7 +226,7 @@ class _RedisFrame:
             raise ValueError("a staged commit needs the checkpoint's rest")
         keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
         pool = self.store.r.connection_pool
-        conn = pool.get_connection()
+        conn = self.store._call(pool.get_connection)  # connects when the pool has none: may fail
         try:
             self.store._call(conn.send_command, "EVALSHA", self.store._commit.sha, len(keys), *keys,
                              self.token, record.to_compact(), ttl_s, rest)  # fmt: skip

@@ -32,6 +32,11 @@ _PREFIX = "dfvo:"
 _INDEX = "dfvo:sessions"
 
 
+def _staged(session_id: str, token: str) -> str:
+    """The key a lock holder stages its checkpoint's bulk under."""
+    return _k(session_id, f"state:{token}")
+
+
 def _k(session_id: str, what: str) -> str:
     return f"{_PREFIX}{session_id}:{what}"
 
@@ -128,7 +133,7 @@ class RedisStore:
             if raw_meta is None:
                 if taken:  # a session that does not exist holds nothing
                     with contextlib.suppress(redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
-                        self._release(keys=[lock, _k(session_id, f"state:{token}")], args=[token])
+                        self._release(keys=[lock, _staged(session_id, token)], args=[token])
                 raise SessionMissingError(session_id)
             if taken:
                 break
@@ -186,7 +191,9 @@ class _RedisFrame:
     def __init__(self, store: RedisStore, session_id: str, token: str, meta: dict[str, Any],
                  last: PoseRecord | None, expiry_ms: int) -> None:  # fmt: skip
         self.store, self.session_id, self.token, self.meta, self.last = store, session_id, token, meta, last
-        self.staged_key = _k(session_id, f"state:{token}")
+        self.staged_key = _staged(session_id, token)
+        # the commit script's keys
+        self.keys = [_k(session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
         self.expiry_ms = expiry_ms
         self.committed = False
 
@@ -195,7 +202,6 @@ class _RedisFrame:
         self.store._call(self.store.r.set, self.staged_key, bulk, px=self.expiry_ms)
 
     def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
-        keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
         args: list[str | bytes | int] = [self.token, record.to_compact(), ttl_s, state if staged else b""]
         if staged and not state:
             raise ValueError("a staged commit needs the checkpoint's rest")
@@ -204,7 +210,7 @@ class _RedisFrame:
             pipe = self.store.r.pipeline(transaction=not staged)
             if not staged:
                 pipe.set(self.staged_key, state, ex=ttl_s)
-            pipe.evalsha(self.store._commit.sha, len(keys), *keys, *args)
+            pipe.evalsha(self.store._commit.sha, len(self.keys), *self.keys, *args)
             try:
                 done = self.store._call(pipe.execute)[-1]
                 break
@@ -224,11 +230,10 @@ class _RedisFrame:
     def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _PendingCommit:
         if not rest:
             raise ValueError("a staged commit needs the checkpoint's rest")
-        keys = [_k(self.session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
         pool = self.store.r.connection_pool
         conn = self.store._call(pool.get_connection)  # connects when the pool has none: may fail
         try:
-            self.store._call(conn.send_command, "EVALSHA", self.store._commit.sha, len(keys), *keys,
+            self.store._call(conn.send_command, "EVALSHA", self.store._commit.sha, len(self.keys), *self.keys,
                              self.token, record.to_compact(), ttl_s, rest)  # fmt: skip
         except BaseException:
             pool.release(conn)
@@ -247,14 +252,13 @@ class _PendingCommit:
         try:
             done = store._call(self.conn.read_response)
         except redis.exceptions.NoScriptError:  # a restarted Redis forgot the script: nothing ran
+            done = None
+        finally:
             store.r.connection_pool.release(self.conn)
+        if done is None:
             self.txn.commit(*self.args, staged=True)  # loads it and commits
-            return
-        except BaseException:
-            store.r.connection_pool.release(self.conn)
-            raise
-        store.r.connection_pool.release(self.conn)
-        self.txn._check(done)
+        else:
+            self.txn._check(done)
 
 
 class _RedisLock:

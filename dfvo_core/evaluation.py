@@ -164,7 +164,10 @@ def aligned_positions(gt: Poses, pred: Poses, alignment: Alignment) -> tuple[F64
 
 
 def evaluate_odometry(gt: Poses, pred: Poses, alignment: Alignment = Alignment.NONE) -> OdometryMetrics:
-    """Metrics of ``pred`` against ``gt`` (both keyed by frame index; every pred key must be in gt)."""
+    """Metrics of ``pred`` against ``gt`` (both keyed by frame index; every pred key must be in gt).
+
+    t_err/r_err follow the KITTI devkit (segments over all ground-truth frames, skipped where an end is not
+    estimated); ATE, RPE and the path length cover the estimated frames only."""
     if len(pred) < 2:
         raise InvalidInputError("the estimate needs at least two poses")
     missing = [k for k in pred if k not in gt]
@@ -185,7 +188,8 @@ def evaluate_odometry(gt: Poses, pred: Poses, alignment: Alignment = Alignment.N
         rel_err = _inv(_inv(gt[a]) @ gt[b]) @ (_inv(pred[a]) @ pred[b])
         trans.append(_translation_error(rel_err))
         rots.append(_rotation_error_rad(rel_err))
-    gk = sorted(gt)
+    # the ground-truth path over the estimated frames (a shorter estimate is not measured against all of it)
+    gk = sorted(pred)
     path = float(sum(np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in itertools.pairwise(gk)))
     return OdometryMetrics(
         t_err=t_err,

@@ -8,8 +8,11 @@ COPY pyproject.toml README.md ./
 COPY dfvo_core ./dfvo_core
 COPY service ./service
 COPY models ./models
-# the same steps as docker/start.sh on a development machine: a fresh virtual environment, then install
-RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir .
+# the steps docker/smoke.sh runs on a development machine (tests/test_docker_recipe.py): a fresh virtual
+# environment, then the package with the `fast` extra: OpenVINO runs the exact path at FP32 as in a
+# development install, so a container gives the same trajectories (ONNX Runtime's depth differs by ~1e-7,
+# which RANSAC amplifies), and the BF16 fast path where the CPU has it
+RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir '.[fast]'
 ENV PATH=/opt/venv/bin:$PATH \
     DFVO_SESSION_TTL_S=3600
 

@@ -16,7 +16,7 @@ from dfvo_core import DfvoConfig, DfvoError, FrameResult, ScaleSource
 from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions, evaluate_odometry
 from models.registry import UnknownModelSetError
 from service.datasets import Sequence
-from service.trajectory_io import PoseEntry, TrajectoryFormat, format_pose_line, read_trajectory
+from service.trajectory_io import TrajectoryFormat, format_pose_line, pairs_for_eval, read_trajectory
 
 if TYPE_CHECKING:
     from service.protocol import StreamMessage
@@ -25,11 +25,18 @@ if TYPE_CHECKING:
 __all__ = ["main"]
 
 
-def _floats(text: str) -> list[float]:
+def _intrinsics(text: str) -> list[float]:
+    """``--intrinsics``: fx,fy,cx,cy and up to five distortion values, all numbers."""
+    expected = "expected fx,fy,cx,cy[,k1,k2,p1,p2,k3] (4 to 9 comma-separated numbers)"
     try:
-        return [float(v) for v in text.replace(" ", "").split(",") if v]
+        values = [float(v) for v in text.replace(" ", "").split(",") if v]
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from exc
+        raise argparse.ArgumentTypeError(f"{expected}, got {text!r}") from exc
+    if not 4 <= len(values) <= 9:
+        raise argparse.ArgumentTypeError(f"{expected}, got {len(values)} in {text!r}")
+    if not (values[0] > 0 and values[1] > 0):
+        raise argparse.ArgumentTypeError(f"fx and fy must be positive, got {text!r}")
+    return values
 
 
 def _sizes(text: str) -> list[tuple[int, int]]:
@@ -176,29 +183,19 @@ def _track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     return 0
 
 
-def _pairs_for_eval(
-    gt_entries: list[PoseEntry], pred_entries: list[PoseEntry]
-) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
-    from service.datasets.tum import associate
-
-    if pred_entries[0].timestamp is not None and gt_entries[0].timestamp is not None:
-        idx = associate([float(e.timestamp or 0) for e in pred_entries], [float(e.timestamp or 0) for e in gt_entries])
-        matched = [(i, j) for i, j in enumerate(idx) if j is not None]
-        gt = {float(n): gt_entries[j].T_w_c for n, (_, j) in enumerate(matched)}
-        pred = {float(n): pred_entries[i].T_w_c for n, (i, _) in enumerate(matched)}
-        return gt, pred
-    return {e.key: e.T_w_c for e in gt_entries}, {e.key: e.T_w_c for e in pred_entries}
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
-    gt, pred = _pairs_for_eval(read_trajectory(args.gt), read_trajectory(args.pred))
+    pairs = pairs_for_eval(read_trajectory(args.gt), read_trajectory(args.pred), args.pred)
+    gt, pred = pairs.gt, pairs.pred
     align = Alignment(args.align)
     m = evaluate_odometry(gt, pred, align)
+    if pairs.warning:
+        print(f"dfvo eval: warning: {pairs.warning}", file=sys.stderr)
     if args.json:
         d = m.as_dict()
-        print(json.dumps({k: d[k] for k in ("t_err", "r_err", "ate", "rpe_m", "rpe_deg")}))
+        keys = ("t_err", "r_err", "ate", "rpe_m", "rpe_deg", "num_frames", "path_length_m")
+        print(json.dumps({k: d[k] for k in keys} | {"ground_truth_poses": len(gt), "paired": pairs.how}))
     else:
-        print(f"dfvo eval: {args.pred} against {args.gt}")
+        print(f"dfvo eval: {args.pred} against {args.gt}: {len(pred)} poses paired {pairs.how}")
         print(_format_metrics(m))
     if args.plot:
         from service.plots import plot_trajectory
@@ -261,17 +258,23 @@ def cmd_verify_reference(args: argparse.Namespace) -> int:
 
     report = verify_reference(Path(args.folder))
     if args.json:
-        print(json.dumps({"liteflownet": report["liteflownet"], "monodepth2": report["monodepth2"]}))
+        keys = ("liteflownet", "monodepth2", "passed", "bounds", "failures")
+        print(json.dumps({k: report[k] for k in keys}))
     else:
         print("dfvo models verify-reference: relative error (max |Δ| / max |reference|) of the outputs DF-VO uses")
         print(f"  liteflownet (flow level 1): {report['liteflownet']:.3e}")
         print(f"  monodepth2 (disparity, scale 0): {report['monodepth2']:.3e}")
         for net, errs in report["details"].items():
             print(f"  {net} all outputs: " + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
-        print("  (liteflownet: the PyTorch definitions, the reference's computation; _reuse_path: what the\n"
-              "   exported graphs compute, per-image terms reused; _float64: the definitions in float64, how\n"
-              "   far the stored float32 vectors are from exact at each level)")  # fmt: skip
-    return 0
+        for net, bounds in report["bounds"].items():
+            print(f"  {net} bounds (4 × noise floor): " + ", ".join(f"{k} {v:.1e}" for k, v in bounds.items()))
+        print("  (_reuse_path: what the exported graphs compute, per-image terms reused; _float64: the definitions\n"
+              "   in float64; a bound is 4 × (this CPU's float32 rounding + the float16 storage of monodepth2's\n"
+              "   BatchNorm statistics), measured per tensor, so it holds on any CPU and fails for a wrong network)")
+        for line in report["failures"]:
+            print(f"  FAILED {line}")
+        print("  passed" if report["passed"] else "  FAILED: the definitions do not reproduce the reference vectors")
+    return 0 if report["passed"] else 1
 
 
 def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
@@ -373,11 +376,12 @@ def cmd_stream(args: argparse.Namespace) -> int:
     from service.datasets import open_sequence
 
     seq = open_sequence(args.source, args.intrinsics)
-    results = _stream(seq, args)
-    return 0 if all("error" not in r for r in results) else 1
+    answers = _stream(seq, args)
+    _report_answers(seq, args, answers, f"dfvo stream {seq.name} (depth {args.depth}, flow {args.flow})")
+    return 0 if all("error" not in r for r in answers) else 1
 
 
-def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
+def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, Any]]:
     """Create a session for ``seq`` on the service at ``args.url``, stream every frame, write the poses."""
 
     from service.client import DfvoClient
@@ -399,7 +403,7 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
         body["depth_scale"] = seq.depth_scale
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    answers: list[dict[str, object]] = []
+    answers: list[dict[str, Any]] = []
     with DfvoClient(args.url, api_key=args.api_key) as client:
         sid = client.create_session(body)
         print(f"dfvo stream: {seq.kind} '{seq.name}' → {args.url} session {sid} ({args.transport}, depth {mode})",
@@ -421,8 +425,16 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, object]]:
                 T = np.array(r["pose"]["T_w_c"])
                 stamp = r["timestamp"] if r["timestamp"] is not None else float(r["frame_index"])
                 fh.write(format_pose_line(T, TrajectoryFormat(args.format), stamp) + "\n")
-        good = sum("error" not in r for r in answers)
-        print(f"  {good} poses → {out} (session {sid})")
+        good = [r for r in answers if "error" not in r]
+        if args.format == TrajectoryFormat.KITTI and len(good) < len(answers):
+            # line N of a KITTI file is frame N: with frames missing only the indexed form pairs right
+            with out.open("w") as fh:
+                for r in good:
+                    T = np.array(r["pose"]["T_w_c"])
+                    fh.write(format_pose_line(T, TrajectoryFormat.KITTI_INDEXED, None, int(r["frame_index"])) + "\n")
+            print(f"  warning: {len(answers) - len(good)} frames failed, so {out} is written as kitti-indexed "
+                  "(frame index, then the 12 numbers: dfvo eval pairs it by index)", file=sys.stderr)  # fmt: skip
+        print(f"  {len(good)} poses → {out} (session {sid})")
     return answers
 
 
@@ -546,29 +558,47 @@ def cmd_demo(args: argparse.Namespace) -> int:
     args.out = str(root / "trajectory.txt")
     if args.offline:
         return _track_and_report(seq, args)
-    from service.plots import plot_trajectory
-    from service.runner import evaluate_against
 
     with local_service() as (url, store):
         print(f"  service up at {url} (store: {store}); streaming over the WebSocket", file=sys.stderr)
         args.url, args.transport, args.api_key = url, "ws", None
         answers = _stream(seq, args)
-    entries = read_trajectory(Path(args.out))
-    assert seq.ground_truth is not None
-    metrics = {a: evaluate_against(seq.ground_truth, entries, a) for a in (Alignment.NONE, Alignment.SEVEN_DOF)}
+    _report_answers(seq, args, answers, "dfvo demo through the service (stereo depth, DIS flow)")
+    return 0
+
+
+def _report_answers(seq: Sequence, args: argparse.Namespace, answers: list[dict[str, Any]], title: str) -> None:
+    """Methods, accuracy against the sequence's ground truth (when it has one) and a plot of what a
+    service answered, keyed by the frame indices it answered for."""
+    from service.plots import plot_trajectory
+
+    good = [r for r in answers if "error" not in r]
     methods: dict[str, int] = {}
-    for r in answers:
+    for r in good:
         methods[str(r.get("method"))] = methods.get(str(r.get("method")), 0) + 1
     print(f"  methods: {', '.join(f'{k} {v}' for k, v in sorted(methods.items()))}")
+    pred = {float(r["frame_index"]): np.array(r["pose"]["T_w_c"]) for r in good}
+    gt = {float(k): v for k, v in (seq.ground_truth or {}).items() if float(k) in pred}
+    plot_path = Path(args.out).with_suffix(".png")
+    if len(gt) < 2:
+        xyz = np.array([T[:3, 3] for T in pred.values()]).reshape(-1, 3)
+        print(f"  no ground truth; trajectory → {args.out}; plot → {plot_trajectory(plot_path, xyz, None, title)}")
+        return
+    pred = {k: v for k, v in pred.items() if k in gt}
+    metrics = {a: evaluate_odometry(gt, pred, a) for a in (Alignment.NONE, Alignment.SIX_DOF, Alignment.SEVEN_DOF)}
     for m in metrics.values():
         print(_format_metrics(m))
-    pred = {float(e.key): e.T_w_c for e in entries}
-    est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in seq.ground_truth.items()}, pred, Alignment.NONE)
-    plot = plot_trajectory(Path(args.out).with_suffix(".png"), est_xyz, gt_xyz,
-                           "dfvo demo through the service (stereo depth, DIS flow)",
-                           f"ATE (none) {metrics[Alignment.NONE].ate:.3f} m")  # fmt: skip
+    est_xyz, gt_xyz = aligned_positions(gt, pred, Alignment.NONE)
+    plot = plot_trajectory(plot_path, est_xyz, gt_xyz, title, f"ATE (none) {metrics[Alignment.NONE].ate:.3f} m")
     print(f"  trajectory → {args.out}; plot → {plot}")
-    return 0
+    if getattr(args, "json", False):
+        print(json.dumps({str(a): m.as_dict() for a, m in metrics.items()}))
+
+
+FORMAT_HELP = (
+    "kitti: 12 numbers a line, line N is frame N; kitti-indexed: the frame index, then the 12 numbers; "
+    "tum: timestamp tx ty tz qx qy qz qw"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -578,7 +608,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="track a sequence offline and write its trajectory")
     r.add_argument("source", help="KITTI / TUM / EuRoC folder, image folder or video file")
     r.add_argument("--out", required=True, help="trajectory file to write")
-    r.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
+    r.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti", help=FORMAT_HELP)
     r.add_argument(
         "--depth", choices=["model", "auto", "stereo", "files", "none"], default="model",
         help="model: the model set's depth network (default); auto: stereo or sensor depth when the dataset has it",
@@ -591,10 +621,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
                    help="folder of extra model sets, one sub-folder each (default: $DFVO_MODEL_DIR)")
     r.add_argument("--config", help="TOML or JSON file overriding any part of the configuration")
-    r.add_argument("--intrinsics", type=_floats, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
+    r.add_argument("--intrinsics", type=_intrinsics, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
     r.add_argument("--gt-scale", help="ground-truth trajectory: take each frame's translation length from it")
     r.add_argument("--gt", help="ground-truth trajectory for the final evaluation (else the dataset's own)")
-    r.add_argument("--plot-align", choices=[a.value for a in Alignment], default="none")
+    r.add_argument("--plot-align", choices=[a.value for a in Alignment], default="none",
+                   help="alignment of the plot written beside --out (<out>.png) against ground truth")  # fmt: skip
     r.add_argument("--json", action="store_true", help="also print the metrics as JSON")
     r.add_argument("--depth-model", help="ONNX depth model (a file meeting the model contract)")
     r.add_argument("--flow-model", help="ONNX flow model: a flow_features file (its decoder beside it) or flow_pair")
@@ -613,25 +644,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
 
     e = sub.add_parser("eval", help="KITTI-protocol metrics of a trajectory against ground truth")
-    e.add_argument("--gt", required=True)
-    e.add_argument("--pred", required=True)
-    e.add_argument("--align", choices=[a.value for a in Alignment], default="none")
-    e.add_argument("--json", action="store_true")
+    e.add_argument("--gt", required=True, help="ground-truth trajectory (KITTI poses.txt or TUM groundtruth.txt)")
+    e.add_argument("--pred", required=True, help="estimated trajectory (KITTI, KITTI indexed or TUM)")
+    e.add_argument("--align", choices=[a.value for a in Alignment], default="none",
+                   help="none (anchored at the first frame), scale, 6dof or 7dof (Umeyama) before the metrics")
+    e.add_argument("--json", action="store_true", help="print the metrics as JSON")
     e.add_argument("--plot", help="write a PNG plot here")
     e.set_defaults(func=cmd_eval)
 
     b = sub.add_parser("bench", help="benchmarks")
     bsub = b.add_subparsers(dest="bench", required=True)
     bg = bsub.add_parser("geometry", help="per-frame geometry time, ours vs. reference-style, same run")
-    bg.add_argument("--frames", type=int, default=60)
-    bg.add_argument("--noise-px", type=float, default=0.1)
-    bg.add_argument("--json", action="store_true")
+    bg.add_argument("--frames", type=int, default=60, help="synthetic frames to track")
+    bg.add_argument("--noise-px", type=float, default=0.1, help="Gaussian noise added to the exact flow, pixels")
+    bg.add_argument("--json", action="store_true", help="print the report as JSON")
     bg.set_defaults(func=cmd_bench_geometry)
 
     x = sub.add_parser("export-models", help="convert DF-VO checkpoints to ONNX files with the model contract")
     x.add_argument("--flow", help="LiteFlowNet checkpoint (network-default.pytorch)")
     x.add_argument("--depth", help="monodepth2 folder (encoder.pth, depth.pth)")
-    x.add_argument("--out", required=True)
+    x.add_argument("--out", required=True, help="folder for the ONNX files")
     x.add_argument("--resolutions", default="640x192,1248x384", help="flow network sizes, WxH,…")
     x.add_argument("--depth-multiplier", type=float, default=5.4, help="DF-VO: 5.4 for stereo-trained KITTI models")
     x.set_defaults(func=cmd_export_models)
@@ -639,88 +671,92 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("models", help="model utilities")
     msub = m.add_subparsers(dest="models", required=True)
     mv = msub.add_parser("verify-reference", help="parity of the PyTorch definitions with the reference vectors")
-    mv.add_argument("folder")
-    mv.add_argument("--json", action="store_true")
+    mv.add_argument("folder", help="the reference vectors (../shared/models/reference-vectors)")
+    mv.add_argument("--json", action="store_true", help="print the report as JSON")
     mv.set_defaults(func=cmd_verify_reference)
     ml = msub.add_parser("list", help="the named model sets (built in, and from --model-dir / $DFVO_MODEL_DIR)")
-    ml.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"))
+    ml.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
+                    help="folder of extra model sets (default: $DFVO_MODEL_DIR)")  # fmt: skip
     ml.set_defaults(func=cmd_models_list)
 
     mc = msub.add_parser("reference-checkpoints", help="write the reference random states as DF-VO checkpoints")
-    mc.add_argument("folder")
-    mc.add_argument("--out", required=True)
+    mc.add_argument("folder", help="the reference vectors (../shared/models/reference-vectors)")
+    mc.add_argument("--out", required=True, help="folder for network-default.pytorch and encoder.pth/depth.pth")
     mc.set_defaults(func=cmd_reference_checkpoints)
 
     bs = bsub.add_parser("service", help="service vs in-process pipeline: trajectories, overhead, restart, memory")
     bs.add_argument("source", help="a sequence (KITTI with stereo for metric depth)")
-    bs.add_argument("--kill-after", type=int, default=25)
+    bs.add_argument("--kill-after", type=int, default=25, help="kill the service after this frame and resume")
     bs.add_argument("--encoding", choices=["png", "jpeg"], default="png",
                     help="send the dataset's PNG files, or JPEG (quality 95) re-encodings of them")  # fmt: skip
-    bs.add_argument("--json", action="store_true")
+    bs.add_argument("--json", action="store_true", help="print the report as JSON")
     bs.set_defaults(func=cmd_bench_service)
     bl = bsub.add_parser("load", help="concurrent sessions through the service vs the inference pool alone")
     bl.add_argument("source", help="a sequence to stream (e.g. ../shared/data/kitti/06_f0000-0050)")
-    bl.add_argument("--sessions", type=int, default=4)
+    bl.add_argument("--sessions", type=int, default=4, help="sessions streaming at once")
     bl.add_argument("--frames", type=int, default=8, help="frames per session")
     bl.add_argument("--workers", type=int, default=2, help="inference worker processes")
     bl.add_argument("--model-dir", help="model sets folder (default: the DF-VO networks, random weights)")
-    bl.add_argument("--model-set", default="dfvo-random")
-    bl.add_argument("--json", action="store_true")
+    bl.add_argument("--model-set", default="dfvo-random", help="the model set the sessions use")
+    bl.add_argument("--json", action="store_true", help="print the report as JSON")
     bl.set_defaults(func=cmd_bench_load)
 
     bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
     bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
-    bm.add_argument("--model-set", default="default")
+    bm.add_argument("--model-set", default="default", help="the model set whose depth network to measure")
     bm.add_argument("--flow-set", default="dfvo-s", help="a set whose flow network to measure beside DIS")
-    bm.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"))
-    bm.add_argument("--repeats", type=int, default=10)
-    bm.add_argument("--json", action="store_true")
+    bm.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
+                    help="folder of extra model sets (default: $DFVO_MODEL_DIR)")
+    bm.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (the median is reported)")
+    bm.add_argument("--json", action="store_true", help="print the report as JSON")
     bm.set_defaults(func=cmd_bench_models)
 
     tr = sub.add_parser("train", help="train the project's own depth or flow network (needs the torch extra)")
-    tr.add_argument("network", choices=["depth", "flow"])
+    tr.add_argument("network", choices=["depth", "flow"], help="which network's recipe to run")
     tr.add_argument("--shared", default="../shared", help="folder holding data/ (read in place)")
     tr.add_argument("--out", required=True, help="folder for the state dict, training journal and ONNX file")
     tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 2400)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--threads", type=int, default=2)
+    tr.add_argument("--seed", type=int, default=0, help="random seed (the recipes are seed-stable)")
+    tr.add_argument("--threads", type=int, default=2, help="PyTorch intra-op threads")
     tr.set_defaults(func=cmd_train)
 
     bi = bsub.add_parser("inference", help="ms per frame of depth + flow: exact, fast and PyTorch eager, same run")
     bi.add_argument("--resolutions", default="640x192", help="flow network sizes WxH,… (e.g. 640x192,1248x384)")
-    bi.add_argument("--frames", type=int, default=6)
+    bi.add_argument("--frames", type=int, default=6, help="timed frames per path (the median is reported)")
     bi.add_argument("--depth-model", help="ONNX depth model (default: DF-VO architecture, random weights)")
     bi.add_argument("--flow-model", help="ONNX flow model (default: DF-VO architecture, random weights)")
     bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
-    bi.add_argument("--json", action="store_true")
+    bi.add_argument("--json", action="store_true", help="print the report as JSON")
     bi.set_defaults(func=cmd_bench_inference)
 
     st = sub.add_parser("stream", help="stream a sequence to a running service and write the trajectory")
     st.add_argument("source", help="KITTI / TUM / EuRoC folder, image folder or video file")
-    st.add_argument("--url", default="http://127.0.0.1:8000")
-    st.add_argument("--out", required=True)
-    st.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti")
-    st.add_argument("--transport", choices=["ws", "http"], default="ws")
+    st.add_argument("--url", default="http://127.0.0.1:8000", help="the service's base URL")
+    st.add_argument("--out", required=True, help="trajectory file to write (from the service's answers)")
+    st.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti", help=FORMAT_HELP)
+    st.add_argument("--transport", choices=["ws", "http"], default="ws",
+                    help="ws: one WebSocket stream; http: one POST per frame (keep-alive)")
     st.add_argument("--depth", choices=["model", "auto", "stereo", "files", "none"], default="model",
                     help="model: the model set's depth network; auto: stereo or sensor depth when the dataset has it")
-    st.add_argument("--flow", choices=["model", "dis", "dis-fine", "dis-fast"], default="model")
+    st.add_argument("--flow", choices=["model", "dis", "dis-fine", "dis-fast"], default="model",
+                    help="model: the model set's flow (DIS medium for the default set); DIS presets medium, fine, fast")
     st.add_argument("--model-set", default="default", help="a model set the service offers (GET /models)")
-    st.add_argument("--intrinsics", type=_floats)
-    st.add_argument("--api-key")
-    st.add_argument("--quiet", action="store_true")
+    st.add_argument("--intrinsics", type=_intrinsics, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
+    st.add_argument("--api-key", help="sent as a Bearer token when the service requires keys (DFVO_API_KEYS)")
+    st.add_argument("--quiet", action="store_true", help="no progress bar")
     st.set_defaults(func=cmd_stream)
 
     sv = sub.add_parser("serve", help="run the HTTP service (configured by DFVO_* environment variables)")
-    sv.add_argument("--host", default="127.0.0.1")
-    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    sv.add_argument("--port", type=int, default=8000, help="TCP port")
     sv.set_defaults(func=cmd_serve)
     oa = sub.add_parser("openapi", help="write the service's OpenAPI document")
-    oa.add_argument("--out", default="openapi.json")
+    oa.add_argument("--out", default="openapi.json", help="file to write")
     oa.set_defaults(func=cmd_openapi)
 
     d = sub.add_parser("demo", help="render a synthetic stereo sequence and track it (the main job)")
     d.add_argument("--out", default="runs/demo", help="folder for the rendered sequence, trajectory and plot")
-    d.add_argument("--frames", type=int, default=60)
+    d.add_argument("--frames", type=int, default=60, help="frames to render and track")
     d.add_argument("--offline", action="store_true", help="track in-process instead of through the service")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(

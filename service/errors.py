@@ -4,6 +4,7 @@ ServiceError                 status  code
 ├── Unauthorized             401     unauthorized         (API keys configured, none or a wrong one sent)
 ├── SessionNotFound          404     session_not_found
 ├── FrameOutOfOrder          409     frame_out_of_order
+├── TrajectoryHasGaps        409     trajectory_has_gaps  (a plain KITTI file cannot hold missing frames)
 ├── PayloadTooLarge          413     payload_too_large
 ├── UnsupportedMedia         415     unsupported_media_type
 ├── InvalidFrame             422     invalid_frame        (corrupt or truncated image, wrong size)
@@ -30,6 +31,7 @@ __all__ = [
     "SessionNotFound",
     "StoreUnavailable",
     "TooManySessions",
+    "TrajectoryHasGaps",
     "Unauthorized",
     "UnsupportedMedia",
 ]
@@ -55,6 +57,10 @@ class SessionNotFound(ServiceError):
 
 class FrameOutOfOrder(ServiceError):
     status, code = 409, "frame_out_of_order"
+
+
+class TrajectoryHasGaps(ServiceError):
+    status, code = 409, "trajectory_has_gaps"
 
 
 class PayloadTooLarge(ServiceError):

@@ -106,6 +106,8 @@ class SessionPublic(BaseModel):
     model_set: str
     depth: DepthMode
     flow: FlowMode
+    depth_source: str = Field(description="what measures depth: the network file, stereo-sgbm, depth-images or none")
+    flow_source: str = Field(description="what measures flow: the network file or the DIS preset (dis, dis-fine, …)")
     cached_bytes: int = Field(0, description="arrays this replica keeps in memory for the session")
     links: Links
 

@@ -213,6 +213,14 @@ class SessionManager:
         flow = model_set.flow if request.flow is FlowMode.MODEL else None
         return depth, flow
 
+    def sources_of(self, request: SessionCreate) -> tuple[str, str]:
+        """What measures the session's depth and flow: a network file's name, or the classical method
+        (``flow: model`` on a set without a flow network is DIS)."""
+        depth_model, flow_model = self._model_files(request)
+        depth = depth_model.name if depth_model else {DepthMode.STEREO: "stereo-sgbm", DepthMode.IMAGE: "depth-images",
+                                                      DepthMode.NONE: "none"}[request.depth]  # fmt: skip
+        return depth, flow_model.name if flow_model else self._dis_name(request)
+
     def model_sets(self) -> dict[str, ModelSet]:
         return model_sets(self._model_dir)
 
@@ -245,6 +253,11 @@ class SessionManager:
 
     def _pipeline(self, session_id: str, request: SessionCreate) -> VisualOdometry:
         return self._pipelines.get(session_id) or self._build(session_id, request)
+
+    def trajectory(self, session_id: str, owner: str | None = None) -> list[PoseRecord]:
+        """The session's records in frame order (a store that cannot be reached is 503, not a broken stream)."""
+        self.request_of(session_id, owner)
+        return self._call(lambda: list(self.store.trajectory(session_id)))  # type: ignore[no-any-return]
 
     def _call(self, fn: Any, *args: Any) -> Any:
         try:

@@ -17,10 +17,13 @@ __all__ = ["open_sequence"]
 def open_sequence(source: str | Path, intrinsics: list[float] | None = None) -> Sequence:
     """``intrinsics`` (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) override or supply the calibration."""
     root = Path(source)
+    if not root.exists():
+        raise DatasetError(f"{root} does not exist")
     if root.is_file() and root.suffix.lower() in VIDEO_EXTENSIONS:
         return open_video(root, intrinsics)
     if not root.is_dir():
-        raise DatasetError(f"{root} is neither a folder nor a video file ({', '.join(VIDEO_EXTENSIONS)})")
+        kinds = ", ".join(VIDEO_EXTENSIONS)
+        raise DatasetError(f"{root} is a file but not a video ({kinds}): pass a video or a folder")
     if is_kitti(root):
         seq = open_kitti(root)
     elif is_tum(root):

@@ -45,8 +45,10 @@ def open_video(path: Path, intrinsics: list[float] | None) -> Sequence:
             stream = container.streams.video[0]
             width, height = stream.codec_context.width, stream.codec_context.height
             count = stream.frames
-    except (av.error.FFmpegError, IndexError) as exc:
-        raise DatasetError(f"cannot open video {path}: {exc}") from exc
+    except av.error.FFmpegError as exc:  # its text carries FFmpeg's errno: say what FFmpeg said
+        raise DatasetError(f"cannot read video {path}: {exc.strerror or 'FFmpeg cannot decode it'}") from exc
+    except IndexError as exc:
+        raise DatasetError(f"cannot read video {path}: it holds no video stream") from exc
     camera = Intrinsics.from_values(values, width, height)
 
     def frames() -> Iterator[Frame]:

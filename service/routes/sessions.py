@@ -12,9 +12,10 @@ from fastapi import APIRouter, Response, status
 from fastapi.responses import StreamingResponse
 
 from service.deps import ManagerDep, OwnerDep
+from service.errors import TrajectoryHasGaps
 from service.schemas import Links, SessionCreate, SessionPublic, pose_public
 from service.store import PoseRecord
-from service.trajectory_io import TrajectoryFormat, format_pose_line
+from service.trajectory_io import TrajectoryFormat, format_pose_line, frame_gaps
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -26,6 +27,7 @@ def _links(session_id: str) -> Links:
 
 def _public(manager: ManagerDep, session_id: str, owner: str | None = None) -> SessionPublic:
     request, _ = manager.request_of(session_id, owner)
+    depth_source, flow_source = manager.sources_of(request)
     last = manager.store.last(session_id)
     count = sum(1 for _ in manager.store.trajectory(session_id)) if last else 0
     pose = None
@@ -44,6 +46,8 @@ def _public(manager: ManagerDep, session_id: str, owner: str | None = None) -> S
         cached_bytes=manager.cached_bytes(session_id),
         depth=request.depth,
         flow=request.flow,
+        depth_source=depth_source,
+        flow_source=flow_source,
         links=_links(session_id),
     )
 
@@ -76,8 +80,9 @@ async def delete_session(session_id: str, manager: ManagerDep, owner: OwnerDep) 
 
 class TrajectoryQueryFormat(StrEnum):
     JSON = "json"
-    KITTI = "kitti"
-    TUM = "tum"
+    KITTI = "kitti"  # line N is frame N: refused (409 trajectory_has_gaps) when frames are missing
+    KITTI_INDEXED = "kitti-indexed"  # the frame index, then the 12 numbers (what dfvo eval pairs by index)
+    TUM = "tum"  # the frame's timestamp, or its index when it was sent without one
 
 
 def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterator[str]:
@@ -91,7 +96,21 @@ def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterato
         T = np.eye(4)
         T[:3, :4] = np.array(rec.pose_3x4).reshape(3, 4)
         stamp = rec.timestamp if rec.timestamp is not None else float(rec.frame_index)
-        yield format_pose_line(T, TrajectoryFormat(str(fmt)), stamp) + "\n"
+        yield format_pose_line(T, TrajectoryFormat(str(fmt)), stamp, rec.frame_index) + "\n"
+
+
+def _records(manager: ManagerDep, session_id: str, owner: str | None, fmt: TrajectoryQueryFormat) -> list[PoseRecord]:
+    """The session's records; a plain KITTI file, whose line N is frame N, is refused when frames are missing
+    (else a file evaluated against ground truth would pair poses with the wrong frames, silently)."""
+    records = manager.trajectory(session_id, owner)
+    gaps = frame_gaps(r.frame_index for r in records) if fmt is TrajectoryQueryFormat.KITTI else []
+    if gaps:
+        shown = ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in gaps[:5]) + (", …" if len(gaps) > 5 else "")
+        raise TrajectoryHasGaps(
+            f"frames {shown} were never sent, and a KITTI file's line N is frame N: ask format=kitti-indexed "
+            "(the frame index, then the 12 numbers; dfvo eval pairs it by index) or format=tum"
+        )
+    return records
 
 
 @router.get(
@@ -103,6 +122,6 @@ def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterato
 async def get_trajectory(
     session_id: str, manager: ManagerDep, owner: OwnerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON
 ) -> StreamingResponse:
-    await to_thread.run_sync(manager.request_of, session_id, owner)
+    records = await to_thread.run_sync(_records, manager, session_id, owner, format)
     media = "application/json" if format is TrajectoryQueryFormat.JSON else "text/plain"
-    return StreamingResponse(_lines(manager.store.trajectory(session_id), format), media_type=media)
+    return StreamingResponse(_lines(iter(records), format), media_type=media)

@@ -50,6 +50,7 @@ def test_six_dof_alignment_changes_only_ate() -> None:
     assert a.t_err == pytest.approx(b.t_err) and a.rpe_m == pytest.approx(b.rpe_m) and b.ate <= a.ate
 
 
+@pytest.mark.shared_data
 def test_reproduces_the_papers_table_numbers() -> None:
     base = shared("eval/kitti_odom_examples")
     gt_dir = shared("kitti/gt_poses")

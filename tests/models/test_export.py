@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="needs PyTorch: pip install -e '.[torch]'")
+from torch import nn  # noqa: E402
 
 from models.export.convert import export_models, load_liteflownet, load_monodepth2  # noqa: E402
 from models.export.liteflownet import LiteFlowNet, correlation, correlation_by_shifts  # noqa: E402
@@ -21,6 +22,7 @@ def manifest(name: str) -> list[tuple[str, list[int]]]:
     return [(k, v) for k, v in data[name]]
 
 
+@pytest.mark.shared_data
 def test_state_dicts_equal_the_published_checkpoints() -> None:
     lfn = [(k, list(v.shape)) for k, v in LiteFlowNet().state_dict().items()]
     assert lfn == manifest("liteflownet")
@@ -29,16 +31,52 @@ def test_state_dicts_equal_the_published_checkpoints() -> None:
     assert [(k, list(v.shape)) for k, v in md.decoder.state_dict().items()] == manifest("monodepth2_depth_decoder")
 
 
+REFERENCE_TENSORS = {
+    "liteflownet": [f"flow_level{k}" for k in range(1, 6)],
+    "monodepth2": [*(f"feature{k}" for k in range(5)), *(f"disp_scale{k}" for k in range(4))],
+}
+
+
+@pytest.mark.shared_data
 def test_reference_vectors_are_reproduced() -> None:
+    """Every stored tensor within its noise-floor bound, for the reference computation, the reuse path the
+    exported graphs compute and float64 (bounds: models.export.reference)."""
     from models.export.reference import verify_reference
 
     report = verify_reference(shared("../models/reference-vectors"))
-    assert report["liteflownet"] <= 1e-4 and report["monodepth2"] <= 1e-4
-    # the reuse path the exported graphs compute: within float32 noise of the stored vectors (level 1
-    # of a random-weight network amplifies rounding; float64 shows how much), and tight below it
-    reuse, f64 = report["details"]["liteflownet_reuse_path"], report["details"]["liteflownet_float64"]
-    assert reuse["flow_level1"] <= 2 * f64["flow_level1"]
-    assert all(reuse[f"flow_level{k}"] <= 1e-4 for k in range(2, 6))
+    evaluations = {"liteflownet": ["liteflownet", "liteflownet_reuse_path", "liteflownet_float64"],
+                   "monodepth2": ["monodepth2", "monodepth2_float64"]}  # fmt: skip
+    for net, names in evaluations.items():
+        assert list(report["bounds"][net]) == REFERENCE_TENSORS[net]
+        for name in names:
+            assert list(report["details"][name]) == REFERENCE_TENSORS[net]
+    assert report["passed"], "\n".join(report["failures"])
+    assert report["liteflownet"] == report["details"]["liteflownet"]["flow_level1"]
+    assert report["monodepth2"] == report["details"]["monodepth2"]["disp_scale0"]
+
+
+# One weight tensor scaled by 1 + 1e-3 fails the check. Of the tensors tried (issue 17), the check caught 8 of 11
+# LiteFlowNet ones (errors 5–380 bounds at some level for the feature extractor and the decoders of levels 2–5;
+# 1.2 for level 1's last matching conv) and missed the 3 of level 1's regularisation (0.38 of the bound): they
+# move level 1 only, by ~1.5 noise floors, where the floor is float32 rounding amplified 10⁴×. monodepth2: 3 of 7
+# (encoder conv1 2.6 bounds, the last decoder conv 1.1, disparity head 0 1.3); its feature bounds (~1e-3) are set
+# by the float16 storage of the BatchNorm statistics, which a coherent 1e-3 scale of a deeper conv approaches only.
+@pytest.mark.shared_data
+@pytest.mark.parametrize(
+    ("network", "tensor", "failing"),
+    [("liteflownet", "moduleFeatures.moduleOne.0.weight", "flow_level1"),
+     ("monodepth2", "encoder.encoder.conv1.weight", "feature0")],
+)  # fmt: skip
+def test_a_perturbed_weight_fails_the_check(network: str, tensor: str, failing: str) -> None:
+    from models.export.reference import check_liteflownet, check_monodepth2
+
+    def perturb(module: nn.Module) -> None:
+        with torch.no_grad():
+            module.get_parameter(tensor).mul_(1 + 1e-3)
+
+    check = {"liteflownet": check_liteflownet, "monodepth2": check_monodepth2}[network]
+    failures = check(shared("../models/reference-vectors"), perturb).failures()
+    assert any(line.startswith(f"{network} {failing}: relative error ") for line in failures), failures
 
 
 def test_reuse_path_is_the_reference_computation() -> None:

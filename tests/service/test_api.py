@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -17,9 +18,11 @@ from service.settings import Settings
 from service.store import MemoryStore, SessionStore
 from service.trajectory_io import read_trajectory
 
+if TYPE_CHECKING:
+    from service.store.redis_store import RedisStore
+
 CAMERA = {"fx": DEMO_CAMERA.fx, "fy": DEMO_CAMERA.fy, "cx": DEMO_CAMERA.cx, "cy": DEMO_CAMERA.cy,
           "width": DEMO_CAMERA.width, "height": DEMO_CAMERA.height}  # fmt: skip
-REDIS_URL = "redis://127.0.0.1:6379/15"
 
 
 @pytest.fixture(scope="module")
@@ -35,19 +38,21 @@ def stereo_frames() -> list[tuple[bytes, bytes]]:
     return out
 
 
-def redis_store() -> SessionStore:
+@pytest.fixture
+def redis_store(redis_url: str) -> RedisStore:
+    """A store on the session's private Redis server (tests/conftest.py), emptied for this test."""
     from service.store.redis_store import RedisStore
 
-    store = RedisStore(REDIS_URL)
-    if not store.ping():
-        pytest.skip("needs a Redis server on 127.0.0.1:6379 (.ci/run starts one)")
-    store.r.flushdb()
-    return store
+    return RedisStore(redis_url)
 
 
-@pytest.fixture(params=["memory", "redis"])
+@pytest.fixture(params=["memory", pytest.param("redis", marks=pytest.mark.redis)])
 def store(request: pytest.FixtureRequest) -> SessionStore:
-    return MemoryStore() if request.param == "memory" else redis_store()
+    if request.param == "memory":
+        return MemoryStore()
+    from service.store.redis_store import RedisStore
+
+    return RedisStore(request.getfixturevalue("redis_url"))
 
 
 def client_for(store: SessionStore, **settings: float) -> TestClient:
@@ -190,15 +195,13 @@ def test_malformed_multipart_bodies(store: SessionStore, stereo_frames: list[tup
         assert r.status_code == 200 and r.json()["frame_index"] == 1
 
 
-def test_frame_commit_is_fenced_by_the_lock(stereo_frames: list[tuple[bytes, bytes]]) -> None:
+def test_frame_commit_is_fenced_by_the_lock(redis_store: RedisStore, stereo_frames: list[tuple[bytes, bytes]]) -> None:
     """A holder whose lock expired (and was taken by another replica) cannot commit: nothing is
     written and the client is told to send the frame again; the lock and the newest record come in
     one round trip, the commit releases the lock."""
     from service.store.base import LockLostError, PoseRecord
-    from service.store.redis_store import RedisStore
 
-    store = redis_store()
-    assert isinstance(store, RedisStore)
+    store = redis_store
     with client_for(store) as c:
         sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
         first = post_png(c, sid, 0, stereo_frames[0][0])
@@ -328,20 +331,22 @@ def test_session_limit(store: SessionStore) -> None:
         assert r.status_code == 429 and r.headers["retry-after"]
 
 
-def test_restart_and_replicas_continue_the_same_trajectory(stereo_frames: list[tuple[bytes, bytes]]) -> None:
-    store = redis_store()
+def test_restart_and_replicas_continue_the_same_trajectory(
+    redis_url: str, stereo_frames: list[tuple[bytes, bytes]]
+) -> None:
+    from service.store.redis_store import RedisStore
+
+    store = RedisStore(redis_url)
     body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M}
     with client_for(store) as c:
         sid = c.post("/sessions", json=body).json()["id"]
         straight = [post_stereo(c, sid, k, p) for k, p in enumerate(stereo_frames)]
-    from service.store.redis_store import RedisStore
-
-    with client_for(RedisStore(REDIS_URL)) as first:
+    with client_for(RedisStore(redis_url)) as first:
         sid2 = first.post("/sessions", json=body).json()["id"]
         for k in range(4):
             post_stereo(first, sid2, k, stereo_frames[k])
     # the first process is gone; a new one (and a second replica) take turns on the same session
-    with client_for(RedisStore(REDIS_URL)) as a, client_for(RedisStore(REDIS_URL)) as b:
+    with client_for(RedisStore(redis_url)) as a, client_for(RedisStore(redis_url)) as b:
         resumed = [post_stereo(a if k % 2 else b, sid2, k, stereo_frames[k]) for k in range(4, 8)]
         traj = read_trajectory(a.get(f"/sessions/{sid2}/trajectory", params={"format": "kitti"}).text)
     for s, r in zip(straight[4:], resumed, strict=True):
@@ -415,12 +420,10 @@ def test_frame_rate_limit_per_session(store: SessionStore, stereo_frames: list[t
         assert c.get(f"/sessions/{sid}").json()["frame_count"] == 1  # the refused frame left no trace
 
 
-def test_bench_measures_redis_bytes_per_frame_without_the_streams_fixed_cost() -> None:
+def test_bench_measures_redis_bytes_per_frame_without_the_streams_fixed_cost(redis_store: RedisStore) -> None:
     from service.bench_load import _marginal_stream_bytes
-    from service.store.redis_store import RedisStore
 
-    store = redis_store()
-    assert isinstance(store, RedisStore)
+    store = redis_store
     for _ in range(3):  # a short stream: its fixed cost and allocation rounding dominate MEMORY USAGE
         store.r.xadd("dfvo:probe:traj", {"r": b"x" * 270})
     per_frame = _marginal_stream_bytes(store.r, "dfvo:probe:traj")

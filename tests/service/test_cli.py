@@ -57,7 +57,9 @@ def test_run_tum_format_and_eval_round_trip(
     capsys.readouterr()
     assert main(["eval", "--gt", str(demo_root / "poses.txt"), "--pred", str(kitti), "--json", "--align", "6dof"]) == 0
     m = json.loads(capsys.readouterr().out)
-    assert set(m) == {"t_err", "r_err", "ate", "rpe_m", "rpe_deg"} and m["t_err"] is None and m["ate"] < 0.05
+    assert set(m) == {"t_err", "r_err", "ate", "rpe_m", "rpe_deg", "num_frames", "path_length_m", "ground_truth_poses",
+                      "paired"}  # fmt: skip
+    assert m["t_err"] is None and m["ate"] < 0.05 and m["num_frames"] == m["ground_truth_poses"] == 12
 
 
 def test_errors_are_messages_not_tracebacks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -73,6 +75,7 @@ def test_bench_geometry_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert report["median_ms"] > 0 and report["reference_median_ms"] > 0 and report["num_points"] == 2000
 
 
+@pytest.mark.shared_data
 def test_eval_reproduces_expected_json(capsys: pytest.CaptureFixture[str]) -> None:
     base = shared("eval/kitti_odom_examples")
     gt_dir = shared("kitti/gt_poses")
@@ -98,3 +101,126 @@ def test_demo_runs_through_the_service(tmp_path: Path, capsys: pytest.CaptureFix
     out = capsys.readouterr()
     assert "service up at http://127.0.0.1:" in out.err and "align none: ATE" in out.out
     assert len(read_trajectory(tmp_path / "trajectory.txt")) == 8 and (tmp_path / "trajectory.png").is_file()
+
+
+
+def test_run_errors_say_what_is_wrong(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "x.txt")
+    assert main(["run", str(tmp_path / "missing"), "--out", out]) == 2
+    assert capsys.readouterr().err.strip() == f"dfvo: error: {tmp_path / 'missing'} does not exist"
+    (tmp_path / "clip.mp4").write_bytes(b"not a video at all")
+    assert main(["run", str(tmp_path / "clip.mp4"), "--out", out, "--intrinsics", "80,80,48,32"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"dfvo: error: cannot read video {tmp_path / 'clip.mp4'}: Invalid data found when processing input"
+    # every wrong --intrinsics is answered in argparse's words, naming the expected form
+    expected = "expected fx,fy,cx,cy[,k1,k2,p1,p2,k3] (4 to 9 comma-separated numbers)"
+    for bad, message in (
+        ("a,b,c,d", f"{expected}, got 'a,b,c,d'"),
+        ("1,2", f"{expected}, got 2 in '1,2'"),
+        ("1,2,3,4,5,6,7,8,9,10", f"{expected}, got 10 in '1,2,3,4,5,6,7,8,9,10'"),
+        ("0,1,2,3", "fx and fy must be positive, got '0,1,2,3'"),
+    ):
+        with pytest.raises(SystemExit) as exit_:
+            main(["run", str(tmp_path), "--out", out, "--intrinsics", bad])
+        assert exit_.value.code == 2
+        assert capsys.readouterr().err.splitlines()[-1] == f"dfvo run: error: argument --intrinsics: {message}"
+
+
+def test_every_option_has_help() -> None:
+    import argparse
+
+    from service.cli import build_parser
+
+    def undocumented(parser: argparse.ArgumentParser, path: str) -> list[str]:
+        found = []
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    found += undocumented(sub, f"{path} {name}")
+            elif not action.help:
+                found.append(f"{path} {'/'.join(action.option_strings) or action.dest}")
+        return found
+
+    assert undocumented(build_parser(), "dfvo") == []
+
+
+def test_eval_reports_what_it_paired(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import numpy as np
+
+    from service.trajectory_io import PoseEntry, TrajectoryFormat, write_trajectory
+
+    poses = [np.eye(4) for _ in range(51)]
+    for k, T in enumerate(poses):
+        T[:3, 3] = [0.0, 0.0, 1.0 * k]
+    gt, short, gapped = tmp_path / "gt.txt", tmp_path / "short.txt", tmp_path / "gapped.txt"
+    write_trajectory(gt, [PoseEntry(float(k), T) for k, T in enumerate(poses)], TrajectoryFormat.KITTI)
+    write_trajectory(short, [PoseEntry(float(k), poses[k]) for k in range(3)], TrajectoryFormat.KITTI)
+    assert main(["eval", "--gt", str(gt), "--pred", str(short), "--json"]) == 0
+    captured = capsys.readouterr()
+    m = json.loads(captured.out)
+    # the metrics and the path are those of the 3 paired frames, not of the whole ground truth
+    assert m["num_frames"] == 3 and m["ground_truth_poses"] == 51 and m["path_length_m"] == pytest.approx(2.0)
+    assert captured.err.strip() == (
+        f"dfvo eval: warning: {short} holds 3 poses, the ground truth 51: the metrics cover frames 0–2 only "
+        "(in a 12-column KITTI file line N is frame N: frames missing from it pair wrongly)"
+    )
+    # the indexed form pairs by frame index, gaps included
+    kept = [0, 1, 2, 7, 8, 30]
+    write_trajectory(gapped, [PoseEntry(float(k), poses[k]) for k in kept], TrajectoryFormat.KITTI_INDEXED)
+    assert main(["eval", "--gt", str(gt), "--pred", str(gapped), "--json"]) == 0
+    captured = capsys.readouterr()
+    m = json.loads(captured.out)
+    assert m["num_frames"] == 6 and m["ate"] == pytest.approx(0.0, abs=1e-9)
+    assert m["path_length_m"] == pytest.approx(30.0)
+    assert "the metrics cover frames 0–30, with gaps only" in captured.err
+    # an estimate with frames the ground truth lacks is refused
+    write_trajectory(gapped, [PoseEntry(float(k), poses[0]) for k in (0, 60)], TrajectoryFormat.KITTI_INDEXED)
+    assert main(["eval", "--gt", str(gt), "--pred", str(gapped)]) == 2
+    assert "1 of 2 poses in" in capsys.readouterr().err
+
+
+def test_eval_file_errors_name_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import cv2
+    import numpy as np
+
+    png, text = tmp_path / "gt.png", tmp_path / "bad.txt"
+    cv2.imwrite(str(png), np.zeros((8, 8), np.uint8))
+    text.write_text("0 0 0\n1 0 x\n")
+    assert main(["eval", "--gt", str(png), "--pred", str(text)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"dfvo: error: {png} is not a trajectory file (byte 0 is not text): pass a KITTI or TUM pose file"
+    )
+    assert main(["eval", "--gt", str(text), "--pred", str(text)]) == 2
+    assert capsys.readouterr().err.strip() == f"dfvo: error: {text}, line 1: 3 values is not a kitti pose " \
+        "(KITTI: 12 or 13, TUM: 8)"
+    text.write_text("1 0 x\n")
+    assert main(["eval", "--gt", str(text), "--pred", str(text)]) == 2
+    assert capsys.readouterr().err.strip() == f"dfvo: error: {text}, line 1: not a list of numbers"
+    assert main(["eval", "--gt", str(tmp_path / "none.txt"), "--pred", str(text)]) == 2
+    assert capsys.readouterr().err.strip() == f"dfvo: error: trajectory {tmp_path / 'none.txt'} does not exist"
+
+
+def test_stream_reports_accuracy_and_keeps_frame_indices(
+    demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from service.demo import local_service
+
+    seq = tmp_path / "seq"
+    shutil.copytree(demo_root, seq)
+    (seq / "image_0" / "000004.png").write_bytes(b"\x89PNG truncated")  # the service refuses this frame
+    out = tmp_path / "streamed.txt"
+    with local_service() as (url, _):
+        code = main(["stream", str(seq), "--url", url, "--depth", "stereo", "--flow", "dis", "--out", str(out),
+                     "--quiet"])  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 1 and "frame 4: invalid_frame:" in captured.err
+    # the sequence has ground truth: the accuracy of what the service answered is printed, as run does
+    assert "align none: ATE" in captured.out and "align 6dof: ATE" in captured.out
+    assert "over 11 frames" in captured.out
+    # a KITTI file's line N is frame N: with frame 4 missing it is written with the frame indices
+    assert "so " + str(out) + " is written as kitti-indexed" in captured.err
+    assert [e.key for e in read_trajectory(out)] == [float(k) for k in range(12) if k != 4]
+    assert main(["eval", "--gt", str(seq / "poses.txt"), "--pred", str(out), "--align", "6dof"]) == 0
+    assert "11 poses paired by frame index" in capsys.readouterr().out

@@ -85,6 +85,7 @@ def test_image_folder_and_video_need_intrinsics(tmp_path: Path) -> None:
         open_sequence(tmp_path / "missing")
 
 
+@pytest.mark.shared_data
 def test_shared_datasets_open() -> None:
     tum = open_sequence(shared("tum/fr1_xyz_f000-099"))
     assert len(tum) == 100 and tum.camera.is_distorted and tum.ground_truth and tum.has_depth

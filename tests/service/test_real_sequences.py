@@ -10,6 +10,8 @@ from service.cli import main
 from service.trajectory_io import read_trajectory
 from tests.conftest import shared
 
+pytestmark = pytest.mark.shared_data  # every test here reads ../shared/data
+
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> dict[str, dict[str, float]]:
     capsys.readouterr()

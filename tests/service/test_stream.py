@@ -80,11 +80,8 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_path: Path) -> None:
-    from tests.service.test_api import redis_store
-
-    redis_store()  # skips without a Redis server; flushes db 15
-    url = "redis://127.0.0.1:6379/15"
+def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], redis_url: str) -> None:
+    url = redis_url  # the session's private server, emptied for this test
     port = _free_port()
     proc = start_service(port, url)
     try:
@@ -112,14 +109,14 @@ def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], tmp_
     assert len(traj) == 10 and all(np.allclose(x.T_w_c, y.T_w_c) for x, y in zip(traj, ref, strict=True))
 
 
-def test_client_posts_frames_on_one_connection_across_a_service_restart(demo: list[StreamMessage]) -> None:
+def test_client_posts_frames_on_one_connection_across_a_service_restart(
+    demo: list[StreamMessage], redis_url: str
+) -> None:
     """POST through the client gives the WebSocket's poses; an error answer is a ServiceResponseError;
     the same client goes on after the service was killed and restarted (its connection died)."""
     from service.client import ServiceResponseError
-    from tests.service.test_api import redis_store
 
-    redis_store()  # skips without a Redis server; flushes db 15
-    url = "redis://127.0.0.1:6379/15"
+    url = redis_url  # the session's private server, emptied for this test
     port = _free_port()
     client = DfvoClient(f"http://127.0.0.1:{port}")
     proc = start_service(port, url)
@@ -179,50 +176,34 @@ def files(m: StreamMessage) -> dict[str, tuple[str, bytes, str]]:
     return {"image": ("l.png", m.image, "image/png"), "right": ("r.png", m.right, "image/png")}
 
 
-def test_redis_restarted_mid_stream_loses_nothing_acknowledged(demo: list[StreamMessage], tmp_path: Path) -> None:
-    import shutil
-    import subprocess
-    import time
-
+def test_redis_restarted_mid_stream_loses_nothing_acknowledged(
+    demo: list[StreamMessage], redis_binary: str, tmp_path: Path
+) -> None:
+    """Killed and restarted: a server of its own (not the session's), durable in its own folder."""
     from service.store.redis_store import RedisStore
+    from tests.conftest import RedisServer
 
-    binary = shutil.which("redis-server")
-    if binary is None:
-        pytest.skip("needs redis-server on PATH to start a private instance")
-    port = _free_port()
-
-    def start() -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly",
-                                 "yes", "--appendfsync", "always", "--dir", str(tmp_path)],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-        deadline = time.time() + 10
-        while not RedisStore(f"redis://127.0.0.1:{port}/0").ping():
-            assert time.time() < deadline, "private redis did not start"
-            time.sleep(0.05)
-        return proc
-
-    redis = start()
+    redis = RedisServer(redis_binary, tmp_path, ("--appendonly", "yes", "--appendfsync", "always"))
+    redis.start()
     try:
-        with TestClient(create_app(Settings(), RedisStore(f"redis://127.0.0.1:{port}/0"))) as c:
+        with TestClient(create_app(Settings(), RedisStore(redis.url))) as c:
             sid = c.post("/sessions", json=BODY).json()["id"]
             acked = [c.post(f"/sessions/{sid}/frames", params={"frame_index": k}, files=files(demo[k])).json()
                      for k in range(4)]  # fmt: skip
-            redis.terminate()
-            redis.wait(10)
+            redis.stop()
             down = c.post(f"/sessions/{sid}/frames", params={"frame_index": 4}, files=files(demo[4]))
             assert (
                 down.status_code == 503 and down.json()["error"] == "store_unavailable" and down.headers["retry-after"]
             )
             assert c.get("/readyz").status_code == 503
-            redis = start()  # the append-only file brings back what was acknowledged
+            redis.start()  # on the same port: the append-only file brings back what was acknowledged
             assert c.get("/readyz").status_code == 200
             again = c.post(f"/sessions/{sid}/frames", params={"frame_index": 3}, files=files(demo[3])).json()
             assert again["replayed"] and again["pose"] == acked[3]["pose"]
             rest = [c.post(f"/sessions/{sid}/frames", params={"frame_index": k}, files=files(demo[k])).json()
                     for k in range(4, 7)]  # fmt: skip
     finally:
-        redis.terminate()
-        redis.wait(10)
+        redis.stop()
     with TestClient(create_app(Settings(), MemoryStore())) as ref:
         rid = ref.post("/sessions", json=BODY).json()["id"]
         expected = [ref.post(f"/sessions/{rid}/frames", params={"frame_index": k}, files=files(demo[k])).json()

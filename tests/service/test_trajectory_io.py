@@ -32,7 +32,9 @@ def test_round_trip(fmt: TrajectoryFormat) -> None:
         if fmt is TrajectoryFormat.TUM:
             assert b.timestamp == pytest.approx(a.timestamp)
     lines = buf.getvalue().splitlines()
-    assert len(lines[0].split()) == (12 if fmt is TrajectoryFormat.KITTI else 8)
+    assert len(lines[0].split()) == {TrajectoryFormat.KITTI: 12, TrajectoryFormat.KITTI_INDEXED: 13}.get(fmt, 8)
+    if fmt is TrajectoryFormat.KITTI_INDEXED:
+        assert [e.key for e in back] == [e.key for e in poses()]
 
 
 def test_kitti_13_column_form_keeps_frame_indices() -> None:
@@ -53,3 +55,12 @@ def test_tum_comments_and_inference(tmp_path) -> None:  # type: ignore[no-untype
 def test_bad_files_are_clear_errors(text: str) -> None:
     with pytest.raises(InvalidInputError):
         read_trajectory(text if text else "\n# only a comment\n")
+
+
+def test_frame_gaps() -> None:
+    from service.trajectory_io import frame_gaps
+
+    assert frame_gaps([0, 1, 2]) == []
+    assert frame_gaps([0, 1, 4, 5, 9]) == [(2, 3), (6, 8)]
+    assert frame_gaps([3, 4]) == [(0, 2)]  # a KITTI file starts at frame 0
+    assert frame_gaps([]) == []

@@ -130,8 +130,7 @@ class VisualOdometry:
 
     def check_order(self, state: OdometryState, index: int) -> None:
         """Raise the tracker's ordering error before any expensive work."""
-        if index <= state.tracker.frame_index:
-            self.tracker.step(state.tracker, FrameObservation(index))
+        self.tracker.check_order(state.tracker, index)
 
     def track(
         self, state: OdometryState, measured: Measurement, translation_norm_m: float | None = None

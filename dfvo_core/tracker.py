@@ -275,9 +275,14 @@ class Tracker:
             consistent = fb_inconsistency_px(backward) < self.config.keypoints.fb_threshold_px
             return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
 
+    @staticmethod
+    def check_order(state: TrackerState, frame_index: int) -> None:
+        """FrameOrderError unless ``frame_index`` follows the state's frame."""
+        if frame_index <= state.frame_index:
+            raise FrameOrderError(f"frame {frame_index} does not follow frame {state.frame_index}")
+
     def _check(self, state: TrackerState, obs: FrameObservation) -> None:
-        if obs.frame_index <= state.frame_index:
-            raise FrameOrderError(f"frame {obs.frame_index} does not follow frame {state.frame_index}")
+        self.check_order(state, obs.frame_index)
         size = (self.camera.height, self.camera.width)
         if state.started:
             if obs.flow is None:

@@ -1,7 +1,7 @@
 """Depth and flow inference in a pool of worker processes.
 
 * Each worker process builds its own depth and flow sources (ONNX Runtime / OpenVINO sessions, or the
-  classical DIS / stereo sources) from a picklable :class:`SourceSpec` and runs depth of the current
+  classical DIS / stereo sources) from a :class:`~models.recipe.SourceRecipe` and runs depth of the current
   frame and flow of the pair concurrently (two threads; the runtimes release the GIL).
 * A stream's frames go to one worker (``crc32(stream) % N``), so its flow features stay cached there;
   every request still carries the reference image, so a replaced worker recomputes what it lacks.
@@ -29,15 +29,15 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.frames import PreparedFrame
-from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.types import FlowPair
+from models.measure import InferenceResult
+from models.recipe import NetworkCache, SourceRecipe, build_sources
 
 __all__ = [
     "InferenceError",
@@ -45,7 +45,6 @@ __all__ = [
     "InferenceResult",
     "PoolBusyError",
     "PoolClosedError",
-    "SourceSpec",
     "WorkerCrashedError",
 ]
 
@@ -64,25 +63,6 @@ class WorkerCrashedError(InferenceError):
 
 class PoolClosedError(InferenceError):
     """The pool has been shut down."""
-
-
-@dataclass(frozen=True)
-class SourceSpec:
-    """What a worker builds: ``depth`` is ``("onnx", path)``, ``("stereo", baseline_m)``, ``("files",)``
-    or None; ``flow`` is ``("onnx", path)`` or ``("dis", preset)``; ``precision`` for ONNX models."""
-
-    flow: tuple[Any, ...] = ("dis", "medium")
-    depth: tuple[Any, ...] | None = None
-    precision: str = "exact"
-    threads: int | None = None  # intra-op threads per session; None = cores / (2 · workers)
-
-
-@dataclass(frozen=True)
-class InferenceResult:
-    depth_hw: NDArray[np.float32] | None  # at the source's resolution (the pipeline resizes it)
-    flow: FlowPair | None
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    worker_pid: int = 0
 
 
 # ---------------------------------------------------------------- shared memory packing
@@ -111,37 +91,6 @@ def _unpack(shm: SharedMemory | None, layout: list[tuple[str, str, tuple[int, ..
 # ---------------------------------------------------------------- worker process
 
 
-def _build_sources(spec: SourceSpec, threads: int) -> tuple[DepthSource | None, FlowSource]:
-    from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
-
-    flow: FlowSource
-    depth: DepthSource | None = None
-    options = None
-    if spec.flow[0] == "onnx" or (spec.depth and spec.depth[0] == "onnx"):
-        from models.runtime import Precision, RuntimeOptions
-
-        options = RuntimeOptions(Precision(spec.precision), threads)
-    if spec.flow[0] == "onnx":
-        from models.sources import OnnxFlow
-
-        flow = OnnxFlow(Path(spec.flow[1]), options, cache_size=16)
-    else:
-        flow = DisFlow(spec.flow[1] if len(spec.flow) > 1 else "medium")
-    if spec.depth is not None:
-        kind = spec.depth[0]
-        if kind == "onnx":
-            from models.sources import OnnxDepth
-
-            depth = OnnxDepth(Path(spec.depth[1]), options)
-        elif kind == "stereo":
-            depth = StereoDepth(float(spec.depth[1]))
-        elif kind == "files":
-            depth = SensorDepth()
-        else:
-            raise ValueError(f"unknown depth source {kind!r}")
-    return depth, flow
-
-
 def _timed(timings: dict[str, float], name: str, fn: Any, *args: Any) -> Any:
     start = time.perf_counter()
     out = fn(*args)
@@ -149,9 +98,9 @@ def _timed(timings: dict[str, float], name: str, fn: Any, *args: Any) -> Any:
     return out
 
 
-def _worker_main(conn: Connection, spec: SourceSpec, threads: int) -> None:
-    try:
-        depth_source, flow_source = _build_sources(spec, threads)
+def _worker_main(conn: Connection, recipe: SourceRecipe, threads: int) -> None:
+    try:  # each worker caches its streams' flow features
+        depth_source, flow_source = build_sources(recipe, NetworkCache(recipe.precision, threads, flow_cache_size=16))
     except Exception as exc:  # reported to the parent, which fails the pool's start
         conn.send(("error", -1, f"{type(exc).__name__}: {exc}"))
         return
@@ -215,21 +164,28 @@ class _Worker:
 
 
 class InferencePool:
-    """``submit(stream, frame, image_ref_work)`` → ``Future[InferenceResult]``."""
+    """``submit(stream, frame, image_ref_work)`` → ``Future[InferenceResult]``: the pooled
+    :class:`~models.measure.Measurer`."""
 
     ACTIVE_S = 30.0  # a stream without a request for this long no longer counts towards its worker's load
     MAX_STREAMS = 4096
 
     def __init__(
-        self, spec: SourceSpec, workers: int = 1, max_pending: int = 8, start_timeout_s: float = 120.0
+        self,
+        recipe: SourceRecipe,
+        workers: int = 1,
+        max_pending: int = 8,
+        start_timeout_s: float = 120.0,
+        threads: int | None = None,
     ) -> None:
+        """``threads``: intra-op threads of each worker's networks (None: cores / (2 · workers))."""
         if workers < 1 or max_pending < 1:
             raise ValueError("workers and max_pending must be at least 1")
-        self.spec = spec
+        self.recipe = recipe
         self.max_pending = max_pending
         self.start_timeout_s = start_timeout_s
         cores = os.cpu_count() or 1
-        self.threads = spec.threads or max(1, cores // (2 * workers))
+        self.threads = threads or max(1, cores // (2 * workers))
         self._ctx = mp.get_context("spawn")
         self._slots = threading.BoundedSemaphore(max_pending)
         self._next_id = 0
@@ -242,7 +198,7 @@ class InferencePool:
     # -- lifecycle
     def _start_worker(self) -> _Worker:
         parent, child = self._ctx.Pipe()
-        process = self._ctx.Process(target=_worker_main, args=(child, self.spec, self.threads), daemon=True)
+        process = self._ctx.Process(target=_worker_main, args=(child, self.recipe, self.threads), daemon=True)
         process.start()
         child.close()
         if not parent.poll(self.start_timeout_s):

@@ -20,7 +20,7 @@ from urllib.parse import urlencode, urlsplit
 
 import httpx
 
-from service.protocol import StreamMessage, encode_message
+from service.api.protocol import StreamMessage, encode_message
 
 __all__ = ["DfvoClient", "ServiceResponseError"]
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from dfvo_core import Intrinsics
 from dfvo_core.synthetic import StreetScene, street_trajectory
-from service.trajectory_io import PoseEntry, TrajectoryFormat, write_trajectory
+from service.io.trajectory import PoseEntry, TrajectoryFormat, write_trajectory
 
 __all__ = ["DEMO_BASELINE_M", "DEMO_CAMERA", "local_service", "render_demo_sequence"]
 
@@ -63,8 +63,8 @@ def local_service(host: str = "127.0.0.1") -> Iterator[tuple[str, str]]:
 
     import uvicorn
 
-    from service.main import create_app
-    from service.settings import Settings
+    from service.api.app import create_app
+    from service.api.settings import Settings
 
     settings = Settings()
     with socket.socket() as s:

@@ -6,34 +6,34 @@ import json
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future
 from dataclasses import dataclass, replace
-from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core import DfvoConfig, Frame, FrameResult, OdometryState, PreparedFrame, VisualOdometry
+from dfvo_core import DfvoConfig, Frame, FrameResult, OdometryState, VisualOdometry
 from dfvo_core.evaluation import Alignment, OdometryMetrics, evaluate_odometry
-from dfvo_core.sources import DisFlow, SensorDepth, StereoDepth
-from dfvo_core.sources.base import DepthSource, FlowSource
-from service.datasets import DatasetError, Sequence
-from service.datasets.tum import associate
-from service.trajectory_io import PoseEntry, TrajectoryFormat, format_pose_line, read_trajectory
+from models.measure import InThreadMeasurer, Lookahead
+from models.recipe import DepthKind, FlowKind, SourceRecipe, build_sources, config_for
+from models.registry import ModelSet
+from service.io.datasets import DatasetError, Sequence
+from service.io.datasets.tum import associate
+from service.io.trajectory import PoseEntry, TrajectoryFormat, format_pose_line, read_trajectory
 
 if TYPE_CHECKING:
-    from models.pool import InferencePool, InferenceResult, SourceSpec
+    from models.measure import Measurer
+    from models.pool import InferencePool
 
 __all__ = [
-    "DepthKind",
-    "FlowKind",
+    "AUTO",
     "RunSummary",
     "build_odometry",
     "evaluate_against",
-    "pool_spec",
-    "pooled_results",
+    "measured_results",
+    "recipe_for",
+    "resolve_depth",
     "result_to_json",
     "run_sequence",
     "translation_norms_from_gt",
@@ -42,101 +42,51 @@ __all__ = [
 F64 = NDArray[np.float64]
 
 
-class DepthKind(StrEnum):
-    AUTO = "auto"  # stereo when a right image exists, files when depth images exist, else none
-    STEREO = "stereo"
-    FILES = "files"
-    NONE = "none"
-    MODEL = "model"  # an ONNX depth network (--depth-model)
+AUTO = "auto"  # the CLI's --depth auto: stereo when a right image exists, depth images when there are, else none
 
 
-class FlowKind(StrEnum):
-    DIS = "dis"  # OpenCV's medium preset
-    DIS_FINE = "dis-fine"  # refined down to full resolution
-    DIS_FAST = "dis-fast"
-
-
-# the one mapping from user-facing flow names (CLI, service sessions) to DisFlow presets
-DIS_PRESETS = {FlowKind.DIS: "medium", FlowKind.DIS_FINE: "fine", FlowKind.DIS_FAST: "fast"}
-
-
-def resolve_depth(seq: Sequence, kind: DepthKind) -> DepthKind:
-    if kind is DepthKind.AUTO:
+def resolve_depth(seq: Sequence, kind: DepthKind | str) -> DepthKind:
+    """The depth kind for a sequence: ``auto`` picks what it has; stereo and depth images must be there."""
+    if kind == AUTO:
         if seq.has_right and seq.baseline_m:
             return DepthKind.STEREO
-        return DepthKind.FILES if seq.has_depth else DepthKind.NONE
+        return DepthKind.IMAGE if seq.has_depth else DepthKind.NONE
+    kind = DepthKind(kind)
     if kind is DepthKind.STEREO and not (seq.has_right and seq.baseline_m):
         raise DatasetError(f"{seq.name}: --depth stereo needs right images and a baseline in the calibration")
-    if kind is DepthKind.FILES and not seq.has_depth:
-        raise DatasetError(f"{seq.name}: --depth files needs depth images (e.g. TUM depth.txt)")
+    if kind is DepthKind.IMAGE and not seq.has_depth:
+        raise DatasetError(f"{seq.name}: --depth image needs depth images (e.g. TUM depth.txt)")
     return kind
 
 
-def config_for(depth: DepthKind, config: DfvoConfig) -> DfvoConfig:
-    """Sensor depth (stereo, a depth camera) is used over the whole image; the reference's default crop
-    of the top 30 % is meant for CNN depth, whose top rows are mostly sky."""
-    if depth in (DepthKind.FILES, DepthKind.STEREO) and config.depth.crop == DfvoConfig().depth.crop:
-        return config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
-    return config
-
-
-def build_odometry(
+def recipe_for(
     seq: Sequence,
-    depth: DepthKind,
+    depth: DepthKind | str,
     flow: FlowKind,
-    config: DfvoConfig,
+    model_set: ModelSet,
     depth_model: Path | None = None,
     flow_model: Path | None = None,
     precision: str = "exact",
-) -> tuple[VisualOdometry, DepthKind]:
-    """Sources for a run: ``depth_model`` / ``flow_model`` (ONNX files) override ``depth`` / ``flow``."""
-    if depth_model is not None or flow_model is not None:
-        from models.runtime import Precision, RuntimeOptions
-        from models.sources import OnnxDepth, OnnxFlow
-
-        options = RuntimeOptions(precision=Precision(precision))
-        vo, kind = build_odometry(seq, DepthKind.NONE if depth_model else depth, flow, config)
-        if depth_model is not None:
-            vo.depth_source, kind = OnnxDepth(depth_model, options), DepthKind.MODEL
-        if flow_model is not None:
-            vo.flow_source = OnnxFlow(flow_model, options)
-        return vo, kind
-    depth = resolve_depth(seq, depth)
-    depth_source: DepthSource | None = None
-    if depth is DepthKind.STEREO:
-        assert seq.baseline_m is not None
-        depth_source = StereoDepth(seq.baseline_m)
-    elif depth is DepthKind.FILES:
-        depth_source = SensorDepth()
-    preset = DIS_PRESETS[flow]
-    flow_source: FlowSource = DisFlow(preset)
-    vo = VisualOdometry(seq.camera, flow_source, depth_source, config_for(depth, config))
-    return vo, depth
+) -> SourceRecipe:
+    """The sources for a run on ``seq``: explicit network files win, then the kinds (``auto`` resolved
+    against what the sequence has), then the model set."""
+    kind = DepthKind.MODEL if depth_model is not None or depth == DepthKind.MODEL else resolve_depth(seq, depth)
+    return SourceRecipe.resolve(kind, flow, model_set, depth_model=depth_model, flow_model=flow_model,
+                                stereo_baseline_m=seq.baseline_m, precision=precision)  # fmt: skip
 
 
-def pool_spec(seq: Sequence, depth: DepthKind, flow: FlowKind, depth_model: Path | None, flow_model: Path | None,
-              precision: str) -> SourceSpec:  # fmt: skip
-    """The same sources as ``build_odometry``, as a recipe for inference workers."""
-    from models.pool import SourceSpec
-
-    preset = DIS_PRESETS[flow]
-    flow_spec: tuple[object, ...] = ("onnx", str(flow_model)) if flow_model else ("dis", preset)
-    depth_spec: tuple[object, ...] | None = None
-    if depth_model is not None:
-        depth_spec = ("onnx", str(depth_model))
-    elif depth is DepthKind.STEREO:
-        depth_spec = ("stereo", seq.baseline_m)
-    elif depth is DepthKind.FILES:
-        depth_spec = ("files",)
-    return SourceSpec(flow=flow_spec, depth=depth_spec, precision=precision)
+def build_odometry(seq: Sequence, recipe: SourceRecipe, config: DfvoConfig) -> VisualOdometry:
+    depth_source, flow_source = build_sources(recipe)
+    return VisualOdometry(seq.camera, flow_source, depth_source, config_for(recipe.depth, config))
 
 
-def pooled_results(vo: VisualOdometry, frames: Iterator[Frame], pool: InferencePool, stream: str = "run",
-                   lookahead: int = 2) -> Iterator[FrameResult]:  # fmt: skip
-    """Track with depth and flow measured in the pool, ``lookahead`` frames ahead of the geometry
-    (inference of frame k+1 overlaps the tracking of frame k)."""
-    queue: deque[tuple[Frame, PreparedFrame, Future[InferenceResult], float]] = deque()
-    ref: list[NDArray[np.uint8] | None] = [None]
+def measured_results(vo: VisualOdometry, frames: Iterator[Frame], measurer: Measurer, stream: str = "run",
+                     lookahead: int = 2) -> Iterator[FrameResult]:  # fmt: skip
+    """Track with depth and flow from ``measurer``, submitted ``lookahead`` frames ahead of the geometry
+    (with an inference pool, inference of frame k+1 overlaps the tracking of frame k; in-thread, the
+    same calls in the same order)."""
+    ahead = Lookahead(measurer, keep=lookahead + 1)
+    queue: deque[tuple[Frame, float]] = deque()
 
     def submit_next() -> None:
         frame = next(frames, None)
@@ -144,16 +94,18 @@ def pooled_results(vo: VisualOdometry, frames: Iterator[Frame], pool: InferenceP
             return
         start = time.perf_counter()
         prepared = vo.preparer.prepare(frame)
-        prep_ms = (time.perf_counter() - start) * 1e3
-        queue.append((frame, prepared, pool.submit(stream, prepared, ref[0]), prep_ms))
-        ref[0] = prepared.image_work
+        queue.append((frame, (time.perf_counter() - start) * 1e3))
+        ahead.submit(stream, prepared)
 
     for _ in range(lookahead):
         submit_next()
     state = OdometryState()
     while queue:
-        frame, prepared, future, prep_ms = queue.popleft()
+        frame, prep_ms = queue.popleft()
         submit_next()
+        taken = ahead.take(stream, frame.index, state.tracker.frame_index)
+        assert taken is not None, "a sequence's frames are measured in order"
+        prepared, future = taken
         measured = future.result(timeout=600)
         timings = {"prepare": prep_ms, **measured.timings_ms}
         state, result = vo.track(state, vo.measurement(prepared, measured.depth_hw, measured.flow, timings),
@@ -213,12 +165,13 @@ def run_sequence(
     """Track every frame; each pose line is flushed as soon as it is computed."""
     out.parent.mkdir(parents=True, exist_ok=True)
     diag = out.with_name(out.stem + ".frames.jsonl")
-    frames: Iterator[Frame] = seq.frames(right=depth is DepthKind.STEREO, depth=depth is DepthKind.FILES)
+    frames: Iterator[Frame] = seq.frames(right=depth is DepthKind.STEREO, depth=depth is DepthKind.IMAGE)
     if gt_norms is not None:
         frames = (replace(f, translation_norm_m=gt_norms.get(f.index)) for f in frames)
     results: list[FrameResult] = []
     with out.open("w") as traj, diag.open("w") as dj:
-        for result in vo.run(frames) if pool is None else pooled_results(vo, frames, pool):
+        measurer = pool or InThreadMeasurer(vo.depth_source, vo.flow_source)
+        for result in measured_results(vo, frames, measurer):
             stamp = result.timestamp if result.timestamp is not None else float(result.frame_index)
             traj.write(format_pose_line(result.T_w_cur, fmt, stamp) + "\n")
             traj.flush()

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from dfvo_core.evaluation import Alignment, evaluate_odometry, umeyama_alignment
 from dfvo_core.se3 import se3_from_rt
-from service.trajectory_io import read_trajectory
+from service.io.trajectory import read_trajectory
 from tests.conftest import shared
 
 

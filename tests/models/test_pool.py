@@ -10,7 +10,8 @@ import pytest
 from dfvo_core import Frame, Intrinsics
 from dfvo_core.frames import FramePreparer, PreparedFrame
 from dfvo_core.sources import DisFlow
-from models.pool import InferencePool, PoolBusyError, PoolClosedError, SourceSpec, WorkerCrashedError
+from models.pool import InferencePool, PoolBusyError, PoolClosedError, WorkerCrashedError
+from models.recipe import DepthKind, FlowKind, SourceRecipe
 from models.sources import OnnxDepth, OnnxFlow
 
 CAM = Intrinsics(300, 300, 159.5, 47.5, 320, 96)
@@ -26,7 +27,7 @@ def frames(n: int, seed: int = 0, size: tuple[int, int] = (320, 96)) -> list[Pre
 
 @pytest.fixture(scope="module")
 def pool() -> Iterator[InferencePool]:
-    with InferencePool(SourceSpec(flow=("dis", "medium")), workers=2, max_pending=8) as p:
+    with InferencePool(SourceRecipe(DepthKind.NONE, FlowKind.DIS), workers=2, max_pending=8) as p:
         yield p
 
 
@@ -66,7 +67,7 @@ def test_a_crashed_request_fails_clearly_and_the_worker_is_replaced(pool: Infere
 
 def test_a_full_queue_pushes_back() -> None:
     big = frames(2, size=(1600, 480))
-    with InferencePool(SourceSpec(flow=("dis", "fine")), workers=1, max_pending=1) as p:
+    with InferencePool(SourceRecipe(DepthKind.NONE, FlowKind.DIS_FINE), workers=1, max_pending=1) as p:
         first = p.submit("s", big[1], big[0].image_work)
         with pytest.raises(PoolBusyError, match="in flight"):
             p.submit("s", big[1], big[0].image_work)
@@ -79,7 +80,7 @@ def test_a_full_queue_pushes_back() -> None:
 def test_onnx_models_in_workers(tiny_models: dict[str, Path]) -> None:
     prep = FramePreparer(Intrinsics(50, 50, 31.5, 15.5, 64, 32), (64, 32))
     f0, f1 = (prep.prepare(Frame(k, np.full((32, 64, 3), 40 * k, np.uint8))) for k in range(2))
-    spec = SourceSpec(flow=("onnx", str(tiny_models["flow_features"])), depth=("onnx", str(tiny_models["depth"])))
+    spec = SourceRecipe(DepthKind.MODEL, FlowKind.MODEL, tiny_models["depth"], tiny_models["flow_features"])
     with InferencePool(spec, workers=1) as p:
         got = p.infer("s", f1, f0.image_work)
     expected_flow = OnnxFlow(tiny_models["flow_features"]).flow_pair(f0.image_work, f1.image_work)
@@ -93,11 +94,11 @@ def test_a_broken_spec_fails_at_start(tmp_path: Path) -> None:
     from models.pool import InferenceError
 
     with pytest.raises(InferenceError, match="failed to start"):
-        InferencePool(SourceSpec(flow=("onnx", str(tmp_path / "missing.onnx"))), workers=1)
+        InferencePool(SourceRecipe(DepthKind.NONE, FlowKind.MODEL, flow_model=tmp_path / "missing.onnx"), workers=1)
 
 
 def test_streams_spread_evenly_over_workers() -> None:
-    with InferencePool(SourceSpec(flow=("dis", "ultrafast")), workers=2) as fresh:
+    with InferencePool(SourceRecipe(DepthKind.NONE, FlowKind.DIS_FAST), workers=2) as fresh:
         placed = [fresh.worker_for(f"session-{i}") for i in range(4)]
         assert sorted(placed) == [0, 0, 1, 1]
         assert [fresh.worker_for(f"session-{i}") for i in range(4)] == placed  # sticky

@@ -11,7 +11,7 @@ from models.contract import ModelKind
 from models.registry import DEFAULT_SET, ZOO_DIR, model_sets
 from models.runtime import open_model
 from models.sources import OnnxDepth, OnnxFlow
-from service.datasets import open_sequence
+from service.io.datasets import open_sequence
 from tests.conftest import shared
 
 
@@ -51,8 +51,8 @@ def test_default_depth_is_metric_on_a_held_out_kitti_frame() -> None:
 def test_the_shipped_flow_network_is_accurate_where_the_tracker_looks() -> None:
     """The ``dfvo-s`` set's flow on the KITTI flow pair: fb-consistent selected points within a few
     pixels of the ground truth (DIS medium: 4.6 px), and far better than zero flow over all pixels."""
-    from service.bench_models import _epe, _grey, _selected_epe, read_kitti_flow
-    from service.datasets.base import read_image
+    from service.bench.models import _epe, _grey, _selected_epe, read_kitti_flow
+    from service.io.datasets.base import read_image
 
     flow_set = model_sets()["dfvo-s"]
     assert flow_set.flow is not None and flow_set.flow.is_file()

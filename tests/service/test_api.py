@@ -12,14 +12,14 @@ import pytest
 from fastapi.testclient import TestClient
 
 from dfvo_core.synthetic import StreetScene, street_trajectory
+from service.api.app import create_app
+from service.api.settings import Settings
+from service.api.store import MemoryStore, SessionStore
 from service.demo import DEMO_BASELINE_M, DEMO_CAMERA
-from service.main import create_app
-from service.settings import Settings
-from service.store import MemoryStore, SessionStore
-from service.trajectory_io import read_trajectory
+from service.io.trajectory import read_trajectory
 
 if TYPE_CHECKING:
-    from service.store.redis_store import RedisStore
+    from service.api.store.redis_store import RedisStore
 
 CAMERA = {"fx": DEMO_CAMERA.fx, "fy": DEMO_CAMERA.fy, "cx": DEMO_CAMERA.cx, "cy": DEMO_CAMERA.cy,
           "width": DEMO_CAMERA.width, "height": DEMO_CAMERA.height}  # fmt: skip
@@ -41,7 +41,7 @@ def stereo_frames() -> list[tuple[bytes, bytes]]:
 @pytest.fixture
 def redis_store(redis_url: str) -> RedisStore:
     """A store on the session's private Redis server (tests/conftest.py), emptied for this test."""
-    from service.store.redis_store import RedisStore
+    from service.api.store.redis_store import RedisStore
 
     return RedisStore(redis_url)
 
@@ -50,7 +50,7 @@ def redis_store(redis_url: str) -> RedisStore:
 def store(request: pytest.FixtureRequest) -> SessionStore:
     if request.param == "memory":
         return MemoryStore()
-    from service.store.redis_store import RedisStore
+    from service.api.store.redis_store import RedisStore
 
     return RedisStore(request.getfixturevalue("redis_url"))
 
@@ -199,7 +199,7 @@ def test_frame_commit_is_fenced_by_the_lock(redis_store: RedisStore, stereo_fram
     """A holder whose lock expired (and was taken by another replica) cannot commit: nothing is
     written and the client is told to send the frame again; the lock and the newest record come in
     one round trip, the commit releases the lock."""
-    from service.store.base import LockLostError, PoseRecord
+    from service.api.store.base import LockLostError, PoseRecord
 
     store = redis_store
     with client_for(store) as c:
@@ -232,8 +232,8 @@ def test_staged_checkpoint_becomes_the_state_only_with_its_commit(
     """A frame's checkpoint bulk is staged while it is tracked and appended to by the commit; a frame
     that fails after staging, or whose lock was lost, leaves nothing of it."""
     from dfvo_core import OdometryState
-    from service.store.base import LockLostError, PoseRecord
-    from service.store.redis_store import RedisStore
+    from service.api.store.base import LockLostError, PoseRecord
+    from service.api.store.redis_store import RedisStore
 
     with client_for(store) as c:
         sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
@@ -281,8 +281,8 @@ def test_frame_lock_reads_the_metadata_and_refuses_unknown_sessions(store: Sessi
     never created or was deleted is refused at once (no wait for a lock) and holds nothing after."""
     import time
 
-    from service.store.base import SessionMissingError
-    from service.store.redis_store import RedisStore
+    from service.api.store.base import SessionMissingError
+    from service.api.store.redis_store import RedisStore
 
     with client_for(store) as c:
         sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
@@ -305,23 +305,25 @@ def test_frame_lock_reads_the_metadata_and_refuses_unknown_sessions(store: Sessi
 def test_sessions_left_to_expire_are_dropped_from_the_process(stereo_frames: list[tuple[bytes, bytes]]) -> None:
     """What a process keeps of a session never deleted goes once it has been idle for the TTL; the
     session itself (still in the store) carries on from the store."""
-    from service.schemas import SessionCreate
-    from service.sessions import FrameUpload, SessionManager
+    from service.api.decode import FrameUpload
+    from service.api.manager import SessionManager
+    from service.api.schemas import SessionCreate
 
     now = [1000.0]
     manager = SessionManager(MemoryStore(), Settings(session_ttl_s=10), clock=lambda: now[0])
     request = SessionCreate.model_validate({"camera": CAMERA})
     sid = manager.create(request)
     first = manager.process(sid, FrameUpload(0, None, stereo_frames[0][0]))
-    caches = (manager._pipelines, manager._states, manager._requests, manager._used)
+    caches = (manager.frames._pipelines, manager.frames._states, manager.sessions._options, manager.sessions._used)
     assert all(sid in c for c in caches)
     now[0] += 30.0  # idle for longer than the TTL
     assert all(sid in c for c in caches)  # swept at most once a minute
     now[0] += 31.0
     other = manager.create(request)  # any use of the manager sweeps
-    assert not any(sid in c for c in caches) and other in manager._pipelines
+    assert not any(sid in c for c in caches) and other in manager.frames._pipelines
     second = manager.process(sid, FrameUpload(1, None, stereo_frames[1][0]))
     assert second.frame_index == 1 and first.frame_index == 0 and not second.replayed
+    manager.close()
 
 
 def test_session_limit(store: SessionStore) -> None:
@@ -334,7 +336,7 @@ def test_session_limit(store: SessionStore) -> None:
 def test_restart_and_replicas_continue_the_same_trajectory(
     redis_url: str, stereo_frames: list[tuple[bytes, bytes]]
 ) -> None:
-    from service.store.redis_store import RedisStore
+    from service.api.store.redis_store import RedisStore
 
     store = RedisStore(redis_url)
     body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M}
@@ -355,7 +357,7 @@ def test_restart_and_replicas_continue_the_same_trajectory(
 
 
 def test_dead_redis_is_a_503_and_readyz_says_so(stereo_frames: list[tuple[bytes, bytes]]) -> None:
-    from service.store.redis_store import RedisStore
+    from service.api.store.redis_store import RedisStore
 
     with client_for(RedisStore("redis://127.0.0.1:1/0")) as c:  # nothing listens on port 1
         assert c.get("/readyz").status_code == 503
@@ -421,7 +423,7 @@ def test_frame_rate_limit_per_session(store: SessionStore, stereo_frames: list[t
 
 
 def test_bench_measures_redis_bytes_per_frame_without_the_streams_fixed_cost(redis_store: RedisStore) -> None:
-    from service.bench_load import _marginal_stream_bytes
+    from service.bench.load import _marginal_stream_bytes
 
     store = redis_store
     for _ in range(3):  # a short stream: its fixed cost and allocation rounding dominate MEMORY USAGE

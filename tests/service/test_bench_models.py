@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dfvo_core.sources import DisFlow
-from service.bench_models import _epe, _grey, _selected_epe, read_flo, read_kitti_flow
-from service.datasets.base import read_image
+from service.bench.models import _epe, _grey, _selected_epe, read_flo, read_kitti_flow
+from service.io.datasets.base import read_image
 from tests.conftest import shared
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from service.cli import main
 from service.demo import render_demo_sequence
-from service.trajectory_io import read_trajectory
+from service.io.trajectory import read_trajectory
 from tests.conftest import shared
 
 
@@ -147,7 +147,7 @@ def test_every_option_has_help() -> None:
 def test_eval_reports_what_it_paired(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import numpy as np
 
-    from service.trajectory_io import PoseEntry, TrajectoryFormat, write_trajectory
+    from service.io.trajectory import PoseEntry, TrajectoryFormat, write_trajectory
 
     poses = [np.eye(4) for _ in range(51)]
     for k, T in enumerate(poses):

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.datasets import DatasetError, open_sequence
 from service.demo import DEMO_CAMERA, render_demo_sequence
+from service.io.datasets import DatasetError, open_sequence
 from tests.conftest import shared
 
 

@@ -9,10 +9,10 @@ import pytest
 schemathesis = pytest.importorskip("schemathesis", reason="needs schemathesis (the dev extra)")
 from hypothesis import HealthCheck, settings  # noqa: E402
 
-from service.main import create_app  # noqa: E402
-from service.sessions import SessionManager  # noqa: E402
-from service.settings import Settings  # noqa: E402
-from service.store import MemoryStore  # noqa: E402
+from service.api.app import create_app  # noqa: E402
+from service.api.manager import SessionManager  # noqa: E402
+from service.api.settings import Settings  # noqa: E402
+from service.api.store import MemoryStore  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 

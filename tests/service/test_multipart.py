@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from service.multipart import MultipartError, PartsReader
+from service.api.multipart import MultipartError, PartsReader
 
 BOUNDARY = "b0undary"
 CONTENT_TYPE = f"multipart/form-data; boundary={BOUNDARY}"

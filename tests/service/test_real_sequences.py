@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from service.trajectory_io import read_trajectory
+from service.io.trajectory import read_trajectory
 from tests.conftest import shared
 
 pytestmark = pytest.mark.shared_data  # every test here reads ../shared/data

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.bench_service import start_service
+from service.api.app import create_app
+from service.api.protocol import CloseCode, ProtocolError, StreamMessage, decode_message, encode_message
+from service.api.settings import Settings
+from service.api.store import MemoryStore
+from service.bench.service import start_service
 from service.client import DfvoClient
 from service.demo import DEMO_BASELINE_M, DEMO_CAMERA, render_demo_sequence
-from service.main import create_app
-from service.protocol import CLOSE, ProtocolError, StreamMessage, decode_message, encode_message
-from service.settings import Settings
-from service.store import MemoryStore
-from service.trajectory_io import read_trajectory
+from service.io.trajectory import read_trajectory
 
 BODY = {
     "camera": {"fx": DEMO_CAMERA.fx, "fy": DEMO_CAMERA.fy, "cx": DEMO_CAMERA.cx, "cy": DEMO_CAMERA.cy,
@@ -65,13 +65,13 @@ def test_websocket_answers_every_frame_in_order(demo: list[StreamMessage]) -> No
             assert json.loads(ws.receive_text())["frame_index"] == 5
             ws.send_text("hello")
             closed = ws.receive()
-            assert closed["type"] == "websocket.close" and closed["code"] == CLOSE["unsupported"]
+            assert closed["type"] == "websocket.close" and closed["code"] == CloseCode.UNSUPPORTED
         assert demo[6].right is not None
         files = {"image": ("l.png", demo[6].image, "image/png"), "right": ("r.png", demo[6].right, "image/png")}
         http = c.post(f"/sessions/{sid}/frames", params={"frame_index": 6}, files=files)
         assert http.json()["frame_index"] == 6
         with c.websocket_connect("/sessions/unknown/stream") as ws:
-            assert ws.receive()["code"] == CLOSE["session_not_found"]
+            assert ws.receive()["code"] == CloseCode.SESSION_NOT_FOUND
 
 
 def _free_port() -> int:
@@ -160,7 +160,7 @@ def test_inference_workers_with_lookahead_give_the_same_trajectory(demo: list[St
                     ws.send_bytes(encode_message(msg))
                     answers.append(json.loads(ws.receive_text()))
                 answers.append(json.loads(ws.receive_text()))
-            requests.extend(pool._next_id for pool in app.state.manager._pools.values())
+            requests.extend(pool._next_id for pool in app.state.manager.frames._pools.values())
         return answers
 
     inline, pooled = run(0), run(1)
@@ -180,7 +180,7 @@ def test_redis_restarted_mid_stream_loses_nothing_acknowledged(
     demo: list[StreamMessage], redis_binary: str, tmp_path: Path
 ) -> None:
     """Killed and restarted: a server of its own (not the session's), durable in its own folder."""
-    from service.store.redis_store import RedisStore
+    from service.api.store.redis_store import RedisStore
     from tests.conftest import RedisServer
 
     redis = RedisServer(redis_binary, tmp_path, ("--appendonly", "yes", "--appendfsync", "always"))

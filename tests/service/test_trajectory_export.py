@@ -11,12 +11,12 @@ import pytest
 from fastapi.testclient import TestClient
 
 from dfvo_core.synthetic import StreetScene, street_trajectory
+from service.api.app import create_app
+from service.api.settings import Settings
+from service.api.store import MemoryStore
 from service.cli import main
 from service.demo import DEMO_CAMERA
-from service.main import create_app
-from service.settings import Settings
-from service.store import MemoryStore
-from service.trajectory_io import PoseEntry, TrajectoryFormat, read_trajectory, write_trajectory
+from service.io.trajectory import PoseEntry, TrajectoryFormat, read_trajectory, write_trajectory
 
 CAMERA = {"fx": DEMO_CAMERA.fx, "fy": DEMO_CAMERA.fy, "cx": DEMO_CAMERA.cx, "cy": DEMO_CAMERA.cy,
           "width": DEMO_CAMERA.width, "height": DEMO_CAMERA.height}  # fmt: skip

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from dfvo_core import InvalidInputError
 from dfvo_core.se3 import se3_from_rt
-from service.trajectory_io import PoseEntry, TrajectoryFormat, read_trajectory, write_trajectory
+from service.io.trajectory import PoseEntry, TrajectoryFormat, read_trajectory, write_trajectory
 
 
 def poses(n: int = 5) -> list[PoseEntry]:
@@ -58,7 +58,7 @@ def test_bad_files_are_clear_errors(text: str) -> None:
 
 
 def test_frame_gaps() -> None:
-    from service.trajectory_io import frame_gaps
+    from service.io.trajectory import frame_gaps
 
     assert frame_gaps([0, 1, 2]) == []
     assert frame_gaps([0, 1, 4, 5, 9]) == [(2, 3), (6, 8)]

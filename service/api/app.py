@@ -1,0 +1,61 @@
+"""The FastAPI application: settings, lifespan (the store opens here, never at import), routers, errors."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from service.api.errors import ServiceError
+from service.api.manager import SessionManager
+from service.api.routes import frames, health, models, sessions, stream
+from service.api.settings import Settings
+from service.api.store import MemoryStore, SessionStore
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("dfvo.service")
+
+
+def open_store(settings: Settings) -> SessionStore:
+    if settings.redis_url:
+        from service.api.store.redis_store import RedisStore
+
+        log.info("session store: Redis at %s", settings.redis_url)
+        return RedisStore(settings.redis_url)
+    log.warning("session store: in-process memory (DFVO_REDIS_URL unset): single process, nothing survives a restart")
+    return MemoryStore()
+
+
+def create_app(settings: Settings | None = None, store: SessionStore | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.settings = settings
+        app.state.manager = SessionManager(store or open_store(settings), settings)
+        yield
+        app.state.manager.close()
+
+    app = FastAPI(title="dfvo", version="0.2.0", summary="DF-VO visual odometry as a service", lifespan=lifespan)
+
+    @app.exception_handler(ServiceError)
+    async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        headers = {"Retry-After": str(exc.retry_after_s)} if exc.retry_after_s else None
+        return JSONResponse({"error": exc.code, "detail": exc.message}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [{"loc": list(e.get("loc", [])), "msg": str(e.get("msg", ""))} for e in exc.errors()]
+        return JSONResponse({"error": "invalid_parameters", "detail": errors}, status_code=422)
+
+    app.include_router(sessions.router)
+    app.include_router(frames.router)
+    app.include_router(stream.router)
+    app.include_router(models.router)
+    app.include_router(health.router)
+    return app

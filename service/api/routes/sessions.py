@@ -1,0 +1,95 @@
+"""``/sessions``: create, inspect, reset, delete; the trajectory in JSON, KITTI or TUM."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from enum import StrEnum
+
+import numpy as np
+from anyio import to_thread
+from fastapi import APIRouter, Response, status
+from fastapi.responses import StreamingResponse
+
+from service.api.deps import ManagerDep, OwnerDep
+from service.api.errors import TrajectoryHasGaps
+from service.api.schemas import SessionCreate, SessionPublic
+from service.api.store import PoseRecord
+from service.io.trajectory import TrajectoryFormat, format_pose_line, frame_gaps
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, operation_id="create_session")
+async def create_session(
+    body: SessionCreate, manager: ManagerDep, owner: OwnerDep, response: Response
+) -> SessionPublic:
+    session_id = await to_thread.run_sync(manager.create, body, owner)
+    response.headers["Location"] = f"/sessions/{session_id}"
+    return await to_thread.run_sync(manager.describe, session_id, owner)
+
+
+@router.get("/{session_id}", operation_id="get_session")
+async def get_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> SessionPublic:
+    return await to_thread.run_sync(manager.describe, session_id, owner)
+
+
+@router.post("/{session_id}/reset", operation_id="reset_session")
+async def reset_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> SessionPublic:
+    await to_thread.run_sync(manager.reset, session_id, owner)
+    return await to_thread.run_sync(manager.describe, session_id, owner)
+
+
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_session")
+async def delete_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> Response:
+    await to_thread.run_sync(manager.delete, session_id, owner)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+class TrajectoryQueryFormat(StrEnum):
+    JSON = "json"
+    KITTI = "kitti"  # line N is frame N: refused (409 trajectory_has_gaps) when frames are missing
+    KITTI_INDEXED = "kitti-indexed"  # the frame index, then the 12 numbers (what dfvo eval pairs by index)
+    TUM = "tum"  # the frame's timestamp, or its index when it was sent without one
+
+
+def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterator[str]:
+    if fmt is TrajectoryQueryFormat.JSON:
+        yield "["
+        for n, rec in enumerate(records):
+            yield ("," if n else "") + json.dumps(rec.result)
+        yield "]\n"
+        return
+    for rec in records:
+        T = np.eye(4)
+        T[:3, :4] = np.array(rec.pose_3x4).reshape(3, 4)
+        stamp = rec.timestamp if rec.timestamp is not None else float(rec.frame_index)
+        yield format_pose_line(T, TrajectoryFormat(str(fmt)), stamp, rec.frame_index) + "\n"
+
+
+def _records(manager: ManagerDep, session_id: str, owner: str | None, fmt: TrajectoryQueryFormat) -> list[PoseRecord]:
+    """The session's records; a plain KITTI file, whose line N is frame N, is refused when frames are missing
+    (else a file evaluated against ground truth would pair poses with the wrong frames, silently)."""
+    records = manager.trajectory(session_id, owner)
+    gaps = frame_gaps(r.frame_index for r in records) if fmt is TrajectoryQueryFormat.KITTI else []
+    if gaps:
+        shown = ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in gaps[:5]) + (", …" if len(gaps) > 5 else "")
+        raise TrajectoryHasGaps(
+            f"frames {shown} were never sent, and a KITTI file's line N is frame N: ask format=kitti-indexed "
+            "(the frame index, then the 12 numbers; dfvo eval pairs it by index) or format=tum"
+        )
+    return records
+
+
+@router.get(
+    "/{session_id}/trajectory",
+    operation_id="get_trajectory",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/plain": {}, "application/json": {}}}},
+)
+async def get_trajectory(
+    session_id: str, manager: ManagerDep, owner: OwnerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON
+) -> StreamingResponse:
+    records = await to_thread.run_sync(_records, manager, session_id, owner, format)
+    media = "application/json" if format is TrajectoryQueryFormat.JSON else "text/plain"
+    return StreamingResponse(_lines(iter(records), format), media_type=media)

@@ -1,0 +1,193 @@
+"""The session store interface (one small protocol, two implementations)."""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterator
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from dfvo_core.types import FrameResult, ScaleSource, TrackingMethod, TrackingState
+
+__all__ = [
+    "FrameTxn",
+    "LockLostError",
+    "PendingCommit",
+    "PoseRecord",
+    "SessionMissingError",
+    "SessionStore",
+    "StoreUnavailableError",
+]
+
+
+class StoreUnavailableError(RuntimeError):
+    """The store cannot be reached; nothing was acknowledged."""
+
+
+class SessionMissingError(LookupError):
+    """The session has no metadata (never created, deleted or expired)."""
+
+
+class LockLostError(RuntimeError):
+    """The session's lock expired and another holder may have it: the frame was not committed."""
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    """One trajectory entry as stored: everything a client got back for that frame.
+
+    A record read back from its compact form builds its response body only when ``result`` is asked
+    for (the per-frame path reads just the index and the pose of the newest record)."""
+
+    frame_index: int
+    timestamp: float | None
+    pose_3x4: list[float]  # row-major T_w_c
+    body: dict[str, Any] | None  # the full per-frame response body (None: built from ``compact`` on demand)
+    relative_3x4: list[float] | None = None  # row-major T_ref_cur at full precision (else from the result)
+    compact: tuple[str, bytes] | None = field(default=None, repr=False, compare=False)  # (session id, bytes)
+
+    @property
+    def result(self) -> dict[str, Any]:
+        if self.body is None:
+            assert self.compact is not None, "a record has a body or its compact form"
+            object.__setattr__(self, "body", _result_of_compact(*self.compact))
+        assert self.body is not None
+        return self.body
+
+    @classmethod
+    def of_result(cls, session_id: str, r: FrameResult) -> PoseRecord:
+        """The record of a tracked frame, straight from the tracker's result (its response body is
+        built from the compact form when asked for, as for a record read back from a store)."""
+        pose, rel = r.T_w_cur[:3].ravel().tolist(), r.T_ref_cur[:3].ravel().tolist()
+        fields = {"scale": r.scale, "method": str(r.method), "tracking_state": str(r.state),
+                  "scale_source": str(r.scale_source), "metric": r.metric, "diagnostics": r.diagnostics()}  # fmt: skip
+        data = cls(r.frame_index, r.timestamp, pose, fields, rel).to_compact()
+        return cls(r.frame_index, r.timestamp, pose, None, rel, (session_id, data))
+
+    def to_compact(self) -> bytes:
+        """~0.27 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
+        fallback reason's text; per-stage timings are not kept."""
+        if self.compact is not None:
+            return self.compact[1]
+        r = self.result
+        d = r["diagnostics"]
+        rel = self.relative_3x4 or [v for row in r["relative_pose"]["T_ref_cur"][:3] for v in row]
+        nan = float("nan")
+        head = _COMPACT.pack(
+            _COMPACT_VERSION, self.frame_index, nan if self.timestamp is None else self.timestamp,
+            *self.pose_3x4, *rel,
+            nan if r["scale"] is None else float(r["scale"]),
+            *(nan if d[k] is None else float(d[k]) for k in ("median_flow_px", "gric_e", "gric_h")),
+            *(int(d[k]) for k in _COUNTS),
+            _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
+            int(bool(r["metric"])),
+        )  # fmt: skip
+        return head + (d["reason"] or "").encode()
+
+    @classmethod
+    def from_compact(cls, session_id: str, data: bytes) -> PoseRecord:
+        values = _COMPACT.unpack_from(data)
+        version, frame_index, stamp = values[:3]
+        if version != _COMPACT_VERSION:
+            raise ValueError(f"unknown trajectory record version {version}")
+        poses = values[3:27]
+        return cls(int(frame_index), _opt(stamp), list(poses[:12]), None, list(poses[12:]), (session_id, data))
+
+
+def _opt(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
+
+
+def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
+    from service.api.schemas import frame_poses_public
+
+    values = _COMPACT.unpack_from(data)
+    frame_index, stamp = values[1:3]
+    poses = values[3:27]
+    scale, median, gric_e, gric_h = values[27:31]
+    counts = values[31:36]
+    method, state, source, metric = values[36:40]
+    reason = data[_COMPACT.size :].decode() or None
+    T, T_rel = np.eye(4), np.eye(4)
+    T[:3, :4] = np.array(poses[:12]).reshape(3, 4)
+    T_rel[:3, :4] = np.array(poses[12:]).reshape(3, 4)
+    pose, relative = (p.model_dump() for p in frame_poses_public(T, T_rel))
+    return {
+        "session_id": session_id, "frame_index": int(frame_index), "timestamp": _opt(stamp),
+        "pose": pose, "relative_pose": relative,
+        "tracking_state": _STATES[state], "method": _METHODS[method], "scale": _opt(scale),
+        "scale_source": _SOURCES[source], "metric": bool(metric),
+        "diagnostics": {**dict(zip(_COUNTS, (int(c) for c in counts), strict=True)), "median_flow_px": _opt(median),
+                        "gric_e": _opt(gric_e), "gric_h": _opt(gric_h), "reason": reason},
+        "timings_ms": {},
+    }  # fmt: skip
+
+
+_COMPACT_VERSION = 2
+# version, frame index, timestamp, 24 pose values, scale, median flow, GRIC E, GRIC H, 5 counts, 4 enum bytes
+_COMPACT = struct.Struct("<Bqd24d4d5i4B")
+_COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
+_METHODS = [str(m) for m in TrackingMethod]
+_STATES = [str(s) for s in TrackingState]
+_SOURCES = [str(s) for s in ScaleSource]
+
+
+class FrameTxn(Protocol):
+    """One frame of one session, under the session's lock (see :meth:`SessionStore.frame`).
+
+    ``meta`` is the session's metadata and ``last`` its newest trajectory record when the lock was
+    taken (read in the same round trip);
+    ``commit`` stores the frame's pose and the state after it and releases the lock, in one step and
+    only while the lock is still this holder's (else :class:`LockLostError`, nothing written): a
+    client is answered only after both are durable, so nothing acknowledged is lost.
+
+    ``stage`` writes the bulk of the coming checkpoint (its arrays, known before tracking) under this
+    holder's own key, invisible to readers, while the frame is still being tracked; a commit with
+    ``staged=True`` then appends ``state`` to it, and only that small rest crosses on the answer's
+    path. Leaving without a commit drops what was staged.
+    """
+
+    meta: dict[str, Any]
+    last: PoseRecord | None
+
+    def stage(self, bulk: bytes) -> None: ...
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None: ...
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> PendingCommit:
+        """The staged commit (``commit(record, rest, ttl_s, staged=True)``) sent now and finished by
+        :meth:`PendingCommit.wait`: its round trip runs while the caller goes on in the same thread
+        (building the answer), with no second thread to hand the work to. ``wait`` must be called."""
+        ...
+
+
+class PendingCommit(Protocol):
+    def wait(self) -> None:
+        """Until the commit is durable; :class:`LockLostError` when it was refused (nothing written)."""
+        ...
+
+
+class SessionStore(Protocol):
+    """Session metadata, the tracker-state checkpoint and the trajectory, per session id."""
+
+    backend: str
+
+    def create(self, session_id: str, meta: dict[str, Any], ttl_s: int) -> None: ...
+    def meta(self, session_id: str) -> dict[str, Any] | None: ...
+    def count(self) -> int: ...
+    def state(self, session_id: str) -> bytes | None: ...
+    def last(self, session_id: str) -> PoseRecord | None: ...
+    def find(self, session_id: str, frame_index: int) -> PoseRecord | None: ...
+    def trajectory(self, session_id: str) -> Iterator[PoseRecord]: ...
+    def reset(self, session_id: str) -> None: ...
+    def delete(self, session_id: str) -> bool: ...
+    def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]: ...
+    def frame(self, session_id: str, timeout_s: float) -> AbstractContextManager[FrameTxn]:
+        """The session's lock for one frame (``TimeoutError`` when another holder keeps it past
+        ``timeout_s``, :class:`SessionMissingError` at once when the session has no metadata);
+        leaving without a commit releases it."""
+        ...
+
+    def ping(self) -> bool: ...

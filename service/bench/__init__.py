@@ -1,0 +1,1 @@
+"""Benchmark commands: each prints its figures beside a baseline measured in the same run."""

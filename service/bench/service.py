@@ -1,0 +1,244 @@
+"""``dfvo bench service``: the service against the in-process pipeline on one sequence, in one run.
+
+Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-process store), then:
+* tracks the sequence in-process (the reference trajectory and per-frame pipeline time);
+* sends the dataset's PNG files as they are, or (``--encoding jpeg``) JPEG re-encodings, what camera
+  streams send, which the in-process run then tracks too;
+* streams it over the WebSocket and over POST: max position difference to the reference, and the
+  service overhead per frame (p50 of client-observed latency minus the wall time of the pipeline call
+  the service reports for that frame: decode, HTTP/WebSocket, Redis reads and the commit), with the
+  decode time;
+* streams it again, kills the service (SIGKILL) after frame ``kill_after``, restarts it, streams the
+  rest: the resumed trajectory against the uninterrupted one;
+* throughput of one WebSocket stream with two frames in flight (with ``DFVO_WORKERS`` > 0 the next
+  frame's inference overlaps the current frame's geometry);
+* memory: the service's resident set, and per session the Redis bytes of the state and per frame;
+* the decode floor: one frame's first image decoded on one thread here, as the service decodes it (the
+  pipeline cannot start before it, so no service design takes that much off the overhead).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from dfvo_core import DfvoConfig, Frame, OdometryState
+from models.recipe import DepthKind, FlowKind, SourceRecipe
+from service.api.decode import decode_image
+from service.api.protocol import StreamMessage
+from service.api.schemas import CameraIn
+from service.client import DfvoClient
+from service.io.datasets import open_sequence
+from service.runner import build_odometry
+
+__all__ = ["bench_redis_and_port", "bench_service", "start_service"]
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def start_service(port: int, redis_url: str | None,
+                  settings: dict[str, str] | None = None) -> subprocess.Popen[bytes]:  # fmt: skip
+    """``dfvo serve`` as a real process on ``port`` (extra ``DFVO_*`` ``settings``); returns once
+    ``/readyz`` answers 200."""
+    env = dict(os.environ) | (settings or {})
+    env.pop("DFVO_REDIS_URL", None)
+    if redis_url:
+        env["DFVO_REDIS_URL"] = redis_url
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            with DfvoClient(f"http://127.0.0.1:{port}") as c:
+                if c.http.get("/readyz").status_code == 200:
+                    return proc
+        except Exception:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the service did not start")
+
+
+def bench_redis_and_port() -> tuple[str | None, int]:
+    """An emptied benchmark Redis database (None without a server) and a free loopback port."""
+    redis_url = _redis_url()
+    if redis_url:
+        import redis
+
+        redis.Redis.from_url(redis_url).flushdb()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return redis_url, int(s.getsockname()[1])
+
+
+def _redis_url() -> str | None:
+    try:
+        import redis
+
+        url = os.environ.get("DFVO_REDIS_URL", "redis://127.0.0.1:6379/13")
+        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
+        return url
+    except Exception:
+        return None
+
+
+def _as_jpeg(frames: list[Frame]) -> tuple[list[Frame], list[tuple[bytes, bytes | None]]]:
+    """The bytes a client sends per frame and the frames the service decodes from them: JPEG (quality
+    95, what camera streams send) is re-encoded here and the in-process run tracks the decoded JPEG too,
+    so both sides see the same pixels."""
+    sent: list[tuple[bytes, bytes | None]] = []
+    seen: list[Frame] = []
+    for f in frames:
+        views = [f.image] + ([f.right_image] if f.right_image is not None else [])
+        data = [cv2.imencode(".jpg", v, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes() for v in views]
+        decoded = [np.asarray(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_UNCHANGED)) for d in data]
+        sent.append((data[0], data[1] if len(data) > 1 else None))
+        seen.append(replace(f, image=decoded[0], right_image=decoded[1] if len(decoded) > 1 else None))
+    return seen, sent
+
+
+def _decode_floor_ms(images: list[bytes]) -> float:
+    """p50 over the frames of decoding one image on one thread, what the service does with it."""
+    times = []
+    for data in images:
+        start = time.perf_counter()
+        decode_image(data, "image", 1 << 30)
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> dict[str, Any]:
+    """``encoding``: ``png`` sends the dataset's own files as they are; ``jpeg`` re-encodes them."""
+    seq = open_sequence(source)
+    depth = DepthKind.STEREO if seq.has_right and seq.baseline_m else DepthKind.NONE
+    baseline = seq.baseline_m if depth is DepthKind.STEREO else None
+    vo = build_odometry(seq, SourceRecipe(depth, FlowKind.DIS, stereo_baseline_m=baseline), DfvoConfig())
+    frames = list(seq.frames(right=depth is DepthKind.STEREO))
+    sent: list[tuple[bytes, bytes | None]] | None = None
+    if encoding == "jpeg":
+        frames, sent = _as_jpeg(frames)
+    elif encoding != "png":
+        raise ValueError(f"encoding must be png or jpeg, not {encoding!r}")
+    state, ref_xyz, pipeline_ms = OdometryState(), [], []
+    for f in frames:
+        start = time.perf_counter()
+        state, r = vo.process(state, f)
+        pipeline_ms.append((time.perf_counter() - start) * 1e3)
+        ref_xyz.append(r.T_w_cur[:3, 3])
+    ref = np.array(ref_xyz)
+    mode = "stereo" if depth is DepthKind.STEREO else "none"
+    cam = seq.camera
+    body: dict[str, Any] = {"camera": CameraIn.of(cam).model_dump(), "depth": mode}
+    if mode == "stereo":
+        body["stereo_baseline_m"] = seq.baseline_m
+    if sent is None:
+        sent = [
+            (s.image.read_bytes(), s.right_image.read_bytes() if mode == "stereo" and s.right_image else None)  # type: ignore[union-attr]
+            for s in seq.specs
+        ]
+    messages = [
+        StreamMessage(s.index, s.timestamp, left, right if mode == "stereo" else None)
+        for s, (left, right) in zip(seq.specs, sent, strict=True)
+    ]
+    redis_url, port = bench_redis_and_port()
+    url = f"http://127.0.0.1:{port}"
+    report: dict[str, Any] = {"source": source, "encoding": encoding, "frames": len(frames),
+                              "bytes_per_frame": statistics.median(len(a) + len(b or b"") for a, b in sent),
+                              "store": "redis" if redis_url else "memory",
+                              "pipeline_ms_p50": statistics.median(pipeline_ms[1:]),
+                              "decode_floor_ms_p50": _decode_floor_ms([left for left, _ in sent])}  # fmt: skip
+    proc = start_service(port, redis_url)
+    try:
+        with DfvoClient(url) as c:
+            for transport in ("ws", "http"):
+                sid = c.create_session(body)
+                latencies, xyz, answers = [], [], []
+                if transport == "ws":
+                    # one connection, one frame in flight: the time between answers is one round trip
+                    start = time.perf_counter()
+                    for answer in c.stream(sid, messages, window=1):
+                        now = time.perf_counter()
+                        latencies.append((now - start) * 1e3)
+                        start = now
+                        xyz.append(answer["pose"]["translation"])
+                        answers.append(answer)
+                else:
+                    for msg in messages:
+                        start = time.perf_counter()
+                        answer = c.post_frame(sid, msg)
+                        latencies.append((time.perf_counter() - start) * 1e3)
+                        xyz.append(answer["pose"]["translation"])
+                        answers.append(answer)
+                served = [a["timings_ms"]["service_pipeline"] for a in answers]
+                # per frame: what the client waited minus the pipeline's own wall time for that same frame
+                # in the service (the two runs' pipeline times differ by machine noise of ±10 %)
+                overhead = [lat - s for lat, s in zip(latencies[1:], served[1:], strict=True)]
+                vs_offline = [lat - p for lat, p in zip(latencies[1:], pipeline_ms[1:], strict=True)]
+                report[transport] = {
+                    "max_position_diff_m": float(np.abs(np.array(xyz) - ref).max()),
+                    "latency_ms_p50": statistics.median(latencies[1:]),
+                    "overhead_ms_p50": statistics.median(overhead),
+                    "latency_minus_offline_pipeline_ms_p50": statistics.median(vs_offline),
+                    # where the overhead goes, measured inside the service
+                    "service_admit_ms_p50": statistics.median(a["timings_ms"]["service_admit"] for a in answers[1:]),
+                    "service_decode_ms_p50": statistics.median(a["timings_ms"]["service_decode"] for a in answers[1:]),
+                    "service_state_load_ms_p50": statistics.median(
+                        a["timings_ms"]["service_state_load"] for a in answers[1:]
+                    ),
+                    "service_pipeline_ms_p50": statistics.median(served[1:]),
+                    "service_commit_ms_p50": statistics.median(a["timings_ms"]["service_commit"] for a in answers[1:]),
+                    "service_record_ms_p50": statistics.median(a["timings_ms"]["service_record"] for a in answers[1:]),
+                    # arrival → answer ready, less the pipeline; the rest of the overhead is the transport
+                    "service_side_overhead_ms_p50": statistics.median(
+                        a["timings_ms"]["service_overhead"] for a in answers[1:]
+                    ),
+                    "pipeline_stages_ms_p50": statistics.median(
+                        sum(v for k, v in a["timings_ms"].items() if not k.startswith("service_")) for a in answers[1:]
+                    ),
+                }
+            straight = c.create_session(body)
+            start = time.perf_counter()
+            straight_xyz = [a["pose"]["translation"] for a in c.stream(straight, messages, window=2)]
+            report["ws_stream_fps"] = len(messages) / (time.perf_counter() - start)  # two frames in flight
+            sid = c.create_session(body)
+            first = [a["pose"]["translation"] for a in c.stream(sid, messages[: kill_after + 1])]
+            report["service_rss_mb"] = _rss_mb(proc.pid)
+            if redis_url:
+                import redis
+
+                rc = redis.Redis.from_url(redis_url)
+                state_bytes = rc.memory_usage(f"dfvo:{sid}:state") or 0
+                traj_bytes = rc.memory_usage(f"dfvo:{sid}:traj") or 0
+                report["redis_state_bytes"] = int(state_bytes)
+                report["redis_bytes_per_frame"] = traj_bytes / (kill_after + 1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        proc = start_service(port, redis_url)
+        with DfvoClient(url) as c:
+            resumed_from = c.session(sid)["last_frame_index"] if redis_url else None
+            rest = [a["pose"]["translation"] for a in c.stream(sid, messages[kill_after + 1 :])] if redis_url else []
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    if redis_url:
+        diff = float(np.abs(np.array(first + rest) - np.array(straight_xyz)).max())
+        report["kill_restart"] = {"killed_after_frame": kill_after, "resumed_from": (resumed_from or 0) + 1,
+                                  "max_position_diff_vs_uninterrupted_m": diff}  # fmt: skip
+    else:
+        report["kill_restart"] = "skipped: no Redis server (the in-process store does not survive a restart)"
+    return report

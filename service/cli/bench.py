@@ -1,0 +1,173 @@
+"""``dfvo bench …``: geometry, inference, models, service, load."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from service.cli.common import sizes_arg
+
+
+def cmd_bench_geometry(args: argparse.Namespace) -> int:
+    from service.bench.geometry import bench_geometry
+
+    report = bench_geometry(frames=args.frames, noise_px=args.noise_px)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(
+            f"dfvo bench geometry: 640x192, {report['num_points']} correspondences, "
+            f"flow noise {report['noise_px']} px, "
+            f"{report['frames']} frames\n"
+            f"  ours      median {report['median_ms']:.2f} ms/frame  {report['stages_ms']}\n"
+            f"  reference median {report['reference_median_ms']:.2f} ms/frame  {report['reference_stages_ms']}\n"
+            f"  speed-up {report['speedup']:.2f}x; rotation error ours {report['rot_err_deg']:.4f} deg, "
+            f"reference {report['reference_rot_err_deg']:.4f} deg"
+        )
+    return 0
+
+
+def cmd_bench_service(args: argparse.Namespace) -> int:
+    from service.bench.service import bench_service
+
+    report = bench_service(args.source, args.kill_after, args.encoding)
+    print(json.dumps(report) if args.json else json.dumps(report, indent=2))
+    return 0
+
+
+def cmd_bench_load(args: argparse.Namespace) -> int:
+    from service.bench.load import bench_load
+
+    r = bench_load(args.source, args.sessions, args.frames, args.workers,
+                   Path(args.model_dir) if args.model_dir else None, args.model_set)  # fmt: skip
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    print(f"dfvo bench load: {r['sessions']} sessions x {r['frames_per_session']} frames, model set "
+          f"'{r['model_set']}', {r['workers']} inference workers, store {r['store']}")  # fmt: skip
+    print(f"  pool alone: {r['pool_fps']:.2f} frames/s (before/after: "
+          f"{r['pool_fps_before_after'][0]:.2f}/{r['pool_fps_before_after'][1]:.2f}); "
+          f"through the service: {r['service_fps']:.2f} frames/s "
+          f"({100 * r['service_fraction_of_pool']:.1f} % of the pool)")  # fmt: skip
+    print(f"  resident memory, service + workers: peak {r['rss_peak_mb_service_and_workers']:.0f} MB; "
+          f"service process growth {r['service_process_growth_mb_per_session']:.1f} MB per session "
+          f"(arrays held: {r['cached_mb_per_session']:.1f} MB)")  # fmt: skip
+    if "redis_state_bytes_per_session" in r:
+        print(f"  Redis: state {r['redis_state_bytes_per_session'] / 1e6:.2f} MB per session, "
+              f"{r['redis_bytes_per_frame']:.0f} B per trajectory frame")  # fmt: skip
+    if r["errors"]:
+        print(f"  errors: {r['errors']}")
+    return 0
+
+
+def cmd_bench_inference(args: argparse.Namespace) -> int:
+    from models.bench import bench_inference
+
+    report = bench_inference(
+        sizes_arg(args.resolutions), args.frames,
+        Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
+        args.threads,
+    )  # fmt: skip
+    if args.json:
+        print(json.dumps(report))
+        return 0
+
+    def ms(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:7.1f}"
+
+    print(f"dfvo bench inference: {args.frames} frames per path, medians; fast path: {report['fast_path']}")
+    for res, r in report["resolutions"].items():
+        print(f"  {res}        depth ms  flow ms  total ms  vs eager")
+        for label, key in (("exact FP32 ", ""), ("fast BF16  ", "fast_"), ("torch eager", "torch_")):
+            speed = r.get(f"{key}speedup_vs_torch") if key != "torch_" else 1.0
+            print(f"    {label}  {ms(r[f'{key}depth_ms'])}  {ms(r[f'{key}flow_ms'])}  {ms(r[f'{key}total_ms'])}"
+                  f"  {'' if speed is None else f'{speed:.2f}x'}")  # fmt: skip
+        if r.get("fast_vs_exact_flow_epe_px") is not None:
+            print(f"    fast vs exact flow: mean end-point difference {r['fast_vs_exact_flow_epe_px']:.4f} px")
+    return 0
+
+
+def cmd_bench_models(args: argparse.Namespace) -> int:
+    from models.registry import model_sets, resolve_model_set
+    from service.bench.models import bench_models
+
+    model_dir = Path(args.model_dir) if args.model_dir else None
+    default = resolve_model_set(args.model_set, model_dir)
+    with_flow = None
+    if args.flow_set and args.flow_set in model_sets(model_dir):
+        with_flow = resolve_model_set(args.flow_set, model_dir)
+    result = bench_models(Path(args.data), default, with_flow, args.repeats)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"dfvo bench models: default set '{result['default_set']}' (flow: {result['default_flow']})")
+    for name, r in result["flow"].items():
+        print(f"  flow {name:<22} KITTI EPE {r['kitti_epe_px']:6.2f} px, on the {r['kitti_selected_points_with_gt']} "
+              f"selected points with GT {r['kitti_selected_epe_px']:5.2f} px; "
+              f"RubberWhale EPE {r['rubberwhale_epe_px']:.3f} px")  # fmt: skip
+    for name, r in result.get("depth", {}).items():
+        print(f"  depth {name}: TUM abs-rel (median-scaled) {r['tum_abs_rel_median_scaled']:.3f} "
+              f"(held-out frames {r['tum_abs_rel_median_scaled_held_out']:.3f}); kitti/06 vs stereo BM "
+              f"{r['kitti06_abs_rel_median_scaled']:.3f} median-scaled "
+              f"(held-out {r['kitti06_abs_rel_median_scaled_held_out']:.3f}), metric "
+              f"{r['kitti06_abs_rel_metric']:.3f} (held-out {r['kitti06_abs_rel_metric_held_out']:.3f})")  # fmt: skip
+    for name, r in result["speed_640x192"].items():
+        def ms(v: float | None) -> str:
+            return "n/a" if v is None else f"{v:.1f}"
+
+        print(f"  speed '{name}' 640x192: exact depth {ms(r['exact_depth_ms'])} + flow "
+              f"{ms(r['exact_flow_ms'] if r['exact_flow_ms'] is not None else r['dis_flow_ms'])} = "
+              f"{ms(r['exact_total_ms'])} ms; fast {ms(r['fast_depth_ms'])} + "
+              f"{ms(r['fast_flow_ms'] if r['fast_flow_ms'] is not None else r['dis_flow_ms'])} = "
+              f"{ms(r['fast_total_ms'])} ms; DIS both directions {ms(r['dis_flow_ms'])} ms")  # fmt: skip
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    """Register this family's subcommands on the top-level subparsers."""
+    b = sub.add_parser("bench", help="benchmarks")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    bg = bsub.add_parser("geometry", help="per-frame geometry time, ours vs. reference-style, same run")
+    bg.add_argument("--frames", type=int, default=60, help="synthetic frames to track")
+    bg.add_argument("--noise-px", type=float, default=0.1, help="Gaussian noise added to the exact flow, pixels")
+    bg.add_argument("--json", action="store_true", help="print the report as JSON")
+    bg.set_defaults(func=cmd_bench_geometry)
+
+    bs = bsub.add_parser("service", help="service vs in-process pipeline: trajectories, overhead, restart, memory")
+    bs.add_argument("source", help="a sequence (KITTI with stereo for metric depth)")
+    bs.add_argument("--kill-after", type=int, default=25, help="kill the service after this frame and resume")
+    bs.add_argument("--encoding", choices=["png", "jpeg"], default="png",
+                    help="send the dataset's PNG files, or JPEG (quality 95) re-encodings of them")  # fmt: skip
+    bs.add_argument("--json", action="store_true", help="print the report as JSON")
+    bs.set_defaults(func=cmd_bench_service)
+    bl = bsub.add_parser("load", help="concurrent sessions through the service vs the inference pool alone")
+    bl.add_argument("source", help="a sequence to stream (e.g. ../shared/data/kitti/06_f0000-0050)")
+    bl.add_argument("--sessions", type=int, default=4, help="sessions streaming at once")
+    bl.add_argument("--frames", type=int, default=8, help="frames per session")
+    bl.add_argument("--workers", type=int, default=2, help="inference worker processes")
+    bl.add_argument("--model-dir", help="model sets folder (default: the DF-VO networks, random weights)")
+    bl.add_argument("--model-set", default="dfvo-random", help="the model set the sessions use")
+    bl.add_argument("--json", action="store_true", help="print the report as JSON")
+    bl.set_defaults(func=cmd_bench_load)
+
+    bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
+    bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
+    bm.add_argument("--model-set", default="default", help="the model set whose depth network to measure")
+    bm.add_argument("--flow-set", default="dfvo-s", help="a set whose flow network to measure beside DIS")
+    bm.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
+                    help="folder of extra model sets (default: $DFVO_MODEL_DIR)")
+    bm.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (the median is reported)")
+    bm.add_argument("--json", action="store_true", help="print the report as JSON")
+    bm.set_defaults(func=cmd_bench_models)
+
+    bi = bsub.add_parser("inference", help="ms per frame of depth + flow: exact, fast and PyTorch eager, same run")
+    bi.add_argument("--resolutions", default="640x192", help="flow network sizes WxH,… (e.g. 640x192,1248x384)")
+    bi.add_argument("--frames", type=int, default=6, help="timed frames per path (the median is reported)")
+    bi.add_argument("--depth-model", help="ONNX depth model (default: DF-VO architecture, random weights)")
+    bi.add_argument("--flow-model", help="ONNX flow model (default: DF-VO architecture, random weights)")
+    bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
+    bi.add_argument("--json", action="store_true", help="print the report as JSON")
+    bi.set_defaults(func=cmd_bench_inference)

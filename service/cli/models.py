@@ -1,0 +1,138 @@
+"""``dfvo export-models``, ``dfvo models …`` and ``dfvo train``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from dfvo_core import DfvoError
+from service.cli.common import sizes_arg
+
+
+def _need_torch() -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise DfvoError("this command needs PyTorch: pip install -e '.[torch]'") from exc
+
+
+def cmd_export_models(args: argparse.Namespace) -> int:
+    _need_torch()
+    from models.export.convert import export_models
+
+    if not args.flow and not args.depth:
+        raise DfvoError("give --flow, --depth or both")
+    report = export_models(
+        Path(args.flow) if args.flow else None, Path(args.depth) if args.depth else None, Path(args.out),
+        sizes_arg(args.resolutions), args.depth_multiplier,
+    )  # fmt: skip
+    for path in report.files:
+        print(f"  wrote {path}")
+    for name, err in report.parity.items():
+        print(f"  parity ONNX vs PyTorch {name}: relative error {err:.2e}")
+    return 0
+
+
+def cmd_verify_reference(args: argparse.Namespace) -> int:
+    _need_torch()
+    from models.export.reference import verify_reference
+
+    report = verify_reference(Path(args.folder))
+    if args.json:
+        keys = ("liteflownet", "monodepth2", "passed", "bounds", "failures")
+        print(json.dumps({k: report[k] for k in keys}))
+    else:
+        print("dfvo models verify-reference: relative error (max |Δ| / max |reference|) of the outputs DF-VO uses")
+        print(f"  liteflownet (flow level 1): {report['liteflownet']:.3e}")
+        print(f"  monodepth2 (disparity, scale 0): {report['monodepth2']:.3e}")
+        for net, errs in report["details"].items():
+            print(f"  {net} all outputs: " + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
+        for net, bounds in report["bounds"].items():
+            print(f"  {net} bounds (4 × noise floor): " + ", ".join(f"{k} {v:.1e}" for k, v in bounds.items()))
+        print("  (_reuse_path: what the exported graphs compute, per-image terms reused; _float64: the definitions\n"
+              "   in float64; a bound is 4 × (this CPU's float32 rounding + the float16 storage of monodepth2's\n"
+              "   BatchNorm statistics), measured per tensor, so it holds on any CPU and fails for a wrong network)")
+        for line in report["failures"]:
+            print(f"  FAILED {line}")
+        print("  passed" if report["passed"] else "  FAILED: the definitions do not reproduce the reference vectors")
+    return 0 if report["passed"] else 1
+
+
+def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
+    _need_torch()
+    from models.export.convert import save_reference_checkpoints
+
+    flow, depth = save_reference_checkpoints(Path(args.folder), Path(args.out))
+    print(f"  wrote {flow} and {depth}/encoder.pth, depth.pth")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train the default depth or flow network from scratch and export it with its contract."""
+    from models.registry import DEPTH_FILE, FLOW_FILE
+    from models.training.export import export_trained_depth, export_trained_flow
+    from service.io.training_data import train_default_depth, train_default_flow
+
+    shared, out = Path(args.shared), Path(args.out)
+    args.steps = args.steps or (1000 if args.network == "depth" else 2400)
+    if not (shared / "data").is_dir():
+        raise SystemExit(f"dfvo train: {shared / 'data'} not found (the shared datasets are read in place)")
+    provenance = {"recipe": f"dfvo train {args.network} --steps {args.steps} --seed {args.seed}",
+                  "seed": str(args.seed), "steps": str(args.steps)}  # fmt: skip
+    if args.network == "depth":
+        state = train_default_depth(shared, out, args.steps, args.seed, args.threads)
+        onnx_path = export_trained_depth(state, out / DEPTH_FILE, "dfvo-depth-s", provenance)
+    else:
+        state = train_default_flow(shared, out, args.steps, args.seed, args.threads)
+        onnx_path = export_trained_flow(state, out / FLOW_FILE, "dfvo-flow-s", provenance)
+    print(f"dfvo train {args.network}: {state} → {onnx_path}")
+    return 0
+
+
+def cmd_models_list(args: argparse.Namespace) -> int:
+    from models.registry import model_sets
+
+    for ms in model_sets(Path(args.model_dir) if args.model_dir else None).values():
+        depth = ms.depth.name if ms.depth else "-"
+        flow = ms.flow.name if ms.flow else "DIS (medium)"
+        print(f"{ms.name:<12} depth {depth:<28} flow {flow:<28} {ms.description}")
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    """Register this family's subcommands on the top-level subparsers."""
+    x = sub.add_parser("export-models", help="convert DF-VO checkpoints to ONNX files with the model contract")
+    x.add_argument("--flow", help="LiteFlowNet checkpoint (network-default.pytorch)")
+    x.add_argument("--depth", help="monodepth2 folder (encoder.pth, depth.pth)")
+    x.add_argument("--out", required=True, help="folder for the ONNX files")
+    x.add_argument("--resolutions", default="640x192,1248x384", help="flow network sizes, WxH,…")
+    x.add_argument("--depth-multiplier", type=float, default=5.4, help="DF-VO: 5.4 for stereo-trained KITTI models")
+    x.set_defaults(func=cmd_export_models)
+
+    m = sub.add_parser("models", help="model utilities")
+    msub = m.add_subparsers(dest="models", required=True)
+    mv = msub.add_parser("verify-reference", help="parity of the PyTorch definitions with the reference vectors")
+    mv.add_argument("folder", help="the reference vectors (../shared/models/reference-vectors)")
+    mv.add_argument("--json", action="store_true", help="print the report as JSON")
+    mv.set_defaults(func=cmd_verify_reference)
+    ml = msub.add_parser("list", help="the named model sets (built in, and from --model-dir / $DFVO_MODEL_DIR)")
+    ml.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
+                    help="folder of extra model sets (default: $DFVO_MODEL_DIR)")  # fmt: skip
+    ml.set_defaults(func=cmd_models_list)
+
+    mc = msub.add_parser("reference-checkpoints", help="write the reference random states as DF-VO checkpoints")
+    mc.add_argument("folder", help="the reference vectors (../shared/models/reference-vectors)")
+    mc.add_argument("--out", required=True, help="folder for network-default.pytorch and encoder.pth/depth.pth")
+    mc.set_defaults(func=cmd_reference_checkpoints)
+
+    tr = sub.add_parser("train", help="train the project's own depth or flow network (needs the torch extra)")
+    tr.add_argument("network", choices=["depth", "flow"], help="which network's recipe to run")
+    tr.add_argument("--shared", default="../shared", help="folder holding data/ (read in place)")
+    tr.add_argument("--out", required=True, help="folder for the state dict, training journal and ONNX file")
+    tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 2400)")
+    tr.add_argument("--seed", type=int, default=0, help="random seed (the recipes are seed-stable)")
+    tr.add_argument("--threads", type=int, default=2, help="PyTorch intra-op threads")
+    tr.set_defaults(func=cmd_train)

@@ -1,0 +1,200 @@
+"""``dfvo run`` (track a sequence offline) and ``dfvo eval`` (score a trajectory)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dfvo_core import ScaleSource
+from dfvo_core.evaluation import Alignment, aligned_positions, evaluate_odometry
+from models.recipe import FlowKind
+from service.cli.common import (
+    DEPTH_CHOICES,
+    DEPTH_HELP,
+    FLOW_CHOICES,
+    FLOW_HELP,
+    FORMAT_HELP,
+    depth_kind,
+    format_metrics,
+    intrinsics_arg,
+    load_config,
+    method_counts,
+    progress_bar,
+)
+from service.io.datasets import Sequence
+from service.io.trajectory import TrajectoryFormat, pairs_for_eval, read_trajectory
+
+if TYPE_CHECKING:
+    from models.recipe import SourceRecipe
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from service.io.datasets import open_sequence
+
+    seq = open_sequence(args.source, args.intrinsics)
+    return track_and_report(seq, args)
+
+
+def recipe_from_args(seq: Sequence, args: argparse.Namespace) -> SourceRecipe:
+    """The run's sources: explicit network files win, then ``--depth`` / ``--flow``, then the model set
+    (by default the committed models: the depth network and DIS)."""
+    from models.registry import resolve_model_set
+    from service.runner import recipe_for
+
+    model_set = resolve_model_set(args.model_set, Path(args.model_dir) if args.model_dir else None)
+    return recipe_for(
+        seq, depth_kind(args.depth), FlowKind(args.flow or FlowKind.MODEL), model_set,
+        Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
+        args.precision,
+    )  # fmt: skip
+
+
+def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
+
+    from service.io.plots import plot_trajectory
+    from service.runner import (
+        build_odometry,
+        evaluate_against,
+        run_sequence,
+        translation_norms_from_gt,
+    )
+
+    recipe = recipe_from_args(seq, args)
+    vo = build_odometry(seq, recipe, load_config(args.config))
+    depth, flow_name = recipe.depth, recipe.flow_source_name
+    gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
+    cam = vo.camera_work
+    print(
+        f"dfvo run: {seq.kind} '{seq.name}', {len(seq)} frames, {seq.camera.width}x{seq.camera.height} → "
+        f"{cam.width}x{cam.height} (fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f}"
+        f"{', undistorted' if seq.camera.is_distorted else ''}); depth {depth}, flow {flow_name}"
+        f"{', translation length from ground truth' if gt_norms is not None else ''}",
+        file=sys.stderr,
+    )
+    runners = [getattr(src, "runner", None) for src in (vo.depth_source, vo.flow_source)]
+    engines = sorted({r.backend for r in runners if r is not None})
+    if engines:  # which inference path runs here (what the machine supports decides for auto)
+        print(f"  networks: {args.precision} path on {', '.join(engines)}", file=sys.stderr)
+    out = Path(args.out)
+    pool = None
+    if args.workers:
+        from models.pool import InferencePool
+
+        pool = InferencePool(recipe, workers=args.workers, max_pending=4 * args.workers)
+        print(f"  inference in {args.workers} worker process(es), {pool.threads} thread(s) each", file=sys.stderr)
+    bar = progress_bar(len(seq), args.quiet)
+    try:
+        summary = run_sequence(
+            seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update(), pool
+        )
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+    results = summary.results
+    ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
+    metric = any(r.metric for r in results)
+    relative = any(r.scale_source is ScaleSource.RELATIVE for r in results)
+    print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
+    scale = "metric" if metric else ("relative (monocular, one unknown factor)" if relative else "unknown (no depth)")
+    print(f"  methods: {method_counts(results)}; median {ms:.1f} ms/frame; scale {scale}")
+    gt = seq.ground_truth
+    if args.gt:
+        gt = {int(e.key): e.T_w_c for e in read_trajectory(args.gt)}
+    if not gt:
+        xyz = np.array([r.T_w_cur[:3, 3] for r in results])
+        plot = plot_trajectory(out.with_suffix(".png"), xyz, None, f"dfvo {seq.name}", metric=metric)
+        print(f"  no ground truth; plot → {plot}")
+        return 0
+    aligns = (Alignment.NONE, Alignment.SIX_DOF, Alignment.SEVEN_DOF)
+    metrics = {a: evaluate_against(gt, results, a) for a in aligns}
+    for m in metrics.values():
+        print(format_metrics(m))
+    align = Alignment(args.plot_align)
+    pred = {float(r.frame_index): r.T_w_cur for r in results if r.frame_index in gt}
+    est_xyz, gt_xyz = aligned_positions({float(k): v for k, v in gt.items()}, pred, align)
+    ate = metrics[align].ate if align in metrics else evaluate_against(gt, results, align).ate
+    title = f"dfvo {seq.name} (depth {depth}, flow {flow_name})"
+    plot = plot_trajectory(out.with_suffix(".png"), est_xyz, gt_xyz, title, f"ATE ({align}) {ate:.3f} m")
+    print(f"  plot → {plot}")
+    if args.json:
+        print(json.dumps({str(a): m.as_dict() for a, m in metrics.items()}))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    pairs = pairs_for_eval(read_trajectory(args.gt), read_trajectory(args.pred), args.pred)
+    gt, pred = pairs.gt, pairs.pred
+    align = Alignment(args.align)
+    m = evaluate_odometry(gt, pred, align)
+    if pairs.warning:
+        print(f"dfvo eval: warning: {pairs.warning}", file=sys.stderr)
+    if args.json:
+        d = m.as_dict()
+        keys = ("t_err", "r_err", "ate", "rpe_m", "rpe_deg", "num_frames", "path_length_m")
+        print(json.dumps({k: d[k] for k in keys} | {"ground_truth_poses": len(gt), "paired": pairs.how}))
+    else:
+        print(f"dfvo eval: {args.pred} against {args.gt}: {len(pred)} poses paired {pairs.how}")
+        print(format_metrics(m))
+    if args.plot:
+        from service.io.plots import plot_trajectory
+
+        est_xyz, gt_xyz = aligned_positions(gt, pred, align)
+        path = plot_trajectory(
+            Path(args.plot), est_xyz, gt_xyz, f"{Path(args.pred).name}", f"ATE ({align}) {m.ate:.3f} m"
+        )
+        if not args.json:
+            print(f"  plot → {path}")
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    """Register this family's subcommands on the top-level subparsers."""
+    r = sub.add_parser("run", help="track a sequence offline and write its trajectory")
+    r.add_argument("source", help="KITTI / TUM / EuRoC folder, image folder or video file")
+    r.add_argument("--out", required=True, help="trajectory file to write")
+    r.add_argument("--format", choices=[f.value for f in TrajectoryFormat], default="kitti", help=FORMAT_HELP)
+    r.add_argument(
+        "--depth", choices=DEPTH_CHOICES, default="model", help=DEPTH_HELP,
+    )  # fmt: skip
+    r.add_argument("--flow", choices=FLOW_CHOICES, default="model", help=FLOW_HELP)
+    r.add_argument("--model-set", default="default", help="named depth + flow models (see `dfvo models list`)")
+    r.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
+                   help="folder of extra model sets, one sub-folder each (default: $DFVO_MODEL_DIR)")
+    r.add_argument("--config", help="TOML or JSON file overriding any part of the configuration")
+    r.add_argument("--intrinsics", type=intrinsics_arg, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
+    r.add_argument("--gt-scale", help="ground-truth trajectory: take each frame's translation length from it")
+    r.add_argument("--gt", help="ground-truth trajectory for the final evaluation (else the dataset's own)")
+    r.add_argument("--plot-align", choices=[a.value for a in Alignment], default="none",
+                   help="alignment of the plot written beside --out (<out>.png) against ground truth")  # fmt: skip
+    r.add_argument("--json", action="store_true", help="also print the metrics as JSON")
+    r.add_argument("--depth-model", help="ONNX depth model (a file meeting the model contract)")
+    r.add_argument("--flow-model", help="ONNX flow model: a flow_features file (its decoder beside it) or flow_pair")
+    r.add_argument(
+        "--workers", type=int, default=0,
+        help="measure depth and flow in N worker processes, ahead of the geometry (0: in-process)",
+    )  # fmt: skip
+    r.add_argument(
+        "--precision",
+        choices=["exact", "fast", "auto"],
+        default="exact",
+        help="exact: FP32 (OpenVINO on CPU when installed, else ONNX Runtime; DFVO_EXACT_ENGINE picks); "
+        "fast: BF16 OpenVINO where the CPU has it; auto: fast if possible",
+    )
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    e = sub.add_parser("eval", help="KITTI-protocol metrics of a trajectory against ground truth")
+    e.add_argument("--gt", required=True, help="ground-truth trajectory (KITTI poses.txt or TUM groundtruth.txt)")
+    e.add_argument("--pred", required=True, help="estimated trajectory (KITTI, KITTI indexed or TUM)")
+    e.add_argument("--align", choices=[a.value for a in Alignment], default="none",
+                   help="none (anchored at the first frame), scale, 6dof or 7dof (Umeyama) before the metrics")
+    e.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    e.add_argument("--plot", help="write a PNG plot here")
+    e.set_defaults(func=cmd_eval)

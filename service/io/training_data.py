@@ -1,0 +1,222 @@
+"""Training data for the default models, read in place from the datasets (never copied), and the
+``dfvo train`` commands.
+
+Splits are by frame index so that evaluation can report held-out numbers: KITTI 06 frames ≥ 40 and
+odd-numbered TUM depth frames are never trained on.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core import DfvoConfig, Intrinsics
+from dfvo_core.correspondences import fb_inconsistency_px
+from dfvo_core.frames import FramePreparer
+from dfvo_core.se3 import se3_inverse
+from dfvo_core.sources.dis_flow import DisFlow
+from dfvo_core.sources.stereo_depth import StereoDepth
+from dfvo_core.synthetic import StreetScene, street_trajectory
+from dfvo_core.types import FlowPair
+from models.recipe import DepthKind, FlowKind, SourceRecipe
+from service.io.datasets import open_sequence
+from service.io.datasets.base import Sequence
+from service.runner import build_odometry
+
+__all__ = [
+    "KITTI_HELD_OUT_FROM",
+    "kitti_stereo_clips",
+    "rendered_examples",
+    "tum_examples",
+]
+
+KITTI_HELD_OUT_FROM = 40  # kitti/06 frames from here on are evaluation only
+WORK_SIZE = (640, 192)
+U8 = NDArray[np.uint8]
+F64 = NDArray[np.float64]
+
+
+def _grey(image: U8) -> U8:
+    return image if image.ndim == 2 else np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), np.uint8)
+
+
+def stereo_poses(seq: Sequence) -> dict[int, F64]:
+    """Left-camera poses from the project's own stereo VO (DIS flow + block-matching depth)."""
+    recipe = SourceRecipe(DepthKind.STEREO, FlowKind.DIS, stereo_baseline_m=seq.baseline_m)
+    vo = build_odometry(seq, recipe, DfvoConfig())
+    return {r.frame_index: r.T_w_cur for r in vo.run(seq.frames(right=True))}
+
+
+def kitti_stereo_clips(root: Path, last_target: int = KITTI_HELD_OUT_FROM - 1) -> list[object]:
+    """Clips (pair at k with both views at k±1) for targets 1 … ``last_target``."""
+    from models.training.depth import StereoClip
+
+    seq = open_sequence(root)
+    if not (seq.has_right and seq.baseline_m):
+        raise ValueError(f"{root}: training clips need a rectified stereo sequence")
+    assert seq.baseline_m is not None
+    poses = stereo_poses(seq)
+    preparer = FramePreparer(seq.camera, WORK_SIZE)
+    stereo = StereoDepth(seq.baseline_m)
+    frames: dict[int, tuple[U8, U8, NDArray[np.float32]]] = {}
+    for frame in seq.frames(right=True):
+        if frame.index > last_target + 1:
+            break
+        prepared = preparer.prepare(frame)
+        assert prepared.right_native is not None
+        right = cv2.resize(_grey(prepared.right_native), WORK_SIZE, interpolation=cv2.INTER_AREA)
+        depth = stereo.depth(prepared)
+        assert depth is not None
+        frames[frame.index] = (_grey(prepared.image_work), np.asarray(right, np.uint8), preparer.depth_to_work(depth))
+    K = preparer.camera_work.K
+    clips: list[object] = []
+    for k in range(1, last_target + 1):
+        if not all(i in frames and i in poses for i in (k - 1, k, k + 1)):
+            continue
+        (l0, r0, _), (l1, r1, d1), (l2, r2, _) = frames[k - 1], frames[k], frames[k + 1]
+        clips.append(
+            StereoClip(
+                left=l1, right=r1, prev_left=l0, prev_right=r0, next_left=l2, next_right=r2, K=K,
+                baseline_m=float(seq.baseline_m),
+                T_prev_cur=se3_inverse(poses[k - 1]) @ poses[k], T_next_cur=se3_inverse(poses[k + 1]) @ poses[k],
+                depth_left_m=d1,
+            )
+        )  # fmt: skip
+    return clips
+
+
+def tum_examples(root: Path, parity: int = 0) -> list[object]:
+    """Undistorted TUM frames with their registered depth; ``parity`` 0 = even positions (training)."""
+    from models.training.depth import DepthExample
+
+    seq = open_sequence(root)
+    preparer = FramePreparer(seq.camera, seq.camera.size)
+    out: list[object] = []
+    specs = [s for s in seq.specs if s.depth is not None]
+    for i, spec in enumerate(specs):
+        if i % 2 != parity:
+            continue
+        prepared = preparer.prepare(seq.frame(spec, depth=True))
+        assert prepared.depth_native_m is not None
+        out.append(DepthExample(_grey(prepared.image_work), prepared.depth_native_m))
+    return out
+
+
+def rendered_examples(n_scenes: int = 6, frames_per_scene: int = 20, seed: int = 0) -> list[object]:
+    """Street scenes rendered with a KITTI-like camera at the working size, with exact depth."""
+    from models.training.depth import DepthExample
+
+    rng = np.random.default_rng(seed)
+    out: list[object] = []
+    for s in range(n_scenes):
+        scene = StreetScene(
+            seed=seed * 1000 + s, ground_y=float(rng.uniform(1.5, 1.8)), half_width=float(rng.uniform(5.0, 10.0))
+        )
+        cam = Intrinsics(
+            fx=float(rng.uniform(350, 390)), fy=float(rng.uniform(350, 390)), cx=float(rng.uniform(300, 330)),
+            cy=float(rng.uniform(85, 105)), width=WORK_SIZE[0], height=WORK_SIZE[1],
+        )  # fmt: skip
+        for T in street_trajectory(frames_per_scene, step_m=3.0, seed=seed * 1000 + s):
+            image, depth = scene.render(cam, T)
+            depth[depth > 100.0] = 0.0
+            out.append(DepthExample(image, depth))
+    return out
+
+
+def train_default_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2,
+                        indoor: bool = True) -> Path:  # fmt: skip
+    """The committed depth model's recipe: KITTI 06 stereo clips (frames < 40), rendered streets and
+    (``indoor``) the even TUM frames with a scale-invariant loss on their sensor depth.
+
+    Measured on earlier runs of this recipe: with TUM's metric depth as a target, a network this small
+    learns the desk's depth at the bottom of the image and predicts ~0.85 m over whole unseen street
+    frames (kitti/07); without TUM at all, indoor shape suffers (TUM abs-rel 0.38). Shape-only indoor
+    supervision keeps both. Returns the state-dict path."""
+    from models.training.depth import DepthRecipe, train_depth
+
+    data = shared / "data"
+    clips = kitti_stereo_clips(data / "kitti" / "06_f0000-0050")
+    sensor = tum_examples(data / "tum" / "fr1_xyz_f000-099", parity=0) if indoor else []
+    rendered = rendered_examples(seed=seed)
+    recipe = DepthRecipe(steps=steps, seed=seed, threads=threads, sensor_per_batch=2 if indoor else 0)
+    train_depth(clips, rendered, sensor, recipe, out_dir)  # type: ignore[arg-type]
+    return out_dir / "depth.pt"
+
+
+def _work_frames(root: Path, last: int | None = None) -> list[U8]:
+    seq = open_sequence(root)
+    size = WORK_SIZE if seq.camera.width / seq.camera.height > 2.5 else seq.camera.size
+    preparer = FramePreparer(seq.camera, size)
+    out = []
+    for frame in seq.frames():
+        if last is not None and frame.index > last:
+            break
+        out.append(_grey(preparer.prepare(frame).image_work))
+    return out
+
+
+TEACHER_FB_PX = 1.0  # teacher flow is kept where its forward–backward inconsistency is below this
+
+
+def teacher_flow(first: U8, second: U8, dis: DisFlow) -> NDArray[np.float32]:
+    """(H,W,4) DIS forward then backward flow, NaN where that direction is not forward–backward consistent."""
+    pair = dis.flow_pair(first, second)
+    out = np.concatenate([pair.forward_hw2, pair.backward_hw2], -1).astype(np.float32)
+    bad_fwd = fb_inconsistency_px(pair) >= TEACHER_FB_PX
+    bad_bwd = fb_inconsistency_px(FlowPair(pair.backward_hw2, pair.forward_hw2)) >= TEACHER_FB_PX
+    out[bad_fwd, :2] = np.nan
+    out[bad_bwd, 2:] = np.nan
+    return out
+
+
+def real_flow_pairs(data: Path, teacher: bool = True) -> list[object]:
+    """Consecutive frames of KITTI raw 0001, KITTI 06 (frames < 40) and TUM fr1 (grey, working size),
+    with the DIS teacher flow (``teacher``)."""
+    from models.training.flow import FlowPairExample
+
+    sequences = [
+        _work_frames(data / "kitti" / "raw_2011_09_26_drive_0001_sync"),
+        _work_frames(data / "kitti" / "06_f0000-0050", last=KITTI_HELD_OUT_FROM - 1),
+        _work_frames(data / "tum" / "fr1_xyz_f000-099"),
+    ]
+    dis = DisFlow("medium")
+    return [
+        FlowPairExample(a, b, teacher=teacher_flow(a, b, dis) if teacher else None)
+        for frames in sequences
+        for a, b in itertools.pairwise(frames)
+    ]
+
+
+def rendered_flow_pairs(n_scenes: int = 4, frames_per_scene: int = 16, seed: int = 1) -> list[object]:
+    from dfvo_core.synthetic import flow_from_depth
+    from models.training.flow import FlowPairExample
+
+    rng = np.random.default_rng(seed)
+    out: list[object] = []
+    for s in range(n_scenes):
+        scene = StreetScene(seed=seed * 1000 + s, ground_y=float(rng.uniform(1.5, 1.8)))
+        cam = Intrinsics(fx=369.0, fy=367.0, cx=314.0, cy=95.0, width=WORK_SIZE[0], height=WORK_SIZE[1])
+        poses = street_trajectory(frames_per_scene, step_m=float(rng.uniform(0.8, 1.6)), seed=seed * 1000 + s)
+        renders = [scene.render(cam, T) for T in poses]
+        for (a, da), (b, _), Ta, Tb in zip(renders, renders[1:], poses, poses[1:], strict=False):
+            flow = flow_from_depth(da, cam.K, se3_inverse(Tb) @ Ta)
+            out.append(FlowPairExample(a, b, flow))
+    return out
+
+
+def train_default_flow(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
+    """The committed flow model's recipe: real consecutive pairs (self-supervised, with the DIS teacher)
+    + rendered pairs with exact flow."""
+    from models.registry import DEPTH_FILE, ZOO_DIR
+    from models.training.flow import FlowRecipe, encoder_state_from_onnx, train_flow
+
+    data = shared / "data"
+    recipe = FlowRecipe(steps=steps, seed=seed, threads=threads)
+    encoder = encoder_state_from_onnx(ZOO_DIR / DEPTH_FILE)  # the shipped depth model's, frozen
+    train_flow(real_flow_pairs(data), rendered_flow_pairs(seed=seed + 1), recipe, out_dir,  # type: ignore[arg-type]
+               encoder)  # fmt: skip
+    return out_dir / "flow.pt"

@@ -1,6 +1,0 @@
-"""Where sessions live: Redis (shared by replicas, survives restarts) or in-process memory."""
-
-from service.store.base import PoseRecord, SessionStore, StoreUnavailableError
-from service.store.memory import MemoryStore
-
-__all__ = ["MemoryStore", "PoseRecord", "SessionStore", "StoreUnavailableError"]

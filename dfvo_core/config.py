@@ -1,10 +1,11 @@
 """One typed configuration tree whose defaults are the paper's reference model.
 
 Defaults follow ``options/examples/default_configuration.yml`` of the reference implementation
-(dfvo-reference.md §1.12) except where a field's description says it improves on it (one MAGSAC run
-with the full K instead of five RANSAC runs with fx only, a closed-form scale consensus instead of
-sklearn's RANSAC, correct grid cells). ``DfvoConfig.reference()`` restores the reference-style values
-that matter for speed and robustness, for side-by-side benchmarks.
+(Zhan et al., ICRA 2020) except where a field's description says it improves on it (README: Where we
+differ from the reference implementation: one MAGSAC run with the full K instead of five RANSAC runs
+with fx only, a closed-form scale consensus instead of sklearn's RANSAC, correct grid cells).
+``DfvoConfig.reference()`` restores the reference-style values that matter for speed and robustness,
+for side-by-side benchmarks.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ class SelectionMethod(StrEnum):
 
 
 class KeypointConfig(_Frozen):
-    """Correspondence selection from dense forward/backward flow (dfvo-reference.md §1.4)."""
+    """Correspondence selection from dense forward/backward flow (Zhan et al., ICRA 2020, §III)."""
 
     method: SelectionMethod = SelectionMethod.LOCAL_BEST_N
     num_points: int = Field(2000, ge=8)
@@ -120,7 +121,7 @@ class GricSigma(StrEnum):
 
 
 class EssentialConfig(_Frozen):
-    """Essential-matrix tracker (dfvo-reference.md §1.5)."""
+    """Essential-matrix tracker (Zhan et al., ICRA 2020, §III)."""
 
     method: EssentialMethod = Field(
         EssentialMethod.MAGSAC, description="MAGSAC++ (ours, one run) or the reference's plain RANSAC"
@@ -150,7 +151,7 @@ class ScaleMethod(StrEnum):
 
 
 class ScaleConfig(_Frozen):
-    """Scale from triangulated vs. current-frame depth (dfvo-reference.md §1.6a)."""
+    """Scale from triangulated vs. current-frame depth (Zhan et al., ICRA 2020, §III: scale recovery)."""
 
     method: ScaleMethod = Field(
         ScaleMethod.CONSENSUS, description="deterministic closed-form consensus, or sklearn-style RANSAC"
@@ -161,7 +162,7 @@ class ScaleConfig(_Frozen):
 
 
 class PnPConfig(_Frozen):
-    """PnP on the reference frame's depth (dfvo-reference.md §1.7)."""
+    """PnP on the reference frame's depth (Zhan et al., ICRA 2020, §III)."""
 
     iterations: int = Field(100, ge=1)
     reprojection_px: float = Field(1.0, gt=0.0)
@@ -179,7 +180,7 @@ class TrackingMode(StrEnum):
 
 
 class TrackingConfig(_Frozen):
-    """Decision logic between trackers (dfvo-reference.md §1.9) and our additions."""
+    """Decision logic between trackers (Zhan et al., ICRA 2020, §III) and our additions."""
 
     mode: TrackingMode = TrackingMode.HYBRID
     no_motion_flow_px: float = Field(

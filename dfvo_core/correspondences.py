@@ -1,4 +1,4 @@
-"""Forward–backward flow consistency and correspondence selection (dfvo-reference.md §1.3–§1.4).
+"""Forward–backward flow consistency and correspondence selection (Zhan et al., ICRA 2020, §III).
 
 Candidates are all ref pixels ``p`` (integer coordinates) paired with ``p + F_fwd(p)`` in cur.
 """

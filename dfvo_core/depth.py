@@ -1,4 +1,4 @@
-"""Depth-map validity: crop and range mask (dfvo-reference.md §1.2 ``preprocess_depth``)."""
+"""Depth-map validity: crop and range mask (README: What it does, CNN depth)."""
 
 from __future__ import annotations
 

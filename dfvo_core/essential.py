@@ -1,4 +1,4 @@
-"""Rotation and translation direction from the essential matrix (dfvo-reference.md §1.5).
+"""Rotation and translation direction from the essential matrix (Zhan et al., ICRA 2020, §III; README: Where we differ).
 
 One MAGSAC++ run with the full camera matrix by default (the reference runs plain RANSAC five times
 with fx only), GRIC against a homography, and a vectorised cheirality test over the inliers.

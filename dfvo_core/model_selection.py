@@ -1,4 +1,4 @@
-"""Torr's GRIC, choosing between an essential matrix and a homography (dfvo-reference.md §1.5a).
+"""Torr's GRIC, choosing between an essential matrix and a homography (Torr, 1998; Zhan et al., ICRA 2020, §III).
 
 ``GRIC = Σᵢ min(eᵢ²/σ², λ₃(r − d)) + λ₁·d·n + λ₂·k`` with r = 4, λ₁ = ln r, λ₂ = ln(r·n), λ₃ = 2.
 E has d = 3, k = 5; H has d = 2, k = 8. The lower score wins. Residuals are first-order geometric

@@ -1,4 +1,4 @@
-"""PnP on the reference frame's depth, the fallback when E is unstable (dfvo-reference.md §1.7).
+"""PnP on the reference frame's depth, the fallback when E is unstable (Zhan et al., ICRA 2020, §III).
 
 Ref pixels with valid depth are back-projected, ``X_ref = z·K⁻¹[x, y, 1]ᵀ``, and matched to their cur
 pixels; ``solvePnPRansac`` gives ``T_cur_ref``, which is inverted to ``T_ref_cur``. Unlike the

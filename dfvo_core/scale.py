@@ -1,4 +1,4 @@
-"""Metric scale of the essential-matrix translation from depth (dfvo-reference.md §1.6a).
+"""Metric scale of the essential-matrix translation from depth (Zhan et al., ICRA 2020, §III: scale recovery).
 
 Points triangulated with ‖t‖ = 1 have depths ``z_tri`` in the cur camera; the depth map gives
 ``z_depth`` at the same pixels. The model is ``1 ≈ s·rᵢ`` with ``rᵢ = z_tri,i / z_depth,i``; inliers

@@ -1,7 +1,7 @@
 """ONNX depth and flow sources: the CNN side of the ``DepthSource`` / ``FlowSource`` seam.
 
 Pre- and post-processing follow each model's contract and, for the DF-VO networks, the reference
-(dfvo-reference.md §1.2–§1.3): depth input resized to the feed size (LANCZOS), disparity turned into
+(README: CNN depth and flow): depth input resized to the feed size (LANCZOS), disparity turned into
 depth and multiplied; flow inputs resized with ``align_corners=True`` bilinear sampling to a
 multiple-of-32 size matching the aspect ratio, the finest flow upsampled back and rescaled to
 working-resolution pixels. Each frame's flow features are computed once and reused for both

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import posixpath
 import shutil
-import socket
-import subprocess
-import time
-from collections.abc import Generator, Iterator, Sequence
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +15,7 @@ import pytest
 from dfvo_core import FlowPair, Intrinsics
 from dfvo_core.se3 import relative_se3
 from dfvo_core.synthetic import StreetScene, exact_flow_pair, street_trajectory
+from service.bench.local_redis import LocalRedis
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CAMERA = Intrinsics(370.0, 368.0, 319.5, 95.5, 640, 192)
@@ -58,72 +56,12 @@ def shared(path: str) -> Path:
     return p
 
 
-class RedisServer:
-    """A private ``redis-server`` on a free loopback port with its own directory and no persistence
-    (unless ``args`` ask for it): tests flush and restart only a server they started."""
-
-    def __init__(self, binary: str, directory: Path, args: Sequence[str] = ("--appendonly", "no")) -> None:
-        self.binary, self.directory, self.args = binary, directory, tuple(args)
-        self.port = 0
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    @property
-    def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
+class RedisServer(LocalRedis):
+    """A private ``redis-server`` for a test: tests flush and restart only a server they started."""
 
     def start(self, timeout_s: float = 10.0) -> None:
-        """Start it (again on the same port after ``stop``) and return once it answers PING."""
         _require_marker("redis", "a Redis server")
-        for _ in range(3):  # a free port can be taken between the probe and redis-server's bind
-            port = self.port or _free_port()
-            if self._launch(port, timeout_s):
-                self.port = port
-                return
-            if self.port:
-                break
-        log = self.directory / "redis.log"
-        tail = log.read_text(errors="replace")[-2000:] if log.is_file() else ""
-        raise RuntimeError(f"the private redis-server did not start:\n{tail}")
-
-    def _launch(self, port: int, timeout_s: float) -> bool:
-        import redis
-
-        self.proc = subprocess.Popen(
-            [self.binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", *self.args,
-             "--dir", str(self.directory), "--logfile", str(self.directory / "redis.log")],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        client = redis.Redis(host="127.0.0.1", port=port, socket_connect_timeout=0.5, socket_timeout=0.5)
-        deadline = time.monotonic() + timeout_s
-        try:
-            while time.monotonic() < deadline and self.proc.poll() is None:
-                try:
-                    if client.ping():
-                        return True
-                except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
-                    time.sleep(0.02)
-        finally:
-            client.close()
-        self.stop()
-        return False
-
-    def stop(self) -> None:
-        if self.proc is None:
-            return
-        proc, self.proc = self.proc, None
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+        super().start(timeout_s)
 
 
 @pytest.fixture(scope="session")

@@ -24,7 +24,7 @@ from models.pool import InferenceError
 from models.registry import ModelSet
 from service.api.commit import Committer, held
 from service.api.decode import Decoder, FrameUpload
-from service.api.errors import FrameOutOfOrder, InvalidFrame, ServiceError
+from service.api.errors import FrameOutOfOrder, InvalidFrame, ServiceError, SessionNotFound
 from service.api.limits import RateLimiter
 from service.api.metrics import ServiceMetrics
 from service.api.pipeline import FramePipeline
@@ -73,6 +73,15 @@ class SessionManager:
             depth_source=options.recipe.depth_source_name, flow_source=options.recipe.flow_source_name,
             cached_bytes=self.frames.cached_bytes(session_id), links=session_links(session_id),
         )  # fmt: skip
+
+    def list_sessions(self, owner: str | None = None) -> list[SessionPublic]:
+        found = []
+        for session_id in self.sessions.owned(owner):
+            try:
+                found.append(self.describe(session_id, owner))
+            except SessionNotFound:  # deleted or expired meanwhile
+                continue
+        return found
 
     def trajectory(self, session_id: str, owner: str | None = None) -> list[PoseRecord]:
         self.sessions.read(session_id, owner)
@@ -180,8 +189,6 @@ class SessionManager:
     def prefetch(self, session_id: str, upload: FrameUpload, owner: str | None = None) -> None:
         """Start inference of a frame that will be tracked next (WebSocket look-ahead) while the previous
         frame's geometry runs. Best effort: on any problem the frame is measured when it is processed."""
-        if not self.frames.pooled:
-            return
         try:
             options = self.sessions.read(session_id, owner)
             self.frames.prefetch(session_id, options, upload.frame_index,
@@ -189,6 +196,10 @@ class SessionManager:
                                  lambda: self.sessions.last(session_id) is not None)  # fmt: skip
         except (ServiceError, DfvoError, InferenceError, StoreUnavailableError):
             return
+
+    def measures_ahead(self, session_id: str) -> bool:
+        """Whether frames read ahead of a session are worth a prefetch (its measurements come from a pool)."""
+        return self.frames.pooled(session_id)
 
     def close(self) -> None:
         """Shut down the decoder and store-writer threads and the inference worker processes."""

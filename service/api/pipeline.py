@@ -35,17 +35,17 @@ class SessionOptions:
 
 
 class FramePipeline:
-    """``measure`` → ``VisualOdometry.track`` for each session; with ``workers`` the networks run in one
-    inference pool per recipe (and are only checked here, never kept), else in this process (one
-    loaded network per file, shared by the sessions)."""
+    """``measure`` → ``VisualOdometry.track`` for each session. Where ``Settings.pool_workers`` says so, a
+    session's depth and flow come from one inference pool per recipe (its networks only checked here,
+    never kept), else from this process (one loaded network per file, shared by the sessions)."""
 
     def __init__(self, settings: Settings, metrics: ServiceMetrics) -> None:
         self.settings, self.metrics = settings, metrics
-        self.pooled = settings.workers > 0
         self._networks = NetworkCache(settings.precision)
         self._checked: set[tuple[str, str]] = set()
         self._pools: dict[SourceRecipe, InferencePool] = {}
         self._pipelines: dict[str, tuple[VisualOdometry, Lookahead]] = {}
+        self._pooled: set[str] = set()  # sessions whose measurements come from a pool
         # the last state this process committed per session: skips decoding the checkpoint when this
         # process served the previous frame too (valid only while it matches the newest record)
         self._states: dict[str, OdometryState] = {}
@@ -58,13 +58,15 @@ class FramePipeline:
             camera = Intrinsics.from_values([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion], cam.width, cam.height)
             config = DfvoConfig().merged({"image": {"width": request.working_width, "height": request.working_height}})
             config = config_for(options.recipe.depth, config).merged(request.tracker)
-            if self.pooled:  # the workers measure: check the networks once, keep only the geometry here
+            workers = self.settings.pool_workers(bool(options.recipe.networks))
+            if workers:  # the workers measure: check the networks once, keep only the geometry here
                 for path, kind in options.recipe.networks:
                     if (str(path), kind) not in self._checked:
                         self._networks.load(path, kind)
                         self._checked.add((str(path), kind))
                 vo = VisualOdometry(camera, DisFlow(), None, config)  # its sources are never asked
-                measurer: Measurer = self._pool(options.recipe)
+                measurer: Measurer = self._pool(options.recipe, workers)
+                self._pooled.add(session_id)
             else:
                 depth, flow = build_sources(options.recipe, self._networks)
                 vo = VisualOdometry(camera, flow, depth, config)
@@ -78,10 +80,14 @@ class FramePipeline:
         built = self._pipelines.get(session_id)
         return built[0] if built is not None else self.build(session_id, options)
 
-    def _pool(self, recipe: SourceRecipe) -> InferencePool:
+    def _pool(self, recipe: SourceRecipe, workers: int) -> InferencePool:
         if recipe not in self._pools:
-            self._pools[recipe] = InferencePool(recipe, self.settings.workers, self.settings.worker_queue)
+            self._pools[recipe] = InferencePool(recipe, workers, self.settings.worker_queue)
         return self._pools[recipe]
+
+    def pooled(self, session_id: str) -> bool:
+        """Whether the session's depth and flow come from a pool (then frames can be measured ahead)."""
+        return session_id in self._pooled
 
     def state(self, session_id: str, last: PoseRecord | None, load: Callable[[], bytes | None]) -> OdometryState:
         """The state after the session's newest record: this process's own when it committed that record
@@ -111,7 +117,7 @@ class FramePipeline:
                 prepared = vo.preparer.prepare(frame)
                 timings = {"prepare": (time.perf_counter() - start) * 1e3}
                 future = ahead.measurer.submit(session_id, prepared, state.image_ref_work)
-            if self.pooled:
+            if self._pools:
                 self.metrics.pool_queue.set(sum(p.pending for p in self._pools.values()))
             measured = future.result(timeout=120)
         except PoolBusyError as exc:
@@ -131,9 +137,9 @@ class FramePipeline:
         """Start measuring frame ``index`` (built by ``frame``) that will be tracked next (WebSocket
         look-ahead), in the pool, while the previous frame's geometry runs here; a session with history
         this process has not seen (another replica's) is measured when it is processed."""
-        if not self.pooled:
-            return
         vo = self.pipeline(session_id, options)
+        if not self.pooled(session_id):
+            return
         ahead = self._pipelines[session_id][1]
         newest = ahead.newest(session_id)
         if (newest is None and has_history()) or (newest is not None and index <= newest[0]):
@@ -150,6 +156,7 @@ class FramePipeline:
     def drop(self, session_id: str) -> None:
         self.forget(session_id)
         self._pipelines.pop(session_id, None)
+        self._pooled.discard(session_id)
 
     def cached_bytes(self, session_id: str) -> int:
         """Bytes of the arrays this process keeps for a session: the checkpoint state, the newest prepared

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+import os
+from typing import Literal
+
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["Settings"]
@@ -18,11 +21,30 @@ class Settings(BaseSettings):
     max_pixels: int = Field(4096 * 4096, ge=64 * 64)
     lock_timeout_s: float = Field(30.0, gt=0, description="per-session lock across replicas")
     api_keys: str | None = Field(None, description="comma-separated bearer tokens; unset = no authentication")
-    workers: int = Field(0, ge=0, le=64, description="inference worker processes; 0 = in the request threads")
+    workers: int | Literal["auto"] = Field(
+        "auto", description="inference worker processes: auto = a pool for sessions that run a network, sized "
+        "from the cores (classical sources stay in the request threads); N = a pool of N for every session; "
+        "0 = everything in the request threads",
+    )
     worker_queue: int = Field(16, ge=1, description="inference requests in flight across sessions (backpressure)")
     max_fps: float | None = Field(None, gt=0, description="frames per second per session (burst of 2 s); unset = any")
     model_dir: str | None = Field(None, description="folder of extra model sets, one sub-folder per set")
     precision: str = Field("exact", pattern="^(exact|fast|auto)$", description="CNN inference path")
+
+    @field_validator("workers")
+    @classmethod
+    def _workers_in_range(cls, v: int | str) -> int | str:
+        if isinstance(v, int) and not 0 <= v <= 64:
+            raise ValueError("workers must be auto or 0 to 64")
+        return v
+
+    def pool_workers(self, runs_networks: bool) -> int:
+        """Worker processes for a session's recipe (0: measure in the request threads). auto: one per two
+        cores, at least one, at most four (each worker runs depth and flow side by side), and only
+        where a network runs (`dfvo bench load --in-thread` compares both on the machine at hand)."""
+        if self.workers == "auto":
+            return max(1, min(4, (os.cpu_count() or 1) // 2)) if runs_networks else 0
+        return int(self.workers)
 
     def key_set(self) -> frozenset[str]:
         return frozenset(k.strip() for k in (self.api_keys or "").split(",") if k.strip())

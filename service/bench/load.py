@@ -3,7 +3,7 @@
 1. The pool alone: ``workers`` inference processes with the chosen model set, fed by as many streams
    as there will be sessions, kept full; frames per second is the inference-bound throughput, measured
    before and after (2) and averaged (the machine's speed drifts).
-2. The service (``dfvo serve`` with ``DFVO_WORKERS`` set, Redis when one answers): ``sessions``
+2. The service (``dfvo serve`` with ``DFVO_WORKERS`` set, a private Redis): ``sessions``
    WebSocket clients stream the same frames at once; frames per second over all sessions from the
    moment every session's first frame is answered (a session's start, depth only, is left out as the
    pool's warm-up is), and that as a fraction of (1). Where the cores went: CPU per frame of the
@@ -32,7 +32,7 @@ import numpy as np
 from models.registry import resolve_model_set
 from service.api.protocol import StreamMessage
 from service.api.schemas import CameraIn
-from service.bench.service import bench_redis_and_port, start_service
+from service.bench.service import bench_store, start_service
 from service.client import DfvoClient
 from service.io.datasets import open_sequence
 
@@ -146,7 +146,10 @@ def _marginal_stream_bytes(rc: Any, key: str, n: int = 500) -> float:
 
 
 def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2,
-               model_dir: Path | None = None, model_set: str = "dfvo-random") -> dict[str, Any]:  # fmt: skip
+               model_dir: Path | None = None, model_set: str = "dfvo-random",
+               in_thread: bool = False) -> dict[str, Any]:  # fmt: skip
+    """``in_thread``: also stream the same sessions through a service with ``DFVO_WORKERS=0`` (depth and
+    flow in its request threads), between the pooled run and the pool's second measurement."""
     seq = open_sequence(source)
     specs = seq.specs[: frames + 1]
     messages = [StreamMessage(s.index, s.timestamp, s.image.read_bytes()) for s in specs]  # type: ignore[union-attr]
@@ -163,6 +166,11 @@ def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2
         # per cent within minutes, so the service is compared with the mean of the two
         before = pool_fps()
         report |= _service_load(model_dir, model_set, seq, messages, sessions, workers)
+        if in_thread:
+            alone = _service_load(model_dir, model_set, seq, messages, sessions, 0)
+            report["in_thread"] = {k: alone[k] for k in ("service_fps", "service_process_cpu_ms_per_frame",
+                                                        "rss_peak_mb_service_and_workers", "errors")}  # fmt: skip
+            report["pooled_over_in_thread"] = report["service_fps"] / alone["service_fps"]
         after = pool_fps()
     report["pool_fps_before_after"] = [before[0], after[0]]
     report["pool_workers_cpu_ms_per_frame"] = (before[1] + after[1]) / 2
@@ -173,7 +181,12 @@ def bench_load(source: str, sessions: int = 4, frames: int = 8, workers: int = 2
 
 def _service_load(model_dir: Path, model_set: str, seq: Any, messages: list[StreamMessage], sessions: int,
                   workers: int) -> dict[str, Any]:  # fmt: skip
-    redis_url, port = bench_redis_and_port()
+    with bench_store() as (redis_url, port):
+        return _service_load_on(model_dir, model_set, seq, messages, sessions, workers, redis_url, port)
+
+
+def _service_load_on(model_dir: Path, model_set: str, seq: Any, messages: list[StreamMessage], sessions: int,
+                     workers: int, redis_url: str | None, port: int) -> dict[str, Any]:  # fmt: skip
     url = f"http://127.0.0.1:{port}"
     proc = start_service(port, redis_url, {"DFVO_WORKERS": str(workers), "DFVO_MODEL_DIR": str(model_dir),
                                            "DFVO_WORKER_QUEUE": str(4 * sessions)})  # fmt: skip

@@ -1,6 +1,6 @@
 """``dfvo bench service``: the service against the in-process pipeline on one sequence, in one run.
 
-Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-process store), then:
+Starts ``dfvo serve`` as a real process (a private ``redis-server``, or ``DFVO_REDIS_URL``), then:
 * tracks the sequence in-process (the reference trajectory and per-frame pipeline time);
 * sends the dataset's PNG files as they are, or (``--encoding jpeg``) JPEG re-encodings, what camera
   streams send, which the in-process run then tracks too;
@@ -20,12 +20,15 @@ Starts ``dfvo serve`` as a real process (Redis when one answers, else the in-pro
 from __future__ import annotations
 
 import os
+import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -38,11 +41,12 @@ from models.recipe import DepthKind, FlowKind, SourceRecipe
 from service.api.decode import decode_image
 from service.api.protocol import StreamMessage
 from service.api.schemas import CameraIn
+from service.bench.local_redis import LocalRedis, free_port
 from service.client import DfvoClient
 from service.io.datasets import open_sequence
 from service.runner import build_odometry
 
-__all__ = ["bench_redis_and_port", "bench_service", "start_service"]
+__all__ = ["bench_service", "bench_store", "start_service"]
 
 
 def _rss_mb(pid: int) -> float:
@@ -74,27 +78,24 @@ def start_service(port: int, redis_url: str | None,
     raise RuntimeError("the service did not start")
 
 
-def bench_redis_and_port() -> tuple[str | None, int]:
-    """An emptied benchmark Redis database (None without a server) and a free loopback port."""
-    redis_url = _redis_url()
-    if redis_url:
-        import redis
-
-        redis.Redis.from_url(redis_url).flushdb()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return redis_url, int(s.getsockname()[1])
-
-
-def _redis_url() -> str | None:
-    try:
-        import redis
-
-        url = os.environ.get("DFVO_REDIS_URL", "redis://127.0.0.1:6379/13")
-        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
-        return url
-    except Exception:
-        return None
+@contextmanager
+def bench_store() -> Iterator[tuple[str | None, int]]:
+    """(Redis URL, free loopback port for the service): ``DFVO_REDIS_URL`` when set (used as it is,
+    never flushed: sessions have their own keys), else a private ``redis-server`` started for the run
+    and stopped after it, else None (the in-process store)."""
+    port = free_port()
+    url = os.environ.get("DFVO_REDIS_URL")
+    binary = shutil.which("redis-server")
+    if url or binary is None:
+        yield url, port
+        return
+    with tempfile.TemporaryDirectory() as folder:
+        server = LocalRedis(binary, Path(folder))
+        server.start()
+        try:
+            yield server.url, port
+        finally:
+            server.stop()
 
 
 def _as_jpeg(frames: list[Frame]) -> tuple[list[Frame], list[tuple[bytes, bytes | None]]]:
@@ -124,6 +125,11 @@ def _decode_floor_ms(images: list[bytes]) -> float:
 
 def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> dict[str, Any]:
     """``encoding``: ``png`` sends the dataset's own files as they are; ``jpeg`` re-encodes them."""
+    with bench_store() as (redis_url, port):
+        return _bench_service(source, kill_after, encoding, redis_url, port)
+
+
+def _bench_service(source: str, kill_after: int, encoding: str, redis_url: str | None, port: int) -> dict[str, Any]:
     seq = open_sequence(source)
     depth = DepthKind.STEREO if seq.has_right and seq.baseline_m else DepthKind.NONE
     baseline = seq.baseline_m if depth is DepthKind.STEREO else None
@@ -155,7 +161,6 @@ def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> d
         StreamMessage(s.index, s.timestamp, left, right if mode == "stereo" else None)
         for s, (left, right) in zip(seq.specs, sent, strict=True)
     ]
-    redis_url, port = bench_redis_and_port()
     url = f"http://127.0.0.1:{port}"
     report: dict[str, Any] = {"source": source, "encoding": encoding, "frames": len(frames),
                               "bytes_per_frame": statistics.median(len(a) + len(b or b"") for a, b in sent),

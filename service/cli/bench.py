@@ -42,7 +42,7 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     from service.bench.load import bench_load
 
     r = bench_load(args.source, args.sessions, args.frames, args.workers,
-                   Path(args.model_dir) if args.model_dir else None, args.model_set)  # fmt: skip
+                   Path(args.model_dir) if args.model_dir else None, args.model_set, args.in_thread)  # fmt: skip
     if args.json:
         print(json.dumps(r))
         return 0
@@ -58,6 +58,11 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     if "redis_state_bytes_per_session" in r:
         print(f"  Redis: state {r['redis_state_bytes_per_session'] / 1e6:.2f} MB per session, "
               f"{r['redis_bytes_per_frame']:.0f} B per trajectory frame")  # fmt: skip
+    if "in_thread" in r:
+        alone = r["in_thread"]
+        print(f"  the same sessions with depth and flow in the service's request threads (DFVO_WORKERS=0): "
+              f"{alone['service_fps']:.2f} frames/s; pooled / in-thread {r['pooled_over_in_thread']:.2f}x "
+              f"(in-thread peak {alone['rss_peak_mb_service_and_workers']:.0f} MB)")  # fmt: skip
     if r["errors"]:
         print(f"  errors: {r['errors']}")
     return 0
@@ -150,6 +155,8 @@ def add_commands(sub: Any) -> None:
     bl.add_argument("--workers", type=int, default=2, help="inference worker processes")
     bl.add_argument("--model-dir", help="model sets folder (default: the DF-VO networks, random weights)")
     bl.add_argument("--model-set", default="dfvo-random", help="the model set the sessions use")
+    bl.add_argument("--in-thread", action="store_true",
+                    help="also stream the sessions through a service measuring in its request threads")
     bl.add_argument("--json", action="store_true", help="print the report as JSON")
     bl.set_defaults(func=cmd_bench_load)
 

@@ -20,6 +20,12 @@ from service.io.trajectory import TrajectoryFormat, format_pose_line, frame_gaps
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 
+@router.get("", operation_id="list_sessions")
+async def list_sessions(manager: ManagerDep, owner: OwnerDep) -> list[SessionPublic]:
+    """The caller's sessions (every session when the service has no API keys)."""
+    return await to_thread.run_sync(manager.list_sessions, owner)
+
+
 @router.post("", status_code=status.HTTP_201_CREATED, operation_id="create_session")
 async def create_session(
     body: SessionCreate, manager: ManagerDep, owner: OwnerDep, response: Response

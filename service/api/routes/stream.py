@@ -62,7 +62,7 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                 return
             # decoding starts now, while earlier frames are still processed
             upload = manager.receive(FrameUpload(msg.frame_index, msg.timestamp, msg.image, msg.right, msg.depth))
-            if settings.workers:  # lookahead inference needs a pool; without one, no thread hop
+            if manager.measures_ahead(session_id):  # look-ahead needs a pool; without one, no thread hop
                 await to_thread.run_sync(manager.prefetch, session_id, upload, owner)
             await queue.put(upload)
 

@@ -40,8 +40,11 @@ class MemoryStore:
         return self._meta.get(session_id)
 
     def count(self) -> int:
+        return len(self.ids())
+
+    def ids(self) -> list[str]:
         self._expire()
-        return len(self._meta)
+        return list(self._meta)
 
     def state(self, session_id: str) -> bytes | None:
         return self._state.get(session_id)

@@ -100,12 +100,16 @@ class RedisStore:
         return None if raw is None else dict(json.loads(raw))
 
     def count(self) -> int:
+        return len(self.ids())
+
+    def ids(self) -> list[str]:
+        """The index less the sessions whose keys expired (pruned from it on the way)."""
         ids = self._call(self.r.smembers, _INDEX)
         alive = [sid.decode() for sid in ids if self._call(self.r.exists, _k(sid.decode(), "meta"))]
         stale = set(ids) - {a.encode() for a in alive}
         if stale:
             self._call(self.r.srem, _INDEX, *stale)
-        return len(alive)
+        return alive
 
     def state(self, session_id: str) -> bytes | None:
         raw = self._call(self.r.get, _k(session_id, "state"))

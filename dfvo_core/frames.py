@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from dfvo_core.camera import Intrinsics, Undistorter
 from dfvo_core.errors import InvalidInputError
 
-__all__ = ["Frame", "FramePreparer", "PreparedFrame", "to_gray"]
+__all__ = ["Frame", "FramePreparer", "PreparedFrame", "image_u8", "to_gray"]
 
 Image = NDArray[np.uint8]
 
@@ -45,6 +45,17 @@ class PreparedFrame:
     depth_native_m: NDArray[np.float32] | None
     camera_native: Intrinsics  # pinhole (undistorted) at native size
     camera_work: Intrinsics  # pinhole at the working size
+
+
+def image_u8(decoded: NDArray[np.generic]) -> Image:
+    """A decoded grey or BGR(A) image as the pipeline takes it: 16-bit reduced to 8 bits (the high byte),
+    alpha dropped, contiguous uint8."""
+    image = np.asarray(decoded)
+    if image.dtype == np.uint16:
+        image = np.right_shift(image, 8).astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[:, :, :3]
+    return np.ascontiguousarray(image, dtype=np.uint8)
 
 
 def to_gray(image: Image) -> Image:

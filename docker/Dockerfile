@@ -14,7 +14,8 @@ COPY models ./models
 # which RANSAC amplifies), and the BF16 fast path where the CPU has it
 RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir '.[fast]'
 ENV PATH=/opt/venv/bin:$PATH \
-    DFVO_SESSION_TTL_S=3600
+    DFVO_SESSION_TTL_S=3600 \
+    DFVO_WORKERS=auto
 
 USER dfvo
 WORKDIR /home/dfvo

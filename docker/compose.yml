@@ -12,6 +12,7 @@ services:
       dockerfile: docker/Dockerfile
     environment:
       DFVO_REDIS_URL: redis://redis:6379/0
+      DFVO_WORKERS: auto  # a pool of inference workers for sessions that run a network
     ports:
       - "8000:8000"
     depends_on:

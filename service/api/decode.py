@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core import Frame
+from dfvo_core.frames import image_u8
 from models.recipe import DepthKind
 from service.api.errors import InvalidFrame
 from service.api.schemas import SessionCreate
@@ -50,11 +51,7 @@ def decode_image(data: bytes, what: str, max_pixels: int, depth: bool = False) -
         if image.ndim != 2:
             raise InvalidFrame(f"{what} must be a single-channel depth image")
         return image
-    if image.dtype == np.uint16:
-        image = np.right_shift(image, 8).astype(np.uint8)
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = image[:, :, :3]
-    return np.ascontiguousarray(image, dtype=np.uint8)
+    return image_u8(image)
 
 
 class Decoder:

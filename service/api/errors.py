@@ -12,7 +12,8 @@ ServiceError                 status  code
 ├── TooManySessions          429     too_many_sessions    (Retry-After)
 ├── FrameRateExceeded        429     frame_rate_exceeded  (Retry-After; DFVO_MAX_FPS per session)
 ├── SessionBusy              503     session_busy         (Retry-After)
-└── StoreUnavailable         503     store_unavailable    (Retry-After)
+├── StoreUnavailable         503     store_unavailable    (Retry-After)
+└── InferenceUnavailable     503     inference_unavailable (Retry-After; the worker pool could not start)
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 __all__ = [
     "FrameOutOfOrder",
     "FrameRateExceeded",
+    "InferenceUnavailable",
     "InvalidFrame",
     "InvalidParameters",
     "PayloadTooLarge",
@@ -93,3 +95,7 @@ class SessionBusy(ServiceError):
 
 class StoreUnavailable(ServiceError):
     status, code, retry_after_s = 503, "store_unavailable", 5
+
+
+class InferenceUnavailable(ServiceError):
+    status, code, retry_after_s = 503, "inference_unavailable", 5

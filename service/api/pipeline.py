@@ -17,7 +17,7 @@ from models.contract import ContractError
 from models.measure import InThreadMeasurer, Lookahead, Measurer
 from models.pool import InferenceError, InferencePool, PoolBusyError
 from models.recipe import NetworkCache, SourceRecipe, build_sources, config_for
-from service.api.errors import InvalidParameters, SessionBusy
+from service.api.errors import InferenceUnavailable, InvalidParameters, SessionBusy
 from service.api.metrics import ServiceMetrics
 from service.api.schemas import SessionCreate
 from service.api.settings import Settings
@@ -71,8 +71,10 @@ class FramePipeline:
                 depth, flow = build_sources(options.recipe, self._networks)
                 vo = VisualOdometry(camera, flow, depth, config)
                 measurer = InThreadMeasurer(depth, flow)
-        except (DfvoError, ContractError, InferenceError) as exc:
+        except (DfvoError, ContractError) as exc:
             raise InvalidParameters(f"invalid session options: {exc}") from exc
+        except InferenceError as exc:  # not the caller's fault: the workers could not start
+            raise InferenceUnavailable(f"the inference workers could not start: {exc}") from exc
         self._pipelines[session_id] = (vo, Lookahead(measurer))
         return vo
 

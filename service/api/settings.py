@@ -39,11 +39,11 @@ class Settings(BaseSettings):
         return v
 
     def pool_workers(self, runs_networks: bool) -> int:
-        """Worker processes for a session's recipe (0: measure in the request threads). auto: one per two
-        cores, at least one, at most four (each worker runs depth and flow side by side), and only
-        where a network runs (`dfvo bench load --in-thread` compares both on the machine at hand)."""
+        """Worker processes for a session's recipe (0: measure in the request threads). auto: one per core,
+        at most four, and only where a network runs (``dfvo bench load --in-thread`` compares pool and
+        request threads on the machine at hand; README: The service)."""
         if self.workers == "auto":
-            return max(1, min(4, (os.cpu_count() or 1) // 2)) if runs_networks else 0
+            return max(1, min(4, os.cpu_count() or 1)) if runs_networks else 0
         return int(self.workers)
 
     def key_set(self) -> frozenset[str]:

@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from dfvo_core import Frame, Intrinsics
 from dfvo_core.errors import InvalidInputError
+from dfvo_core.frames import image_u8
 
 __all__ = ["DatasetError", "FrameSpec", "Sequence", "read_image"]
 
@@ -28,12 +29,7 @@ def read_image(path: Path) -> NDArray[np.uint8]:
     image = None if data is None or data.size == 0 else cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise DatasetError(f"cannot decode image {path}")
-    image = np.asarray(image)
-    if image.dtype == np.uint16:
-        image = np.right_shift(image, 8).astype(np.uint8)
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = image[:, :, :3]
-    return np.ascontiguousarray(image, dtype=np.uint8)
+    return image_u8(image)
 
 
 def read_depth_png(path: Path, scale: float) -> NDArray[np.float32]:

@@ -12,7 +12,7 @@ services:
       dockerfile: docker/Dockerfile
     environment:
       DFVO_REDIS_URL: redis://redis:6379/0
-      DFVO_WORKERS: auto  # a pool of inference workers for sessions that run a network
+      DFVO_WORKERS: auto  # networks in a worker pool on more than two cores (README: Where the networks run)
     ports:
       - "8000:8000"
     depends_on:

@@ -31,6 +31,7 @@ __all__ = [
     "default_providers",
     "exact_engine",
     "fast_path_support",
+    "machine",
     "open_model",
 ]
 
@@ -104,6 +105,19 @@ class Runner(Protocol):
         """Outputs that only feed another graph of this runtime (the flow features for the decoder),
         in the runtime's own form."""
         ...
+
+
+def machine() -> dict[str, Any]:
+    """The CPU the figures were measured on: ``cpu`` (model name), ``cores`` and ``features`` (the vector
+    extensions that change the inference paths); benchmarks print it beside every figure."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        info = ""
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "")
+    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), []))
+    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_bf16", "amx_int8")
+    return {"cpu": model or "unknown", "cores": os.cpu_count() or 1, "features": [f for f in wanted if f in flags]}
 
 
 def fast_path_support() -> tuple[bool, str]:

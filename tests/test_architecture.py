@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import ast
 import inspect
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,9 +75,10 @@ def test_the_frame_path_reads_as_its_steps() -> None:
     assert order == sorted(order), "lock → state → measure → track → commit"
 
 
-def test_networks_run_in_a_pool_by_default() -> None:
-    """DFVO_WORKERS=auto: a session whose recipe runs a network measures in worker processes, one of
-    classical sources in the request thread; both answer as with everything in-thread."""
+def test_auto_pools_the_networks_where_the_cores_allow(monkeypatch: pytest.MonkeyPatch) -> None:
+    """DFVO_WORKERS=auto: on a machine of more than two cores a session whose recipe runs a network
+    measures in worker processes, one of classical sources in the request thread (on two cores both in
+    the request threads); the answers equal those of everything in-thread, bit for bit."""
     from dfvo_core.synthetic import StreetScene, street_trajectory
     from service.api.app import create_app
     from service.api.settings import Settings
@@ -88,6 +91,11 @@ def test_networks_run_in_a_pool_by_default() -> None:
     pngs = [cv2.imencode(".png", scene.render(DEMO_CAMERA, T)[0])[1].tobytes()
             for T in street_trajectory(3, step_m=0.8, seed=6)]  # fmt: skip
     assert Settings().workers == "auto"
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert Settings().pool_workers(True) == 0 and Settings(workers=3).pool_workers(False) == 3
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert Settings().pool_workers(True) == 4 and Settings().pool_workers(False) == 0
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)  # auto: a pool of two
     poses: dict[str, list[np.ndarray]] = {}
     for name, settings in (("auto", Settings()), ("in-thread", Settings(workers=0))):
         with TestClient(create_app(settings, MemoryStore())) as client:

@@ -39,11 +39,13 @@ class Settings(BaseSettings):
         return v
 
     def pool_workers(self, runs_networks: bool) -> int:
-        """Worker processes for a session's recipe (0: measure in the request threads). auto: one per core,
-        at most four, and only where a network runs (``dfvo bench load --in-thread`` compares pool and
-        request threads on the machine at hand; README: The service)."""
+        """Worker processes for a session's recipe (0: measure in the request threads). auto: a pool only
+        where a network runs and the machine has more than two cores, one worker per two cores, at most
+        four. On two cores the request threads were as fast at half the memory (``dfvo bench load
+        --in-thread``, README: The service), so auto keeps the networks in-process there."""
         if self.workers == "auto":
-            return max(1, min(4, os.cpu_count() or 1)) if runs_networks else 0
+            cores = os.cpu_count() or 1
+            return min(4, cores // 2) if runs_networks and cores > 2 else 0
         return int(self.workers)
 
     def key_set(self) -> frozenset[str]:

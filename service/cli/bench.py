@@ -5,10 +5,24 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from models.runtime import machine
 from service.cli.common import sizes_arg
+
+
+def _on_this_machine(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Every benchmark says which CPU its figures are from (stderr; the JSON carries it too)."""
+
+    def run(args: argparse.Namespace) -> int:
+        m = machine()
+        print(f"machine: {m['cpu']}, {m['cores']} cores, {' '.join(m['features']) or 'no AVX2'}", file=sys.stderr)
+        return cmd(args)
+
+    return run
 
 
 def cmd_bench_geometry(args: argparse.Namespace) -> int:
@@ -16,7 +30,7 @@ def cmd_bench_geometry(args: argparse.Namespace) -> int:
 
     report = bench_geometry(frames=args.frames, noise_px=args.noise_px)
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(report | {"machine": machine()}))
     else:
         print(
             f"dfvo bench geometry: 640x192, {report['num_points']} correspondences, "
@@ -34,6 +48,7 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
     from service.bench.service import bench_service
 
     report = bench_service(args.source, args.kill_after, args.encoding)
+    report |= {"machine": machine()}
     print(json.dumps(report) if args.json else json.dumps(report, indent=2))
     return 0
 
@@ -44,7 +59,7 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     r = bench_load(args.source, args.sessions, args.frames, args.workers,
                    Path(args.model_dir) if args.model_dir else None, args.model_set, args.in_thread)  # fmt: skip
     if args.json:
-        print(json.dumps(r))
+        print(json.dumps(r | {"machine": machine()}))
         return 0
     print(f"dfvo bench load: {r['sessions']} sessions x {r['frames_per_session']} frames, model set "
           f"'{r['model_set']}', {r['workers']} inference workers, store {r['store']}")  # fmt: skip
@@ -68,6 +83,36 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_suite(args: argparse.Namespace) -> int:
+    from service.bench.suite import bench_suite
+
+    def row_line(r: dict[str, Any]) -> None:
+        if args.json:
+            return
+
+        def pct(v: float | None) -> str:
+            return "" if v is None else f" ({v:.2f} %)"
+
+        methods = ", ".join(f"{k} {v}" for k, v in r["methods"].items())
+        print(f"  {r['sequence']:<38} {r['depth']:<6} {r['mode']:<9} ATE 6-DoF {r['ate_6dof_m']:.4f} m"
+              f"{pct(r['ate_6dof_pct'])}, 7-DoF {r['ate_7dof_m']:.4f} m{pct(r['ate_7dof_pct'])}, RPE "
+              f"{r['rpe_m']:.4f} m / {r['rpe_deg']:.3f} deg, {r['ms_per_frame_p50']:.0f} ms/frame; {methods}",
+              flush=True)  # fmt: skip
+
+    only = [o for o in (args.only or "").split(",") if o]
+    report = bench_suite(Path(args.data), only or None, row_line)
+    if args.json:
+        print(json.dumps(report | {"machine": machine()}))
+        return 0
+    for c in report["auto_vs_fixed"]:
+        verdict = "within 5 %" if c["auto_within_5pct"] else "NOT within 5 %"
+        print(f"  auto vs the better fixed mode, {c['sequence']} ({c['depth']}): {c['auto_m']:.4f} m against "
+              f"{c['best_fixed_m']:.4f} m, {verdict}")  # fmt: skip
+    for name in report["skipped"]:
+        print(f"  skipped: {name}")
+    return 0
+
+
 def cmd_bench_inference(args: argparse.Namespace) -> int:
     from models.bench import bench_inference
 
@@ -77,7 +122,7 @@ def cmd_bench_inference(args: argparse.Namespace) -> int:
         args.threads,
     )  # fmt: skip
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(report | {"machine": machine()}))
         return 0
 
     def ms(v: float | None) -> str:
@@ -106,7 +151,7 @@ def cmd_bench_models(args: argparse.Namespace) -> int:
         with_flow = resolve_model_set(args.flow_set, model_dir)
     result = bench_models(Path(args.data), default, with_flow, args.repeats)
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(result | {"machine": machine()}))
         return 0
     print(f"dfvo bench models: default set '{result['default_set']}' (flow: {result['default_flow']})")
     for name, r in result["flow"].items():
@@ -139,7 +184,7 @@ def add_commands(sub: Any) -> None:
     bg.add_argument("--frames", type=int, default=60, help="synthetic frames to track")
     bg.add_argument("--noise-px", type=float, default=0.1, help="Gaussian noise added to the exact flow, pixels")
     bg.add_argument("--json", action="store_true", help="print the report as JSON")
-    bg.set_defaults(func=cmd_bench_geometry)
+    bg.set_defaults(func=_on_this_machine(cmd_bench_geometry))
 
     bs = bsub.add_parser("service", help="service vs in-process pipeline: trajectories, overhead, restart, memory")
     bs.add_argument("source", help="a sequence (KITTI with stereo for metric depth)")
@@ -147,7 +192,7 @@ def add_commands(sub: Any) -> None:
     bs.add_argument("--encoding", choices=["png", "jpeg"], default="png",
                     help="send the dataset's PNG files, or JPEG (quality 95) re-encodings of them")  # fmt: skip
     bs.add_argument("--json", action="store_true", help="print the report as JSON")
-    bs.set_defaults(func=cmd_bench_service)
+    bs.set_defaults(func=_on_this_machine(cmd_bench_service))
     bl = bsub.add_parser("load", help="concurrent sessions through the service vs the inference pool alone")
     bl.add_argument("source", help="a sequence to stream (e.g. ../shared/data/kitti/06_f0000-0050)")
     bl.add_argument("--sessions", type=int, default=4, help="sessions streaming at once")
@@ -158,8 +203,13 @@ def add_commands(sub: Any) -> None:
     bl.add_argument("--in-thread", action="store_true",
                     help="also stream the sessions through a service measuring in its request threads")
     bl.add_argument("--json", action="store_true", help="print the report as JSON")
-    bl.set_defaults(func=cmd_bench_load)
+    bl.set_defaults(func=_on_this_machine(cmd_bench_load))
 
+    su = bsub.add_parser("suite", help="every shared sequence × depth kind × tracking mode: ATE, RPE, methods, ms")
+    su.add_argument("--data", default="../shared/data", help="the shared datasets folder")
+    su.add_argument("--only", help="comma-separated parts of sequence names to run (default: all)")
+    su.add_argument("--json", action="store_true", help="print the report as JSON")
+    su.set_defaults(func=_on_this_machine(cmd_bench_suite))
     bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
     bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
     bm.add_argument("--model-set", default="default", help="the model set whose depth network to measure")
@@ -168,7 +218,7 @@ def add_commands(sub: Any) -> None:
                     help="folder of extra model sets (default: $DFVO_MODEL_DIR)")
     bm.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (the median is reported)")
     bm.add_argument("--json", action="store_true", help="print the report as JSON")
-    bm.set_defaults(func=cmd_bench_models)
+    bm.set_defaults(func=_on_this_machine(cmd_bench_models))
 
     bi = bsub.add_parser("inference", help="ms per frame of depth + flow: exact, fast and PyTorch eager, same run")
     bi.add_argument("--resolutions", default="640x192", help="flow network sizes WxH,… (e.g. 640x192,1248x384)")
@@ -177,4 +227,4 @@ def add_commands(sub: Any) -> None:
     bi.add_argument("--flow-model", help="ONNX flow model (default: DF-VO architecture, random weights)")
     bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
     bi.add_argument("--json", action="store_true", help="print the report as JSON")
-    bi.set_defaults(func=cmd_bench_inference)
+    bi.set_defaults(func=_on_this_machine(cmd_bench_inference))

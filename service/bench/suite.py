@@ -94,8 +94,8 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
 def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dict[str, Any]], None] | None = None
                 ) -> dict[str, Any]:  # fmt: skip
     """Every suite sequence under ``data`` (``only``: names containing one of these); sequences that are
-    absent are listed as skipped. Per (sequence, depth): whether auto is within 5 % (ATE 6-DoF) of the
-    better fixed mode."""
+    absent are listed as skipped. Per (sequence, depth): whether auto is within 5 % of the better fixed
+    mode (:func:`_auto_vs_fixed`)."""
     rows, skipped = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for item in SUITE:
@@ -118,11 +118,14 @@ def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dic
 
 
 def _auto_vs_fixed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (sequence, depth): auto against the better fixed mode, on ATE 6-DoF where the depth gives
+    metres and on ATE 7-DoF without depth (a monocular trajectory's unit is arbitrary)."""
     checks = []
     for key in sorted({(r["sequence"], r["depth"]) for r in rows}):
-        by_mode = {r["mode"]: r["ate_6dof_m"] for r in rows if (r["sequence"], r["depth"]) == key}
+        metric = "ate_7dof_m" if key[1] == DepthKind.NONE else "ate_6dof_m"
+        by_mode = {r["mode"]: r[metric] for r in rows if (r["sequence"], r["depth"]) == key}
         best_fixed = min(by_mode.get("essential", np.inf), by_mode.get("pnp", np.inf))
         auto = by_mode.get("auto", np.inf)
-        checks.append({"sequence": key[0], "depth": key[1], "auto_m": auto, "best_fixed_m": best_fixed,
-                       "auto_within_5pct": bool(auto <= 1.05 * best_fixed)})  # fmt: skip
+        checks.append({"sequence": key[0], "depth": key[1], "metric": metric, "auto_m": auto,
+                       "best_fixed_m": best_fixed, "auto_within_5pct": bool(auto <= 1.05 * best_fixed)})  # fmt: skip
     return checks

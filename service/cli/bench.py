@@ -106,8 +106,8 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
         return 0
     for c in report["auto_vs_fixed"]:
         verdict = "within 5 %" if c["auto_within_5pct"] else "NOT within 5 %"
-        print(f"  auto vs the better fixed mode, {c['sequence']} ({c['depth']}): {c['auto_m']:.4f} m against "
-              f"{c['best_fixed_m']:.4f} m, {verdict}")  # fmt: skip
+        print(f"  auto vs the better fixed mode, {c['sequence']} ({c['depth']}, {c['metric']}): {c['auto_m']:.4f} m "
+              f"against {c['best_fixed_m']:.4f} m, {verdict}")  # fmt: skip
     for name in report["skipped"]:
         print(f"  skipped: {name}")
     return 0

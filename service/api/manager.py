@@ -202,10 +202,12 @@ class SessionManager:
         return self.frames.pooled(session_id)
 
     def close(self) -> None:
-        """Shut down the decoder and store-writer threads and the inference worker processes."""
+        """Shut down the decoder and store-writer threads and the inference worker processes, then close
+        the store's connections."""
         self.frames.close()
         self.decoder.close()
         self.committer.close()
+        self.store.close()
 
 
 @contextmanager

@@ -107,7 +107,7 @@ class FramePipeline:
 
     def measure(self, session_id: str, options: SessionOptions, state: OdometryState, frame: Frame) -> Measurement:
         """Depth and flow of ``frame`` (measured ahead when it was, against the same reference)."""
-        vo, ahead = self._pipelines[session_id][0], self._pipelines[session_id][1]
+        vo, ahead = self._pipelines[session_id]
         vo.check_order(state, frame.index)
         start = time.perf_counter()
         taken = ahead.take(session_id, frame.index, state.tracker.frame_index)

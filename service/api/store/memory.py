@@ -93,6 +93,9 @@ class MemoryStore:
                 raise SessionMissingError(session_id)
             yield _MemoryFrame(self, session_id, meta)
 
+    def close(self) -> None:
+        pass
+
     def ping(self) -> bool:
         return True
 

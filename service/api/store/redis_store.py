@@ -184,6 +184,10 @@ class RedisStore:
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]:
         return _RedisLock(self, session_id, timeout_s)
 
+    def close(self) -> None:
+        """Close the pooled connections (a later call opens new ones)."""
+        self.r.close()
+
     def ping(self) -> bool:
         try:
             return bool(self.r.ping())

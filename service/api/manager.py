@@ -75,11 +75,12 @@ class SessionManager:
         )  # fmt: skip
 
     def list_sessions(self, owner: str | None = None) -> list[SessionPublic]:
+        """The caller's sessions: another key's, or one deleted meanwhile, reads as unknown and is left out."""
         found = []
-        for session_id in self.sessions.owned(owner):
+        for session_id in self.sessions.ids():
             try:
                 found.append(self.describe(session_id, owner))
-            except SessionNotFound:  # deleted or expired meanwhile
+            except SessionNotFound:
                 continue
         return found
 

@@ -96,14 +96,9 @@ class SessionRegistry:
     def count(self) -> int:
         return store_call(self.store.count)
 
-    def owned(self, owner: str | None) -> list[str]:
-        """The ids of the caller's sessions (all of them when the service has no API keys)."""
-
-        def visible(session_id: str) -> bool:
-            meta = self.store.meta(session_id)
-            return meta is not None and meta.get("owner") in (None, owner)
-
-        return store_call(lambda: [sid for sid in sorted(self.store.ids()) if visible(sid)])
+    def ids(self) -> list[str]:
+        """Every live session's id, sorted (ownership is checked where a session is read)."""
+        return sorted(store_call(self.store.ids))
 
     def ping(self) -> bool:
         return self.store.ping()

@@ -400,6 +400,8 @@ def test_api_keys_own_their_sessions(stereo_frames: list[tuple[bytes, bytes]]) -
         sid = c.post("/sessions", json={"camera": CAMERA}, headers=alpha).json()["id"]
         assert c.get(f"/sessions/{sid}", headers=alpha).status_code == 200
         assert c.get(f"/sessions/{sid}", headers=beta).status_code == 404  # not "forbidden": no existence leak
+        assert [s["id"] for s in c.get("/sessions", headers=alpha).json()] == [sid]
+        assert c.get("/sessions", headers=beta).json() == []  # another key's sessions are not listed
         r = c.post(f"/sessions/{sid}/frames", params={"frame_index": 0}, content=stereo_frames[0][0],
                    headers={**beta, "content-type": "image/png"})  # fmt: skip
         assert r.status_code == 404

@@ -1,9 +1,12 @@
 """Synthetic scenes with exact depth, flow and poses, for tests, benchmarks and the demo sequence.
 
-A street-like scene (ground plane, two façades, a far wall and boxes) is ray-cast analytically, so
-depth maps are exact; flow follows from depth and pose, ``q = π(K·T_cur_ref·z·K⁻¹p)``. Surfaces carry
+A street-like scene (ground plane, two façades, a far wall and boxes) and a furnished room (walls,
+floor and ceiling 0.5–5 m away, a table, shelves and boxes) are ray-cast analytically, so depth maps
+are exact; flow follows from depth and pose, ``q = π(K·T_cur_ref·z·K⁻¹p)``. Surfaces carry
 multi-octave value noise in metric surface coordinates, so rendered images are textured consistently
-across views (Lambertian, no lighting change).
+across views (Lambertian, no lighting change). :func:`street_trajectory` drives a car through the
+street; :func:`handheld_trajectory` moves a hand-held camera through the room at 30 Hz (object-centred
+arcs, rotation-dominant turns, hand tremor).
 """
 
 from __future__ import annotations
@@ -18,9 +21,12 @@ from dfvo_core.se3 import se3_inverse
 from dfvo_core.types import FlowPair
 
 __all__ = [
+    "HANDHELD_MOTIONS",
+    "RoomScene",
     "StreetScene",
     "exact_flow_pair",
     "flow_from_depth",
+    "handheld_trajectory",
     "street_trajectory",
 ]
 
@@ -31,6 +37,54 @@ F64 = NDArray[np.float64]
 class _Box:
     lo: F64
     hi: F64
+
+
+def _value_noise(lattice: F64, u: F64, v: F64, wavelengths: tuple[float, ...]) -> F64:
+    """Multi-octave value noise in [0, 1] at metric surface coordinates (u, v); octaves fall off by 0.7."""
+    out = np.zeros_like(u)
+    amp, total = 1.0, 0.0
+    n = lattice.shape[0]
+    for wavelength in wavelengths:
+        x, y = u / wavelength, v / wavelength
+        xi, yi = np.floor(x), np.floor(y)
+        fx, fy = x - xi, y - yi
+        fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+        i0, j0 = xi.astype(np.int64) % n, yi.astype(np.int64) % n
+        i1, j1 = (i0 + 1) % n, (j0 + 1) % n
+        a = lattice[j0, i0] * (1 - fx) + lattice[j0, i1] * fx
+        b = lattice[j1, i0] * (1 - fx) + lattice[j1, i1] * fx
+        out += amp * (a * (1 - fy) + b * fy)
+        total += amp
+        amp *= 0.7
+    result: F64 = out / total
+    return result
+
+
+def _rays_world(camera: Intrinsics, T_w_c: F64) -> F64:
+    """(H·W, 3) world ray directions scaled so that the ray parameter is the depth (z_cam = 1)."""
+    xs, ys = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
+    rays_c = np.stack([(xs - camera.cx) / camera.fx, (ys - camera.cy) / camera.fy, np.ones_like(xs)], -1)
+    out: F64 = rays_c.reshape(-1, 3) @ T_w_c[:3, :3].T
+    return out
+
+
+def _rays_in_view(box: _Box, camera: Intrinsics, T_w_c: F64) -> NDArray[np.intp]:
+    """Flat indices of the pixels whose rays can hit ``box``: its corners' image bounding rectangle
+    when all are in front of the camera, else every pixel."""
+    corners = np.array([[box.lo[0] if i & 1 else box.hi[0], box.lo[1] if i & 2 else box.hi[1],
+                         box.lo[2] if i & 4 else box.hi[2]] for i in range(8)])  # fmt: skip
+    X = (corners - T_w_c[:3, 3]) @ T_w_c[:3, :3]
+    h, w = camera.height, camera.width
+    if (X[:, 2] <= 1e-3).any():
+        return np.arange(h * w)
+    x = camera.fx * X[:, 0] / X[:, 2] + camera.cx
+    y = camera.fy * X[:, 1] / X[:, 2] + camera.cy
+    x0, x1 = max(int(np.floor(x.min())), 0), min(int(np.ceil(x.max())) + 1, w)
+    y0, y1 = max(int(np.floor(y.min())), 0), min(int(np.ceil(y.max())) + 1, h)
+    if x0 >= x1 or y0 >= y1:
+        return np.zeros(0, dtype=np.intp)
+    out: NDArray[np.intp] = (np.arange(y0, y1)[:, None] * w + np.arange(x0, x1)[None, :]).ravel()
+    return out
 
 
 class StreetScene:
@@ -53,33 +107,13 @@ class StreetScene:
         self.boxes = boxes
 
     def _noise(self, u: F64, v: F64) -> F64:
-        out = np.zeros_like(u)
-        amp, total = 1.0, 0.0
-        for wavelength in (1.6, 0.8, 0.4, 0.2, 0.1):
-            x, y = u / wavelength, v / wavelength
-            xi, yi = np.floor(x), np.floor(y)
-            fx, fy = x - xi, y - yi
-            fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
-            i0, j0 = xi.astype(np.int64) % 256, yi.astype(np.int64) % 256
-            i1, j1 = (i0 + 1) % 256, (j0 + 1) % 256
-            L = self.lattice
-            a = L[j0, i0] * (1 - fx) + L[j0, i1] * fx
-            b = L[j1, i0] * (1 - fx) + L[j1, i1] * fx
-            out += amp * (a * (1 - fy) + b * fy)
-            total += amp
-            amp *= 0.7
-        result: F64 = out / total
-        return result
+        return _value_noise(self.lattice, u, v, (1.6, 0.8, 0.4, 0.2, 0.1))
 
     def render(self, camera: Intrinsics, T_w_c: F64) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         """(grey image (H,W) uint8, depth (H,W) float32 metres along the optical axis)."""
         h, w = camera.height, camera.width
-        xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        rays_c = np.stack([(xs - camera.cx) / camera.fx, (ys - camera.cy) / camera.fy, np.ones_like(xs)], -1).reshape(
-            -1, 3
-        )
-        R, o = T_w_c[:3, :3], T_w_c[:3, 3]
-        d = rays_c @ R.T  # world directions with z_cam = 1, so the ray parameter is the depth
+        o = T_w_c[:3, 3]
+        d = _rays_world(camera, T_w_c)
         t_best = np.full(d.shape[0], np.inf)
         surface = np.full(d.shape[0], -1)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -113,6 +147,72 @@ class StreetScene:
         return grey.reshape(h, w).astype(np.uint8), depth
 
 
+
+class RoomScene:
+    """A furnished room around the origin (x right, y down, z forward, metres): walls 1.5–4.5 m away,
+    floor 1.3 m below and ceiling 1.4 m above the origin, a table with objects, shelves and boxes on
+    the floor. Depths seen from inside run from ~0.5 m (objects) to ~5 m (the far corners)."""
+
+    lo = np.array([-2.5, -1.4, -1.5])
+    hi = np.array([2.5, 1.3, 4.5])
+
+    def __init__(self, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.lattice = rng.random((256, 256))
+        floor = self.hi[1]
+        boxes = [
+            _Box(np.array([-0.8, 0.45, 1.4]), np.array([0.8, 0.5, 2.3])),  # table top
+            _Box(np.array([-2.5, -0.6, 0.5]), np.array([-2.2, -0.55, 3.5])),  # shelf, left wall
+            _Box(np.array([2.1, 0.2, 2.0]), np.array([2.5, floor, 4.0])),  # cabinet, right wall
+        ]
+        for _ in range(5):  # objects on the table
+            w, d, h = rng.uniform(0.08, 0.3, 3)
+            x, z = rng.uniform(-0.7, 0.7 - w), rng.uniform(1.45, 2.25 - d)
+            boxes.append(_Box(np.array([x, 0.45 - h, z]), np.array([x + w, 0.45, z + d])))
+        for _ in range(4):  # boxes on the floor and shelf
+            w, d, h = rng.uniform(0.2, 0.6, 3)
+            x, z = rng.choice([-1.0, 1.0]) * rng.uniform(1.0, 2.0) - w / 2, rng.uniform(0.5, 4.0 - d)
+            boxes.append(_Box(np.array([x, floor - h, z]), np.array([x + w, floor, z + d])))
+        self.boxes = boxes
+
+    def render(self, camera: Intrinsics, T_w_c: F64) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+        """(grey image (H,W) uint8, depth (H,W) float32 metres along the optical axis); the camera
+        must be inside the room."""
+        o = T_w_c[:3, 3]
+        d = _rays_world(camera, T_w_c)
+        n = d.shape[0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_d = 1.0 / d
+            # the room's walls: where each ray leaves the box it starts in
+            exits = np.where(d > 0, (self.hi - o) * inv_d, (self.lo - o) * inv_d)
+            exits[~np.isfinite(exits)] = np.inf
+            axis = np.argmin(exits, axis=1)
+            t_best = exits[np.arange(n), axis]
+            surface = axis * 2 + (np.take_along_axis(d, axis[:, None], 1)[:, 0] > 0)
+            for bid, box in enumerate(self.boxes):
+                rays = _rays_in_view(box, camera, T_w_c)
+                if rays.size == 0:
+                    continue
+                ta, tb = (box.lo - o) * inv_d[rays], (box.hi - o) * inv_d[rays]
+                t_near_a = np.fmin(ta, tb)
+                t_near_a[np.isnan(t_near_a)] = -np.inf
+                t_far = np.nanmin(np.fmax(ta, tb), axis=1)
+                face = np.argmax(t_near_a, axis=1)
+                t_near = t_near_a[np.arange(rays.size), face]
+                hit = (t_near <= t_far) & (t_near > 1e-6) & (t_near < t_best[rays])
+                sel = rays[hit]
+                t_best[sel], axis[sel], surface[sel] = t_near[hit], face[hit], 6 + bid
+        p = o + d * t_best[:, None]
+        # texture coordinates: the two coordinates across the face, offset per surface
+        u = np.where(axis == 0, p[:, 2], p[:, 0]) + 7.3 * surface
+        v = np.where(axis == 1, p[:, 2], p[:, 1]) + 3.1 * surface
+        shade = 0.5 + 0.07 * (surface % 7)
+        texture = _value_noise(self.lattice, u, v, (0.5, 0.25, 0.12, 0.06, 0.03))
+        grey = 255.0 * np.clip(shade * (0.2 + 1.2 * texture), 0.0, 1.0)
+        depth = np.where(np.isfinite(t_best), t_best, 0.0).reshape(camera.height, camera.width).astype(np.float32)
+        return grey.reshape(camera.height, camera.width).astype(np.uint8), depth
+
+
 def street_trajectory(n: int, step_m: float = 0.8, seed: int = 0) -> list[F64]:
     """Camera-to-world poses of a car-like drive: forward motion with gentle weaving and yaw."""
     rng = np.random.default_rng(seed)
@@ -129,6 +229,71 @@ def street_trajectory(n: int, step_m: float = 0.8, seed: int = 0) -> list[F64]:
         T = np.eye(4)
         T[:3, :3] = R_yaw @ R_pitch
         T[:3, 3] = [x, 0.02 * np.sin(s / 5.0), s]
+        poses.append(T)
+    return poses
+
+
+
+HANDHELD_MOTIONS = ("orbit", "turn", "sweep")
+
+
+def _look_at(position: F64, target: F64) -> F64:
+    """Camera-to-world rotation looking from ``position`` at ``target`` with the image's y axis down."""
+    z = target - position
+    z = z / np.linalg.norm(z)
+    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+    x = x / np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _rot(rx: float, ry: float, rz: float) -> F64:
+    """R = Rz · Ry · Rx (radians): roll about the optical axis last."""
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    out: F64 = Rz @ Ry @ Rx
+    return out
+
+
+def handheld_trajectory(n: int, motion: str = "orbit", seed: int = 0, fps: float = 30.0) -> list[F64]:
+    """Camera-to-world poses of a hand-held camera in :class:`RoomScene` at ``fps``.
+
+    ``orbit``: an object-centred arc of ~1.2 cm per frame around the table (starting and ending
+    slowly); ``turn``: rotation-dominant roll, pitch and yaw (up to ~1.5°/frame) about a wrist 8 cm
+    behind the camera, ~3 mm per frame; ``sweep``: side-to-side and up-and-down translation over the
+    desk with small rotations. All carry hand tremor (4–9 Hz, ~0.1° and ~0.5 mm).
+    """
+    if motion not in HANDHELD_MOTIONS:
+        raise ValueError(f"motion must be one of {HANDHELD_MOTIONS}, not {motion!r}")
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    tremor_f = rng.uniform(4.0, 9.0, (6, 3))
+    tremor_phase = rng.uniform(0, 2 * np.pi, (6, 3))
+    poses = []
+    for k in range(n):
+        wobble = np.sin(2 * np.pi * tremor_f * t[k] + tremor_phase).sum(axis=1)
+        R_tremor = _rot(*np.deg2rad(0.06 * wobble[:3]))
+        dx_tremor = 0.0003 * wobble[3:]
+        if motion == "orbit":
+            target = np.array([0.0, 0.35, 1.85])
+            progress = 0.5 - 0.5 * np.cos(np.pi * k / max(n - 1, 1))  # slow at both ends
+            angle = (progress - 0.5) * 0.012 * n / 1.4
+            position = target + np.array([1.4 * np.sin(angle), -0.5 + 0.05 * np.sin(t[k]), -1.4 * np.cos(angle)])
+            R = _look_at(position, target)
+        elif motion == "turn":
+            roll, pitch, yaw = (a * np.sin(2 * np.pi * t[k] / p + ph) for a, p, ph in
+                                ((0.25, 3.1, 0.3), (0.2, 2.3, 1.1), (0.35, 3.7, 2.0)))  # fmt: skip
+            R = _rot(pitch, yaw, roll)
+            wrist = np.array([0.0, -0.2, 0.3]) + 0.03 * np.sin(2 * np.pi * t[k] / np.array([2.9, 3.3, 4.1]))
+            position = wrist + R @ np.array([0.0, 0.0, 0.08])
+        else:
+            position = np.array([0.35 * np.sin(2 * np.pi * t[k] / 3.3), -0.3 + 0.15 * np.sin(2 * np.pi * t[k] / 2.1),
+                                 0.4 + 0.1 * np.sin(2 * np.pi * t[k] / 4.3)])  # fmt: skip
+            R = _look_at(position, np.array([0.0, 0.3, 2.0])) @ _rot(0.0, 0.0, 0.05 * np.sin(t[k]))
+        T = np.eye(4)
+        T[:3, :3] = R @ R_tremor
+        T[:3, 3] = position + dx_tremor
         poses.append(T)
     return poses
 

@@ -29,6 +29,7 @@ __all__ = [
     "HomographyMethod",
     "ImageConfig",
     "KeypointConfig",
+    "ModelChoice",
     "PnPConfig",
     "ScaleConfig",
     "ScaleMethod",
@@ -179,10 +180,24 @@ class TrackingMode(StrEnum):
     PNP = "pnp"
 
 
+class ModelChoice(StrEnum):
+    EVIDENCE = "evidence"
+    FALLBACK = "fallback"
+
+
 class TrackingConfig(_Frozen):
     """Decision logic between trackers (Zhan et al., ICRA 2020, §III) and our additions."""
 
     mode: TrackingMode = TrackingMode.HYBRID
+    choice: ModelChoice = Field(
+        ModelChoice.EVIDENCE,
+        description="with metric depth in auto mode: E+scale and PnP compete on depth support every frame "
+        "(ours), or PnP runs only when E fails (the reference)",
+    )
+    evidence_px: float = Field(1.0, gt=0.0, description="prediction error under which a point supports a motion")
+    max_direction_sigma_deg: float = Field(
+        5.0, gt=0.0, description="E's translation direction is not used when its standard error exceeds this"
+    )
     no_motion_flow_px: float = Field(
         0.25, ge=0.0, description="median flow below this is reported as no motion (0 disables; ours)"
     )
@@ -214,7 +229,7 @@ class DfvoConfig(_Frozen):
             ),
             scale=ScaleConfig(method=ScaleMethod.RANSAC),
             pnp=PnPConfig(repeat=5, refine=False, min_inlier_ratio=0.0),
-            tracking=TrackingConfig(no_motion_flow_px=0.0, rotation_fallback=False),
+            tracking=TrackingConfig(no_motion_flow_px=0.0, rotation_fallback=False, choice=ModelChoice.FALLBACK),
         )
 
     @classmethod

@@ -19,6 +19,7 @@ from dfvo_core.model_selection import (
     homography_sampson_sq,
     sampson_sq,
 )
+from dfvo_core.parallax import DirectionEvidence, direction_evidence
 from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views
 from dfvo_core.types import Correspondences
 
@@ -42,6 +43,7 @@ class EssentialResult:
     gric_e: float | None
     gric_h: float | None
     failure: str | None
+    evidence: DirectionEvidence | None = None  # how well the inliers fix t's direction (on success)
 
 
 def _find_essential(kp_cur: F64, kp_ref: F64, K: F64, config: EssentialConfig) -> tuple[F64, NDArray[np.bool_]] | None:
@@ -174,4 +176,8 @@ def pose_from_essential(
     num_front = int(front.sum())
     if num_front <= config.min_cheirality_ratio * n:
         return fail(f"cheirality: only {num_front} of {n} points in front", num_inliers, num_front, gric_e, gric_h)
-    return EssentialResult(R, t / np.linalg.norm(t), front, num_inliers, num_front, gric_e, gric_h, None)
+    t = t / np.linalg.norm(t)
+    e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
+    sigma = float(np.clip(1.4826 * np.sqrt(np.median(e_sq)), config.gric_sigma_min_px, 2.0))
+    evidence = direction_evidence(corr.subset(front), R, t, K, sigma)
+    return EssentialResult(R, t, front, num_inliers, num_front, gric_e, gric_h, None, evidence)

@@ -13,11 +13,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.camera import Intrinsics
-from dfvo_core.config import DfvoConfig, TrackingMode
+from dfvo_core.config import DfvoConfig, ModelChoice, TrackingMode
 from dfvo_core.correspondences import check_flow_pair, fb_inconsistency_px, select_correspondences
 from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
 from dfvo_core.essential import EssentialResult, pose_from_essential
+from dfvo_core.evidence import score_motions, translation_given_rotation
 from dfvo_core.pnp import pose_from_pnp
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
@@ -132,12 +133,16 @@ class Tracker:
                 gric_e=ess.gric_e,
                 gric_h=ess.gric_h,
             )
+            if ess.evidence is not None:
+                counts.update(t_sigma_deg=ess.evidence.t_sigma_deg, parallax_px=ess.evidence.parallax_px)
             reason = ess.failure
             if ess.failure is None:
                 with clock.stage("scale"):
                     scaled, reason = self._scaled_essential(ess, corr, depth, obs, state, counts)
-                if scaled is not None:
+                if scaled is not None and not self._competes(state, obs):
                     return scaled
+                if scaled is not None:
+                    return self._choose(scaled, ess, state, corr, depth, rng, clock, counts)
         depth_ref = state.depth_ref_hw if state.depth_ref_hw is not None else state.mono_depth_ref_hw
         if mode is not TrackingMode.ESSENTIAL and depth_ref is not None:
             with clock.stage("pnp"):
@@ -159,6 +164,58 @@ class Tracker:
                 T = se3_from_rt(rot.R_ref_cur, np.zeros(3))
                 return _Motion(T, TrackingMethod.ROTATION_ONLY, None, ScaleSource.NONE, reason)
         return self._constant_motion(state, reason or "no tracker succeeded")
+
+    def _competes(self, state: TrackerState, obs: FrameObservation) -> bool:
+        """Whether E+scale competes with PnP (metric depth of the reference frame, auto mode, evidence
+        choice) rather than PnP being only its fallback."""
+        t = self.config.tracking
+        return (
+            t.mode is TrackingMode.HYBRID
+            and t.choice is ModelChoice.EVIDENCE
+            and state.depth_ref_hw is not None
+            and obs.translation_norm_m is None
+        )
+
+    def _choose(
+        self,
+        scaled: _Motion,
+        ess: EssentialResult,
+        state: TrackerState,
+        corr: Correspondences,
+        depth: NDArray[np.float32] | None,
+        rng: np.random.Generator,
+        clock: StageClock,
+        counts: dict[str, int | float | None],
+    ) -> _Motion:
+        """E+scale against PnP on the same correspondences and depth (:mod:`dfvo_core.evidence`)."""
+        assert state.depth_ref_hw is not None
+        t = self.config.tracking
+        with clock.stage("pnp"):
+            pnp = pose_from_pnp(corr, state.depth_ref_hw, self.K, self.config.pnp, rng)
+        counts["num_pnp_inliers"] = pnp.num_inliers
+        if pnp.T_ref_cur is None:
+            return replace(scaled, reason=f"essential: {pnp.failure}")
+        evidence = ess.evidence
+        hypotheses = {TrackingMethod.PNP: pnp.T_ref_cur}
+        direction_ok = evidence is None or evidence.t_sigma_deg <= t.max_direction_sigma_deg
+        if direction_ok:
+            hypotheses[TrackingMethod.ESSENTIAL] = scaled.T_ref_cur
+        with clock.stage("evidence"):
+            assert ess.R_ref_cur is not None
+            T_rot = translation_given_rotation(ess.R_ref_cur, corr, state.depth_ref_hw, self.K, t.evidence_px)
+            if T_rot is not None:
+                hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
+            scores = score_motions(hypotheses, corr, state.depth_ref_hw, depth, self.K)
+        best = min(scores, key=lambda m: (scores[m].cost, m is not TrackingMethod.ESSENTIAL))
+        counts["evidence_cost"] = scores[best].cost
+        tally = ", ".join(f"{m} {v.cost:.2f}" for m, v in scores.items())
+        why = f"{best}: cost {tally}"
+        if not direction_ok:
+            assert evidence is not None
+            why += f"; E's translation direction ±{evidence.t_sigma_deg:.1f}° (parallax {evidence.parallax_px:.2f} px)"
+        if best is TrackingMethod.ESSENTIAL:
+            return replace(scaled, reason=why)
+        return _Motion(hypotheses[best], best, None, ScaleSource.PNP, why)
 
     @staticmethod
     def _constant_motion(state: TrackerState, reason: str) -> _Motion:

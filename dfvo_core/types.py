@@ -34,6 +34,7 @@ class TrackingMethod(StrEnum):
     INITIAL = "initial"  # first frame of a session: identity
     ESSENTIAL = "essential"  # essential matrix + scale from depth (or ground truth / unknown)
     PNP = "pnp"  # PnP on the reference frame's depth
+    ESSENTIAL_ROTATION = "essential_rotation"  # E's rotation, translation from the reference frame's depth
     ROTATION_ONLY = "rotation_only"  # pure rotation fit: E rejected and no depth for PnP
     NO_MOTION = "no_motion"  # flow below the no-motion threshold: identity
     CONSTANT_MOTION = "constant_motion"  # correspondences failed: previous motion repeated
@@ -108,7 +109,10 @@ class FrameResult:
     median_flow_px: float | None = None
     gric_e: float | None = None
     gric_h: float | None = None
-    reason: str | None = None  # why a fallback was taken
+    t_sigma_deg: float | None = None  # standard error of E's translation direction
+    parallax_px: float | None = None  # median rotation-compensated flow of E's inliers
+    evidence_cost: float | None = None  # the chosen motion's cost when the models competed (dfvo_core.evidence)
+    reason: str | None = None  # why this model was chosen, or why a fallback was taken
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def diagnostics(self) -> dict[str, int | float | str | None]:
@@ -119,9 +123,12 @@ class FrameResult:
             "cheirality": self.num_cheirality,
             "pnp_inliers": self.num_pnp_inliers,
             "scale_inliers": self.num_scale_inliers,
+            "evidence_cost": self.evidence_cost,
             "median_flow_px": self.median_flow_px,
             "gric_e": self.gric_e,
             "gric_h": self.gric_h,
+            "t_sigma_deg": self.t_sigma_deg,
+            "parallax_px": self.parallax_px,
             "reason": self.reason,
         }
 

@@ -1,7 +1,9 @@
-"""``dfvo bench suite``: every real sequence of ``../shared/data`` with each depth kind it supports, in the
-tracking modes auto (``hybrid``: essential matrix, PnP when it is unstable), ``essential`` and ``pnp``:
-ATE 6-DoF and 7-DoF (m and % of the path), RPE, how often each method gave the pose, ms per frame. The
-regression harness for tracker changes: a change is judged on all of it, not on KITTI alone.
+"""``dfvo bench suite``: every real sequence of ``../shared/data`` and the synthetic hand-held scenes, with
+each depth kind they support, in the tracking modes auto (``hybrid``: E+scale and PnP chosen by evidence
+per frame), ``essential`` and ``pnp``: ATE 6-DoF and 7-DoF (m and % of the path), RPE, how often each
+method gave the pose, ms per frame. With DIS flow (the default set's) the ``pnp`` rows are the classical
+baseline: DIS + PnP on the previous frame's depth, every frame. The regression harness for tracker
+changes: a change is judged on all of it, not on KITTI alone.
 """
 
 from __future__ import annotations
@@ -15,12 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from dfvo_core import DfvoConfig, TrackingMethod
+from dfvo_core import DfvoConfig, FrameResult, TrackingMethod
 from dfvo_core.config import TrackingMode
-from dfvo_core.evaluation import Alignment
+from dfvo_core.evaluation import Alignment, aligned_positions
 from models.recipe import DepthKind, FlowKind
 from models.registry import resolve_model_set
 from service.io.datasets import Sequence, open_sequence
+from service.io.handheld import render_handheld_sequence
 from service.io.trajectory import read_trajectory
 from service.runner import build_odometry, evaluate_against, recipe_for, run_sequence
 
@@ -29,9 +32,21 @@ __all__ = ["SUITE", "SuiteSequence", "bench_suite"]
 
 @dataclass(frozen=True)
 class SuiteSequence:
-    name: str  # the folder under the data root
+    name: str  # the folder under the data root, or ``synthetic/handheld-<motion>``
     kind: str  # what motion it holds
     opener: Callable[[Path], Sequence] = open_sequence
+
+    @property
+    def synthetic_motion(self) -> str | None:
+        prefix = "synthetic/handheld-"
+        return self.name[len(prefix) :] if self.name.startswith(prefix) else None
+
+    def locate(self, data: Path, cache: Path) -> Path | None:
+        """The sequence's folder: under ``data``, or rendered once into ``cache`` (synthetic)."""
+        motion = self.synthetic_motion
+        if motion is None:
+            return data / self.name if (data / self.name).exists() else None
+        return render_handheld_sequence(cache / self.name, motion, SYNTHETIC_FRAMES)
 
 
 def _vamr(root: Path) -> Sequence:
@@ -55,7 +70,11 @@ SUITE = (
     SuiteSequence("tum/fr1_rpy_f000-149", "handheld RGB-D, rotation-dominant"),
     SuiteSequence("euroc/v1_01_easy_static_f00-29", "drone standing still"),
     SuiteSequence("vamr_checkerboard_f0001-0150", "handheld, close range, one dominant plane", _vamr),
+    SuiteSequence("synthetic/handheld-orbit", "synthetic room, object-centred hand-held arc"),
+    SuiteSequence("synthetic/handheld-turn", "synthetic room, rotation-dominant hand-held turns"),
+    SuiteSequence("synthetic/handheld-sweep", "synthetic room, hand-held sweep over a desk"),
 )
+SYNTHETIC_FRAMES = 120
 MODES = (TrackingMode.HYBRID, TrackingMode.ESSENTIAL, TrackingMode.PNP)
 
 
@@ -68,14 +87,18 @@ def _depth_kinds(seq: Sequence) -> Iterator[DepthKind]:
     yield DepthKind.NONE
 
 
-def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Path) -> dict[str, Any]:
+def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Path, plot: Path | None
+         ) -> dict[str, Any]:  # fmt: skip
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
     vo = build_odometry(seq, recipe, DfvoConfig().merged({"tracking": {"mode": str(mode)}}))
-    results = run_sequence(seq, vo, recipe.depth, out / f"{name.replace('/', '_')}-{depth}-{mode}.txt").results
+    label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}"
+    results = run_sequence(seq, vo, recipe.depth, out / f"{label}.txt").results
     assert seq.ground_truth is not None
     six, seven = (evaluate_against(seq.ground_truth, results, a) for a in (Alignment.SIX_DOF, Alignment.SEVEN_DOF))
     methods = {str(m): sum(r.method is m for r in results) for m in TrackingMethod}
     path = six.path_length_m
+    if plot is not None:
+        _plot(plot / f"{label}.png", seq, results, depth, six.ate if depth is not DepthKind.NONE else seven.ate)
 
     def pct(ate: float) -> float | None:
         return 100 * ate / path if path > 0.01 else None  # a still camera has no path to divide by
@@ -91,30 +114,44 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
     }  # fmt: skip
 
 
-def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dict[str, Any]], None] | None = None
-                ) -> dict[str, Any]:  # fmt: skip
+def _plot(path: Path, seq: Sequence, results: list[FrameResult], depth: DepthKind, ate: float) -> None:
+    from service.io.plots import plot_trajectory
+
+    assert seq.ground_truth is not None
+    align = Alignment.SEVEN_DOF if depth is DepthKind.NONE else Alignment.SIX_DOF
+    pred = {float(r.frame_index): r.T_w_cur for r in results if r.frame_index in seq.ground_truth}
+    est, gt = aligned_positions({float(k): v for k, v in seq.ground_truth.items()}, pred, align)
+    plot_trajectory(path, est, gt, f"{path.stem}", f"ATE ({align}) {ate:.4f} m")
+
+
+def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dict[str, Any]], None] | None = None,
+                cache: Path = Path("runs/cache"), plot: Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Every suite sequence under ``data`` (``only``: names containing one of these); sequences that are
-    absent are listed as skipped. Per (sequence, depth): whether auto is within 5 % of the better fixed
-    mode (:func:`_auto_vs_fixed`)."""
+    absent are listed as skipped. Synthetic sequences are rendered once into ``cache``; ``plot``: a
+    folder for one trajectory plot per row. Per (sequence, depth): whether auto is within 5 % of the
+    better fixed mode (:func:`_auto_vs_fixed`); per synthetic sequence with its exact depth: whether
+    auto's ATE 6-DoF is within 2 % of the path or 1 cm (:func:`_synthetic_bound`)."""
     rows, skipped = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for item in SUITE:
             if only and not any(o in item.name for o in only):
                 continue
-            if not (data / item.name).exists():
+            root = item.locate(data, cache)
+            if root is None:
                 skipped.append(item.name)
                 continue
-            seq = item.opener(data / item.name)
+            seq = item.opener(root)
             if not seq.ground_truth:
                 skipped.append(f"{item.name} (no ground truth)")
                 continue
             for depth in _depth_kinds(seq):
                 for mode in MODES:
-                    row = {"motion": item.kind, **_row(seq, item.name, depth, mode, Path(tmp))}
+                    row = {"motion": item.kind, **_row(seq, item.name, depth, mode, Path(tmp), plot)}
                     rows.append(row)
                     if on_row is not None:
                         on_row(row)
-    return {"rows": rows, "skipped": skipped, "auto_vs_fixed": _auto_vs_fixed(rows)}
+    return {"rows": rows, "skipped": skipped, "auto_vs_fixed": _auto_vs_fixed(rows),
+            "synthetic_bound": _synthetic_bound(rows)}  # fmt: skip
 
 
 def _auto_vs_fixed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -129,3 +166,14 @@ def _auto_vs_fixed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         checks.append({"sequence": key[0], "depth": key[1], "metric": metric, "auto_m": auto,
                        "best_fixed_m": best_fixed, "auto_within_5pct": bool(auto <= 1.05 * best_fixed)})  # fmt: skip
     return checks
+
+
+def _synthetic_bound(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Auto with the exact depth on each synthetic scene: ATE 6-DoF ≤ max(2 % of the path, 1 cm)."""
+    out = []
+    for r in rows:
+        if r["sequence"].startswith("synthetic/") and r["depth"] == DepthKind.IMAGE and r["mode"] == "auto":
+            bound = max(0.02 * r["path_m"], 0.01)
+            out.append({"sequence": r["sequence"], "ate_6dof_m": r["ate_6dof_m"], "bound_m": bound,
+                        "within": bool(r["ate_6dof_m"] <= bound)})  # fmt: skip
+    return out

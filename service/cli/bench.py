@@ -100,7 +100,8 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
               flush=True)  # fmt: skip
 
     only = [o for o in (args.only or "").split(",") if o]
-    report = bench_suite(Path(args.data), only or None, row_line)
+    report = bench_suite(Path(args.data), only or None, row_line, Path(args.cache),
+                         Path(args.plot) if args.plot else None)  # fmt: skip
     if args.json:
         print(json.dumps(report | {"machine": machine()}))
         return 0
@@ -108,6 +109,10 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
         verdict = "within 5 %" if c["auto_within_5pct"] else "NOT within 5 %"
         print(f"  auto vs the better fixed mode, {c['sequence']} ({c['depth']}, {c['metric']}): {c['auto_m']:.4f} m "
               f"against {c['best_fixed_m']:.4f} m, {verdict}")  # fmt: skip
+    for c in report["synthetic_bound"]:
+        verdict = "within" if c["within"] else "NOT within"
+        print(f"  {c['sequence']} (exact depth, auto): ATE 6-DoF {c['ate_6dof_m']:.4f} m, {verdict} the bound "
+              f"{c['bound_m']:.4f} m (2 % of the path or 1 cm)")  # fmt: skip
     for name in report["skipped"]:
         print(f"  skipped: {name}")
     return 0
@@ -209,6 +214,8 @@ def add_commands(sub: Any) -> None:
     su.add_argument("--data", default="../shared/data", help="the shared datasets folder")
     su.add_argument("--only", help="comma-separated parts of sequence names to run (default: all)")
     su.add_argument("--json", action="store_true", help="print the report as JSON")
+    su.add_argument("--plot", help="folder for one trajectory plot per row (PNG)")
+    su.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
     su.set_defaults(func=_on_this_machine(cmd_bench_suite))
     bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
     bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")

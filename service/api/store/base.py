@@ -81,8 +81,8 @@ class PoseRecord:
             _COMPACT_VERSION, self.frame_index, nan if self.timestamp is None else self.timestamp,
             *self.pose_3x4, *rel,
             nan if r["scale"] is None else float(r["scale"]),
-            *(nan if d[k] is None else float(d[k]) for k in ("median_flow_px", "gric_e", "gric_h")),
-            *(int(d[k]) for k in _COUNTS),
+            *(nan if d.get(k) is None else float(d[k]) for k in _FLOATS),
+            *(int(d.get(k) or 0) for k in _COUNTS),
             _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
             int(bool(r["metric"])),
         )  # fmt: skip
@@ -90,10 +90,8 @@ class PoseRecord:
 
     @classmethod
     def from_compact(cls, session_id: str, data: bytes) -> PoseRecord:
-        values = _COMPACT.unpack_from(data)
-        version, frame_index, stamp = values[:3]
-        if version != _COMPACT_VERSION:
-            raise ValueError(f"unknown trajectory record version {version}")
+        values = _layout(data).unpack_from(data)
+        frame_index, stamp = values[1:3]
         poses = values[3:27]
         return cls(int(frame_index), _opt(stamp), list(poses[:12]), None, list(poses[12:]), (session_id, data))
 
@@ -105,13 +103,16 @@ def _opt(v: float) -> float | None:
 def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
     from service.api.schemas import frame_poses_public
 
-    values = _COMPACT.unpack_from(data)
+    layout = _layout(data)
+    values = layout.unpack_from(data)
     frame_index, stamp = values[1:3]
     poses = values[3:27]
-    scale, median, gric_e, gric_h = values[27:31]
-    counts = values[31:36]
-    method, state, source, metric = values[36:40]
-    reason = data[_COMPACT.size :].decode() or None
+    names, count_names = (_FLOATS, _COUNTS) if layout is _COMPACT else (_FLOATS_V2, _COUNTS_V2)
+    floats = dict(zip(names, values[28 : 28 + len(names)], strict=True))
+    scale = values[27]
+    counts = dict(zip(count_names, values[28 + len(names) : -4], strict=True))
+    method, state, source, metric = values[-4:]
+    reason = data[layout.size :].decode() or None
     T, T_rel = np.eye(4), np.eye(4)
     T[:3, :4] = np.array(poses[:12]).reshape(3, 4)
     T_rel[:3, :4] = np.array(poses[12:]).reshape(3, 4)
@@ -121,16 +122,28 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
         "pose": pose, "relative_pose": relative,
         "tracking_state": _STATES[state], "method": _METHODS[method], "scale": _opt(scale),
         "scale_source": _SOURCES[source], "metric": bool(metric),
-        "diagnostics": {**dict(zip(_COUNTS, (int(c) for c in counts), strict=True)), "median_flow_px": _opt(median),
-                        "gric_e": _opt(gric_e), "gric_h": _opt(gric_h), "reason": reason},
+        "diagnostics": {**{k: int(counts.get(k, 0)) for k in _COUNTS},
+                        **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS}, "reason": reason},
         "timings_ms": {},
     }  # fmt: skip
 
 
-_COMPACT_VERSION = 2
-# version, frame index, timestamp, 24 pose values, scale, median flow, GRIC E, GRIC H, 5 counts, 4 enum bytes
-_COMPACT = struct.Struct("<Bqd24d4d5i4B")
+_COMPACT_VERSION = 3
+# version, frame index, timestamp, 24 pose values, scale, the float diagnostics, 5 counts, 4 enum bytes
+_FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
+_COUNTS_V2 = _COUNTS
+_COMPACT = struct.Struct(f"<Bqd24d{1 + len(_FLOATS)}d{len(_COUNTS)}i4B")
+_FLOATS_V2 = ("median_flow_px", "gric_e", "gric_h")  # records written before the direction evidence
+_LAYOUTS = {2: struct.Struct("<Bqd24d4d5i4B"), _COMPACT_VERSION: _COMPACT}
+
+
+def _layout(data: bytes) -> struct.Struct:
+    """The binary layout of a stored record, by its version byte (older records stay readable)."""
+    layout = _LAYOUTS.get(data[0]) if data else None
+    if layout is None:
+        raise ValueError(f"unknown trajectory record version {data[0] if data else None}")
+    return layout
 _METHODS = [str(m) for m in TrackingMethod]
 _STATES = [str(s) for s in TrackingState]
 _SOURCES = [str(s) for s in ScaleSource]

@@ -1,0 +1,51 @@
+"""How well a frame's correspondences fix the translation direction of an essential matrix.
+
+For ``T_ref_cur = [R | t]`` (unit t) each correspondence constrains t through the epipolar residual
+``eᵢ = f_refᵢ · (t × R f_curᵢ) = t · aᵢ`` with ``aᵢ = R f_curᵢ × f_refᵢ`` (normalised coordinates,
+z = 1). Pixel noise σ moves ``eᵢ`` by ``(σ/f)·‖(t × R f_cur, f_ref × t)‖``, so the Fisher
+information on t is ``M = Σ aᵢaᵢᵀ / varᵢ``; restricted to the plane orthogonal to t (t is a unit
+vector), its smaller eigenvalue λ gives the direction's standard error ``1/√λ`` radians. With little
+parallax (tiny baseline, or a baseline small against the rotation) the ``aᵢ`` are short and the error
+is large: the essential matrix then has no translation direction to give, whatever GRIC says.
+``parallax_px`` is the median of the rotation-compensated flow, the same evidence in pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.triangulation import bearings_from_pixels
+from dfvo_core.types import Correspondences
+
+__all__ = ["DirectionEvidence", "direction_evidence"]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DirectionEvidence:
+    t_sigma_deg: float  # standard error of the unit translation's direction
+    parallax_px: float  # median rotation-compensated flow of the points
+
+
+def direction_evidence(corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64, sigma_px: float
+                       ) -> DirectionEvidence:  # fmt: skip
+    f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
+    f_cur_in_ref = bearings_from_pixels(corr.kp_cur_n2, K) @ R_ref_cur.T
+    t = t_ref_cur / np.linalg.norm(t_ref_cur)
+    a = np.cross(f_cur_in_ref, f_ref)
+    var = (np.sum(np.cross(t, f_cur_in_ref) ** 2, axis=1) + np.sum(np.cross(f_ref, t) ** 2, axis=1)) * (
+        sigma_px / np.sqrt(K[0, 0] * K[1, 1])
+    ) ** 2
+    M = (a / np.maximum(var, 1e-300)[:, None]).T @ a
+    P = np.eye(3) - np.outer(t, t)
+    lam = np.linalg.eigvalsh(P @ M @ P)  # ascending; lam[0] ≈ 0 along t
+    sigma = float(np.degrees(1.0 / np.sqrt(lam[1]))) if lam[1] > 0 else 180.0
+    # rotation-compensated flow: where cur's points land in ref under R alone, against where they are
+    rotated = f_cur_in_ref[:, :2] / f_cur_in_ref[:, 2:3]
+    px = np.column_stack([rotated[:, 0] * K[0, 0] + K[0, 2], rotated[:, 1] * K[1, 1] + K[1, 2]])
+    parallax = float(np.median(np.linalg.norm(px - corr.kp_ref_n2, axis=1)))
+    return DirectionEvidence(min(sigma, 180.0), parallax)

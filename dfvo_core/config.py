@@ -194,7 +194,9 @@ class TrackingConfig(_Frozen):
         description="with metric depth in auto mode: E+scale and PnP compete on depth support every frame "
         "(ours), or PnP runs only when E fails (the reference)",
     )
-    evidence_px: float = Field(1.0, gt=0.0, description="prediction error under which a point supports a motion")
+    evidence_px: float = Field(1.0, gt=0.0, description="inlier bound of the depth translation given E's rotation")
+    evidence_sigma_floor_px: float = Field(0.1, gt=0.0, description="least noise σ of the flow and depth residuals")
+    evidence_truncation: float = Field(5.0, gt=0.0, description="residuals count at most this many σ")
     max_direction_sigma_deg: float = Field(
         5.0, gt=0.0, description="E's translation direction is not used when its standard error exceeds this"
     )

@@ -205,7 +205,8 @@ class Tracker:
             T_rot = translation_given_rotation(ess.R_ref_cur, corr, state.depth_ref_hw, self.K, t.evidence_px)
             if T_rot is not None:
                 hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
-            scores = score_motions(hypotheses, corr, state.depth_ref_hw, depth, self.K)
+            scores = score_motions(hypotheses, corr, state.depth_ref_hw, depth, self.K, t.evidence_sigma_floor_px,
+                                   t.evidence_truncation)  # fmt: skip
         best = min(scores, key=lambda m: (scores[m].cost, m is not TrackingMethod.ESSENTIAL))
         counts["evidence_cost"] = scores[best].cost
         tally = ", ".join(f"{m} {v.cost:.2f}" for m, v in scores.items())

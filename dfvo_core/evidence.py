@@ -130,7 +130,7 @@ def translation_given_rotation(
     b = np.concatenate([f[:, 0] * Y[:, 2] - Y[:, 0], f[:, 1] * Y[:, 2] - Y[:, 1]])
     w = np.tile(1.0 / np.maximum(Y[:, 2], 1e-6), 2)
     keep = np.ones(len(b), dtype=bool)
-    t_c = np.zeros(3)
+    t_c: NDArray[np.floating] = np.zeros(3)
     for _ in range(2):
         if keep.sum() < 6:
             return None

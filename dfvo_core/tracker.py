@@ -298,6 +298,7 @@ class Tracker:
             TrackingMethod.INITIAL: TrackingState.INITIALISING,
             TrackingMethod.CONSTANT_MOTION: TrackingState.LOST,
         }.get(motion.method, TrackingState.TRACKING)
+        reason = _explain(motion, counts)
         result = FrameResult(
             frame_index=obs.frame_index,
             timestamp=obs.timestamp,
@@ -307,7 +308,7 @@ class Tracker:
             state=status,
             scale=motion.scale,
             scale_source=motion.scale_source,
-            reason=motion.reason,
+            reason=reason,
             timings_ms=dict(clock.ms),
             **{k: v for k, v in counts.items() if v is not None},  # type: ignore[arg-type]
         )
@@ -353,3 +354,18 @@ class Tracker:
             np.isfinite(obs.translation_norm_m) and obs.translation_norm_m >= 0
         ):
             raise InvalidInputError("translation_norm_m must be a finite non-negative number")
+
+
+def _explain(motion: _Motion, counts: dict[str, int | float | None]) -> str:
+    """Why this frame's model gave the pose, as ``"<method>: <evidence>"`` (every frame has one)."""
+    why = motion.reason
+    if why is None and motion.method is TrackingMethod.INITIAL:
+        why = "first frame"
+    elif why is None and motion.method is TrackingMethod.ESSENTIAL:
+        ge, gh, sigma = counts.get("gric_e"), counts.get("gric_h"), counts.get("t_sigma_deg")
+        why = "GRIC prefers E" if ge is None or gh is None else f"GRIC E {ge:.0f} < H {gh:.0f}"
+        if sigma is not None:
+            why += f", direction ±{sigma:.2f}°"
+    prefix = f"{motion.method}: "
+    why = why or "measured"
+    return why if why.startswith(prefix) else prefix + why

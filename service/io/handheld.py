@@ -31,7 +31,8 @@ def render_handheld_sequence(
     that already holds this exact sequence (``sequence.txt`` matches) is kept as it is."""
     if motion not in HANDHELD_MOTIONS:
         raise ValueError(f"motion must be one of {HANDHELD_MOTIONS}, not {motion!r}")
-    stamp = f"room seed {seed}, {motion}, {frames} frames, camera {camera.K.ravel().tolist()} {camera.width}x{camera.height}\n"
+    size = f"{camera.width}x{camera.height}"
+    stamp = f"room seed {seed}, {motion}, {frames} frames, camera {camera.K.ravel().tolist()} {size}\n"
     if (root / "sequence.txt").is_file() and (root / "sequence.txt").read_text() == stamp:
         return root
     scene = RoomScene(seed)

@@ -15,7 +15,9 @@ def frames(street: SyntheticSequence) -> list[Frame]:
 def test_end_to_end_on_rendered_images(street: SyntheticSequence) -> None:
     vo = VisualOdometry(CAMERA, DisFlow(), SensorDepth())
     results = list(vo.run(frames(street)))
-    assert [r.method for r in results[1:]] == [TrackingMethod.ESSENTIAL] * (len(results) - 1)
+    # exact depth: E+scale and PnP compete on every frame, and every frame is measured in metres
+    assert all(r.metric and r.method is not TrackingMethod.CONSTANT_MOTION for r in results[1:])
+    assert all(r.reason is not None and r.reason.startswith(f"{r.method}: ") for r in results)
     gt = np.linalg.inv(street.poses[0]) @ street.poses[-1]
     assert np.linalg.norm(results[-1].T_w_cur[:3, 3] - gt[:3, 3]) < 0.05  # 7 m of real DIS flow
     assert {"prepare", "depth", "flow", "select", "essential"} <= set(results[2].timings_ms)

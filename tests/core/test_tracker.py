@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from dfvo_core import (
+    DfvoConfig,
     FlowPair,
     FrameObservation,
     FrameOrderError,
@@ -35,7 +36,8 @@ def run(street: SyntheticSequence, tracker: Tracker, depth: bool = True, hint: b
 
 
 def test_multi_frame_trajectory_is_recovered_exactly(street: SyntheticSequence) -> None:
-    results = run(street, Tracker(CAMERA))
+    """E + scale on exact flow and depth (PnP only as its fallback, as the reference runs)."""
+    results = run(street, Tracker(CAMERA, DfvoConfig().merged({"tracking": {"choice": "fallback"}})))
     assert results[0].method is TrackingMethod.INITIAL and results[0].state is TrackingState.INITIALISING
     T0 = street.poses[0]
     for r, T in zip(results[1:], street.poses[1:], strict=True):

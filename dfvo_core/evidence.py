@@ -48,14 +48,19 @@ class MotionEvidence:
     depth_checked: int  # depth predictions made (points with valid depth, in front of the other camera)
 
 
-def _depth_errors(T_b_a: F64, kp_a: F64, z_a: F64, kp_b: F64, K: F64) -> F64:
+def _lift(kp_a: F64, z_a: F64, kp_b: F64, K: F64) -> tuple[F64, F64]:
+    """(points of view a with valid depth (M,3), their matches in view b (M,2))."""
     ok = z_a > 0
-    X = bearings_from_pixels(kp_a[ok], K) * z_a[ok, None]
-    Xb = X @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+    return bearings_from_pixels(kp_a[ok], K) * z_a[ok, None], kp_b[ok]
+
+
+def _depth_errors(T_b_a: F64, X_a: F64, kp_b: F64, K: F64) -> F64:
+    Xb = X_a @ T_b_a[:3, :3].T + T_b_a[:3, 3]
     front = Xb[:, 2] > 1e-6
-    x = K[0, 0] * Xb[front, 0] / Xb[front, 2] + K[0, 2]
-    y = K[1, 1] * Xb[front, 1] / Xb[front, 2] + K[1, 2]
-    out: F64 = np.hypot(x - kp_b[ok][front, 0], y - kp_b[ok][front, 1])
+    Xb = Xb[front]
+    x = K[0, 0] * Xb[:, 0] / Xb[:, 2] + K[0, 2]
+    y = K[1, 1] * Xb[:, 1] / Xb[:, 2] + K[1, 2]
+    out: F64 = np.hypot(x - kp_b[front, 0], y - kp_b[front, 1])
     return out
 
 
@@ -85,14 +90,16 @@ def score_motions(
     truncation: float = 3.0,
 ) -> dict[Key, MotionEvidence]:
     """:class:`MotionEvidence` of each ``T_ref_cur`` in ``hypotheses``."""
-    z_ref = sample_depth_nearest(depth_ref_hw, corr.kp_ref_n2)
-    z_cur = None if depth_cur_hw is None else sample_depth_bilinear(depth_cur_hw, corr.kp_cur_n2)
+    X_ref, to_cur = _lift(corr.kp_ref_n2, sample_depth_nearest(depth_ref_hw, corr.kp_ref_n2), corr.kp_cur_n2, K)
+    lifted_cur = None
+    if depth_cur_hw is not None:
+        lifted_cur = _lift(corr.kp_cur_n2, sample_depth_bilinear(depth_cur_hw, corr.kp_cur_n2), corr.kp_ref_n2, K)
     flow, depth = {}, {}
     for key, T in hypotheses.items():
         flow[key] = _flow_errors(T, corr, K)
-        parts = [_depth_errors(se3_inverse(T), corr.kp_ref_n2, z_ref, corr.kp_cur_n2, K)]
-        if z_cur is not None:
-            parts.append(_depth_errors(T, corr.kp_cur_n2, z_cur, corr.kp_ref_n2, K))
+        parts = [_depth_errors(se3_inverse(T), X_ref, to_cur, K)]
+        if lifted_cur is not None:
+            parts.append(_depth_errors(T, *lifted_cur, K))
         depth[key] = np.concatenate(parts)
     sigma_flow = min(_robust_sigma(e, sigma_floor_px) for e in flow.values())
     sigma_depth = min(_robust_sigma(e, sigma_floor_px) for e in depth.values())

@@ -139,10 +139,13 @@ class Tracker:
             if ess.failure is None:
                 with clock.stage("scale"):
                     scaled, reason = self._scaled_essential(ess, corr, depth, obs, state, counts)
-                if scaled is not None and not self._competes(state, obs):
-                    return scaled
-                if scaled is not None:
-                    return self._choose(scaled, ess, state, corr, depth, rng, clock, counts)
+                if not self._competes(state, obs):
+                    if scaled is not None:
+                        return scaled
+                else:
+                    candidate = scaled or self._with_previous_scale(ess, state, reason)
+                    if candidate is not None:
+                        return self._choose(candidate, ess, state, corr, depth, rng, clock, counts)
         depth_ref = state.depth_ref_hw if state.depth_ref_hw is not None else state.mono_depth_ref_hw
         if mode is not TrackingMode.ESSENTIAL and depth_ref is not None:
             with clock.stage("pnp"):
@@ -166,15 +169,23 @@ class Tracker:
         return self._constant_motion(state, reason or "no tracker succeeded")
 
     def _competes(self, state: TrackerState, obs: FrameObservation) -> bool:
-        """Whether E+scale competes with PnP (metric depth of the reference frame, auto mode, evidence
-        choice) rather than PnP being only its fallback."""
+        """Whether E+scale competes with PnP (auto mode, evidence choice, a depth of the reference frame:
+        metric, or monocular triangulated) rather than PnP being only its fallback."""
         t = self.config.tracking
         return (
             t.mode is TrackingMode.HYBRID
             and t.choice is ModelChoice.EVIDENCE
-            and state.depth_ref_hw is not None
+            and (state.depth_ref_hw is not None or state.mono_depth_ref_hw is not None)
             and obs.translation_norm_m is None
         )
+
+    @staticmethod
+    def _with_previous_scale(ess: EssentialResult, state: TrackerState, reason: str | None) -> _Motion | None:
+        """E whose scale failed this frame, at the previous frame's scale (None without one)."""
+        if state.scale is None or ess.R_ref_cur is None or ess.t_ref_cur is None:
+            return None
+        T = se3_from_rt(ess.R_ref_cur, state.scale * ess.t_ref_cur)
+        return _Motion(T, TrackingMethod.ESSENTIAL, state.scale, ScaleSource.PREVIOUS, reason)
 
     def _choose(
         self,
@@ -188,10 +199,12 @@ class Tracker:
         counts: dict[str, int | float | None],
     ) -> _Motion:
         """E+scale against PnP on the same correspondences and depth (:mod:`dfvo_core.evidence`)."""
-        assert state.depth_ref_hw is not None
+        depth_ref = state.depth_ref_hw if state.depth_ref_hw is not None else state.mono_depth_ref_hw
+        assert depth_ref is not None
+        source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
         t = self.config.tracking
         with clock.stage("pnp"):
-            pnp = pose_from_pnp(corr, state.depth_ref_hw, self.K, self.config.pnp, rng)
+            pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng)
         counts["num_pnp_inliers"] = pnp.num_inliers
         if pnp.T_ref_cur is None:
             return replace(scaled, reason=f"essential: {pnp.failure}")
@@ -202,10 +215,10 @@ class Tracker:
             hypotheses[TrackingMethod.ESSENTIAL] = scaled.T_ref_cur
         with clock.stage("evidence"):
             assert ess.R_ref_cur is not None
-            T_rot = translation_given_rotation(ess.R_ref_cur, corr, state.depth_ref_hw, self.K, t.evidence_px)
+            T_rot = translation_given_rotation(ess.R_ref_cur, corr, depth_ref, self.K, t.evidence_px)
             if T_rot is not None:
                 hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
-            scores = score_motions(hypotheses, corr, state.depth_ref_hw, depth, self.K, t.evidence_sigma_floor_px,
+            scores = score_motions(hypotheses, corr, depth_ref, depth, self.K, t.evidence_sigma_floor_px,
                                    t.evidence_truncation)  # fmt: skip
         best = min(scores, key=lambda m: (scores[m].cost, m is not TrackingMethod.ESSENTIAL))
         counts["evidence_cost"] = scores[best].cost
@@ -216,7 +229,7 @@ class Tracker:
             why += f"; E's translation direction ±{evidence.t_sigma_deg:.1f}° (parallax {evidence.parallax_px:.2f} px)"
         if best is TrackingMethod.ESSENTIAL:
             return replace(scaled, reason=why)
-        return _Motion(hypotheses[best], best, None, ScaleSource.PNP, why)
+        return _Motion(hypotheses[best], best, None, source, why)
 
     @staticmethod
     def _constant_motion(state: TrackerState, reason: str) -> _Motion:
@@ -327,7 +340,8 @@ class Tracker:
             return None
         if motion.method is TrackingMethod.NO_MOTION:
             return state.mono_depth_ref_hw  # same viewpoint, same depth
-        if motion.method not in (TrackingMethod.ESSENTIAL, TrackingMethod.PNP) or not motion.scale_source.in_units:
+        measured = (TrackingMethod.ESSENTIAL, TrackingMethod.PNP, TrackingMethod.ESSENTIAL_ROTATION)
+        if motion.method not in measured or not motion.scale_source.in_units:
             return None
         with clock.stage("mono_depth"):
             backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)

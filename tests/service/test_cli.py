@@ -22,7 +22,10 @@ def test_run_writes_every_pose_diagnostics_and_plot(
     poses = read_trajectory(out)
     assert len(poses) == 12
     diag = [json.loads(line) for line in out.with_name("traj.frames.jsonl").read_text().splitlines()]
-    assert [d["frame"] for d in diag] == list(range(12)) and diag[1]["method"] == "essential"
+    assert [d["frame"] for d in diag] == list(range(12)) and diag[0]["method"] == "initial"
+    # every later frame was measured, and says which model gave its pose and why
+    assert all(d["method"] in ("essential", "pnp", "essential_rotation") for d in diag[1:])
+    assert all(d["reason"].startswith(f"{d['method']}: ") for d in diag)
     assert out.with_suffix(".png").stat().st_size > 10_000
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert metrics["none"]["ate"] < 0.05  # a 10 m synthetic drive with stereo depth

@@ -118,6 +118,25 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_limits(args: argparse.Namespace) -> int:
+    from service.bench.limits import bench_limits
+
+    r = bench_limits(Path(args.source))
+    if args.json:
+        print(json.dumps(r | {"machine": machine()}))
+        return 0
+    print(f"dfvo bench limits: {r['sequence']}, {r['frames']} frames, auto with its depth files; angular speed "
+          f"median {r['angular_speed_deg_per_frame']['median']:.2f}°/frame")  # fmt: skip
+    print("  ground truth shifted by: " + ", ".join(
+        f"{s['shift_ms']:+d} ms {s['rpe_deg']:.3f}° {s['rpe_mm']:.2f} mm" for s in r["gt_shift"]))  # fmt: skip
+    print(f"  depth image to colour image: median {r['depth_offset_ms']['median']:.1f} ms, "
+          f"max {r['depth_offset_ms']['max']:.1f} ms")  # fmt: skip
+    for key in ("by_sharpness", "by_angular_speed", "by_depth_misregistration_deg"):
+        thirds = (f"{t['third']} ({t['key_median']:.2f}) {t['rpe_deg']:.3f}° {t['rpe_mm']:.2f} mm" for t in r[key])
+        print(f"  {key.replace('_', ' ')}: " + ", ".join(thirds))
+    return 0
+
+
 def cmd_bench_inference(args: argparse.Namespace) -> int:
     from models.bench import bench_inference
 
@@ -217,6 +236,10 @@ def add_commands(sub: Any) -> None:
     su.add_argument("--plot", help="folder for one trajectory plot per row (PNG)")
     su.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
     su.set_defaults(func=_on_this_machine(cmd_bench_suite))
+    bli = bsub.add_parser("limits", help="what limits a TUM RGB-D sequence: GT timing, depth timing, blur")
+    bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")
+    bli.add_argument("--json", action="store_true", help="print the report as JSON")
+    bli.set_defaults(func=_on_this_machine(cmd_bench_limits))
     bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
     bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
     bm.add_argument("--model-set", default="default", help="the model set whose depth network to measure")

@@ -197,6 +197,9 @@ class TrackingConfig(_Frozen):
     evidence_px: float = Field(1.0, gt=0.0, description="inlier bound of the depth translation given E's rotation")
     evidence_sigma_floor_px: float = Field(0.1, gt=0.0, description="least noise σ of the flow and depth residuals")
     evidence_truncation: float = Field(5.0, gt=0.0, description="residuals count at most this many σ")
+    evidence_margin: float = Field(
+        0.3, ge=0.0, description="E+scale keeps the frame unless another motion's cost is lower by this much"
+    )
     max_direction_sigma_deg: float = Field(
         5.0, gt=0.0, description="E's translation direction is not used when its standard error exceeds this"
     )

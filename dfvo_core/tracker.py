@@ -220,7 +220,8 @@ class Tracker:
                 hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
             scores = score_motions(hypotheses, corr, depth_ref, depth, self.K, t.evidence_sigma_floor_px,
                                    t.evidence_truncation)  # fmt: skip
-        best = min(scores, key=lambda m: (scores[m].cost, m is not TrackingMethod.ESSENTIAL))
+        margin = {m: 0.0 if m is TrackingMethod.ESSENTIAL else t.evidence_margin for m in scores}
+        best = min(scores, key=lambda m: (scores[m].cost + margin[m], m is not TrackingMethod.ESSENTIAL))
         counts["evidence_cost"] = scores[best].cost
         tally = ", ".join(f"{m} {v.cost:.2f}" for m, v in scores.items())
         why = f"{best}: cost {tally}"

@@ -28,3 +28,16 @@ def test_suite_rows_and_the_auto_check(capsys: pytest.CaptureFixture[str]) -> No
         ("euroc/v1_01_easy_static_f00-29", "model"), ("euroc/v1_01_easy_static_f00-29", "none")
     }
     assert "machine" in report and report["skipped"] == []
+
+
+@pytest.mark.shared_data
+def test_limits_report_on_a_tum_sequence(capsys: pytest.CaptureFixture[str]) -> None:
+    root = shared("tum/fr1_xyz_f000-099")
+    assert main(["bench", "limits", str(root), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert [s["shift_ms"] for s in r["gt_shift"]] == list(range(-40, 41, 10))
+    assert all(0 < s["rpe_deg"] < 5 and 0 < s["rpe_mm"] < 50 for s in r["gt_shift"])
+    assert 0 <= r["depth_offset_ms"]["median"] <= r["depth_offset_ms"]["max"] <= 20  # TUM's association bound
+    for key in ("by_sharpness", "by_angular_speed", "by_depth_misregistration_deg"):
+        keys = [t["key_median"] for t in r[key]]
+        assert len(keys) == 3 and keys == sorted(keys)

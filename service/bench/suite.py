@@ -177,3 +177,36 @@ def _synthetic_bound(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             out.append({"sequence": r["sequence"], "ate_6dof_m": r["ate_6dof_m"], "bound_m": bound,
                         "within": bool(r["ate_6dof_m"] <= bound)})  # fmt: skip
     return out
+
+
+def markdown_table(report: dict[str, Any]) -> str:
+    """The suite as one Markdown row per (sequence, depth): ATE of auto and of the fixed modes (6-DoF with
+    metric depth, 7-DoF without), auto's RPE and ms per frame, and which models auto used."""
+    lines = [
+        "| motion | sequence | depth | ATE auto | essential | pnp (the DIS + PnP baseline) | auto RPE (m, °/frame) "
+        "| auto ms/frame | auto's models |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    rows = report["rows"]
+    for seq, depth in dict.fromkeys((r["sequence"], r["depth"]) for r in rows):
+        by_mode = {r["mode"]: r for r in rows if (r["sequence"], r["depth"]) == (seq, depth)}
+        auto = by_mode["auto"]
+        key = "ate_7dof" if depth == DepthKind.NONE else "ate_6dof"
+
+        methods = ", ".join(f"{k} {v}" for k, v in auto["methods"].items() if k != "initial")
+        best = min(by_mode[m][f"{key}_m"] for m in ("essential", "pnp") if m in by_mode)
+        mark = "" if auto[f"{key}_m"] <= 1.05 * best else " ✗"
+        unit = " (7-DoF)" if depth == DepthKind.NONE else ""
+        lines.append(
+            f"| {auto['motion']} | `{seq}` | {depth}{unit} | **{_ate(auto, key)}**{mark} "
+            f"| {_ate(by_mode.get('essential'), key)} | {_ate(by_mode.get('pnp'), key)} "
+            f"| {auto['rpe_m']:.4f}, {auto['rpe_deg']:.3f} | {auto['ms_per_frame_p50']:.0f} | {methods} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _ate(r: dict[str, Any] | None, key: str) -> str:
+    if r is None:
+        return "–"
+    pct = r[f"{key}_pct"]
+    return f"{r[f'{key}_m']:.4f}" + ("" if pct is None else f" ({pct:.1f} %)")

@@ -84,7 +84,7 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_suite(args: argparse.Namespace) -> int:
-    from service.bench.suite import bench_suite
+    from service.bench.suite import bench_suite, markdown_table
 
     def row_line(r: dict[str, Any]) -> None:
         if args.json:
@@ -100,8 +100,14 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
               flush=True)  # fmt: skip
 
     only = [o for o in (args.only or "").split(",") if o]
-    report = bench_suite(Path(args.data), only or None, row_line, Path(args.cache),
-                         Path(args.plot) if args.plot else None)  # fmt: skip
+    if args.from_json:
+        report = json.loads(Path(args.from_json).read_text())
+    else:
+        report = bench_suite(Path(args.data), only or None, row_line, Path(args.cache),
+                             Path(args.plot) if args.plot else None)  # fmt: skip
+    if args.markdown:
+        Path(args.markdown).write_text(markdown_table(report))
+        print(f"  table → {args.markdown}", file=sys.stderr)
     if args.json:
         print(json.dumps(report | {"machine": machine()}))
         return 0
@@ -235,6 +241,8 @@ def add_commands(sub: Any) -> None:
     su.add_argument("--json", action="store_true", help="print the report as JSON")
     su.add_argument("--plot", help="folder for one trajectory plot per row (PNG)")
     su.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
+    su.add_argument("--markdown", help="also write the per-motion table (the README's) to this file")
+    su.add_argument("--from-json", help="report a saved `--json` run instead of running the suite")
     su.set_defaults(func=_on_this_machine(cmd_bench_suite))
     bli = bsub.add_parser("limits", help="what limits a TUM RGB-D sequence: GT timing, depth timing, blur")
     bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -41,3 +42,22 @@ def test_limits_report_on_a_tum_sequence(capsys: pytest.CaptureFixture[str]) -> 
     for key in ("by_sharpness", "by_angular_speed", "by_depth_misregistration_deg"):
         keys = [t["key_median"] for t in r[key]]
         assert len(keys) == 3 and keys == sorted(keys)
+
+
+def test_markdown_table_from_a_saved_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    def row(depth: str, mode: str, ate: float) -> dict[str, object]:
+        return {"motion": "hand-held", "sequence": "synthetic/handheld-turn", "depth": depth, "mode": mode,
+                "ate_6dof_m": ate, "ate_6dof_pct": 100 * ate / 0.4, "ate_7dof_m": ate / 2, "ate_7dof_pct": None,
+                "rpe_m": 0.0002, "rpe_deg": 0.003, "ms_per_frame_p50": 90.0,
+                "methods": {"initial": 1, "pnp": 119}}  # fmt: skip
+
+    rows = [row("image", "auto", 0.0021), row("image", "essential", 0.034), row("image", "pnp", 0.0020),
+            row("none", "auto", 0.03), row("none", "essential", 0.02), row("none", "pnp", 0.05)]  # fmt: skip
+    saved = tmp_path / "suite.json"
+    saved.write_text(json.dumps({"rows": rows, "skipped": [], "auto_vs_fixed": [], "synthetic_bound": []}))
+    table = tmp_path / "table.md"
+    assert main(["bench", "suite", "--from-json", str(saved), "--markdown", str(table)]) == 0
+    lines = table.read_text().splitlines()
+    assert len(lines) == 4 and lines[1].startswith("|---")
+    assert "**0.0021 (0.5 %)** |" in lines[2] and "pnp 119" in lines[2] and "initial" not in lines[2]
+    assert "none (7-DoF)" in lines[3] and "**0.0150** ✗" in lines[3]  # 7-DoF, and 0.015 > 1.05 × 0.010

@@ -172,6 +172,10 @@ class PnPConfig(_Frozen):
     min_points: int = Field(6, ge=4)
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="else PnP counts as failed")
     refine: bool = Field(True, description="Levenberg–Marquardt refinement on the inliers (ours)")
+    ransac_points: int | None = Field(
+        None, ge=8, description="RANSAC on this many evenly spread points, inliers counted on all (None: all; "
+        "500 is ~2x faster but measured less accurate on TUM fr1/xyz, 0.0136 → 0.0154 m)"
+    )
 
 
 class TrackingMode(StrEnum):
@@ -197,6 +201,7 @@ class TrackingConfig(_Frozen):
     evidence_px: float = Field(1.0, gt=0.0, description="inlier bound of the depth translation given E's rotation")
     evidence_sigma_floor_px: float = Field(0.1, gt=0.0, description="least noise σ of the flow and depth residuals")
     evidence_truncation: float = Field(5.0, gt=0.0, description="residuals count at most this many σ")
+    evidence_points: int = Field(500, ge=8, description="correspondences the motions are scored on (evenly spread)")
     evidence_margin: float = Field(
         0.3, ge=0.0, description="E+scale keeps the frame unless another motion's cost is lower by this much"
     )
@@ -233,7 +238,7 @@ class DfvoConfig(_Frozen):
                 homography_method=HomographyMethod.RANSAC,
             ),
             scale=ScaleConfig(method=ScaleMethod.RANSAC),
-            pnp=PnPConfig(repeat=5, refine=False, min_inlier_ratio=0.0),
+            pnp=PnPConfig(repeat=5, refine=False, min_inlier_ratio=0.0, ransac_points=None),
             tracking=TrackingConfig(no_motion_flow_px=0.0, rotation_fallback=False, choice=ModelChoice.FALLBACK),
         )
 

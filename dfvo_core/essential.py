@@ -179,5 +179,7 @@ def pose_from_essential(
     t = t / np.linalg.norm(t)
     e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
     sigma = float(np.clip(1.4826 * np.sqrt(np.median(e_sq)), config.gric_sigma_min_px, 2.0))
-    evidence = direction_evidence(corr.subset(front), R, t, K, sigma)
+    inliers_idx = np.flatnonzero(front)
+    sample = inliers_idx[:: -(-inliers_idx.size // 500)]  # evenly spread; the information scales back up
+    evidence = direction_evidence(corr.subset(sample), R, t, K, sigma, inliers_idx.size / sample.size)
     return EssentialResult(R, t, front, num_inliers, num_front, gric_e, gric_h, None, evidence)

@@ -76,10 +76,6 @@ def _flow_errors(T_ref_cur: F64, corr: Correspondences, K: F64) -> F64:
     return np.sqrt(sampson_sq(fundamental_from_essential(tx @ R, K), corr.kp_cur_n2, corr.kp_ref_n2))
 
 
-def _robust_sigma(e: F64, floor: float) -> float:
-    return max(1.4826 * float(np.median(e)), floor) if e.size else floor
-
-
 def score_motions(
     hypotheses: Mapping[Key, F64],
     corr: Correspondences,
@@ -101,21 +97,21 @@ def score_motions(
         if lifted_cur is not None:
             parts.append(_depth_errors(T, *lifted_cur, K))
         depth[key] = np.concatenate(parts)
-    sigma_flow = min(_robust_sigma(e, sigma_floor_px) for e in flow.values())
-    sigma_depth = min(_robust_sigma(e, sigma_floor_px) for e in depth.values())
+    flow_med = {k: float(np.median(e)) for k, e in flow.items()}
+    depth_med = {k: float(np.median(e)) if e.size else float("inf") for k, e in depth.items()}
+    sigma_flow = max(1.4826 * min(flow_med.values()), sigma_floor_px)
+    sigma_depth = max(1.4826 * min(depth_med.values()), sigma_floor_px)
 
     def term(e: F64, sigma: float) -> float:
         return float(np.minimum((e / sigma) ** 2, truncation**2).mean()) if e.size else truncation**2
 
     return {
         key: MotionEvidence(
-            term(flow[key], sigma_flow) + term(depth[key], sigma_depth),
-            float(np.median(flow[key])),
-            float(np.median(depth[key])) if depth[key].size else float("inf"),
+            term(flow[key], sigma_flow) + term(depth[key], sigma_depth), flow_med[key], depth_med[key],
             int(depth[key].size),
         )
         for key in hypotheses
-    }
+    }  # fmt: skip
 
 
 def translation_given_rotation(

@@ -31,8 +31,9 @@ class DirectionEvidence:
     parallax_px: float  # median rotation-compensated flow of the points
 
 
-def direction_evidence(corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64, sigma_px: float
-                       ) -> DirectionEvidence:  # fmt: skip
+def direction_evidence(corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64, sigma_px: float,
+                       weight: float = 1.0) -> DirectionEvidence:  # fmt: skip
+    """``weight``: how many points each of ``corr`` stands for (a spread sample of more)."""
     f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
     f_cur_in_ref = bearings_from_pixels(corr.kp_cur_n2, K) @ R_ref_cur.T
     t = t_ref_cur / np.linalg.norm(t_ref_cur)
@@ -40,7 +41,7 @@ def direction_evidence(corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K:
     var = (np.sum(np.cross(t, f_cur_in_ref) ** 2, axis=1) + np.sum(np.cross(f_ref, t) ** 2, axis=1)) * (
         sigma_px / np.sqrt(K[0, 0] * K[1, 1])
     ) ** 2
-    M = (a / np.maximum(var, 1e-300)[:, None]).T @ a
+    M = weight * (a / np.maximum(var, 1e-300)[:, None]).T @ a
     P = np.eye(3) - np.outer(t, t)
     lam = np.linalg.eigvalsh(P @ M @ P)  # ascending; lam[0] ≈ 0 along t
     sigma = float(np.degrees(1.0 / np.sqrt(lam[1]))) if lam[1] > 0 else 180.0

@@ -20,7 +20,7 @@ from dfvo_core.se3 import se3_from_rt, se3_inverse
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import Correspondences
 
-__all__ = ["PnPResult", "pose_from_pnp"]
+__all__ = ["PnPResult", "pose_from_pnp", "refine_pnp"]
 
 F64 = NDArray[np.float64]
 
@@ -33,26 +33,35 @@ class PnPResult:
     failure: str | None = None
 
 
+def _points(corr: Correspondences, depth_ref_hw: NDArray[np.floating], K: F64) -> tuple[F64, F64]:
+    """(ref points lifted by their depth (M,3), their cur pixels (M,2)) where the depth is valid."""
+    h, w = depth_ref_hw.shape
+    kp_cur = corr.kp_cur_n2
+    inside = (kp_cur[:, 0] >= 0) & (kp_cur[:, 0] <= w - 1) & (kp_cur[:, 1] >= 0) & (kp_cur[:, 1] <= h - 1)
+    z = sample_depth_nearest(depth_ref_hw, corr.kp_ref_n2)
+    ok = inside & (z > 0) & np.isfinite(z)
+    return bearings_from_pixels(corr.kp_ref_n2[ok], K) * z[ok, None], kp_cur[ok]
+
+
 def pose_from_pnp(
     corr: Correspondences,
     depth_ref_hw: NDArray[np.floating],
     K: F64,
     config: PnPConfig,
     rng: np.random.Generator,
+    refine: bool | None = None,
 ) -> PnPResult:
-    h, w = depth_ref_hw.shape
-    kp_cur = corr.kp_cur_n2
-    inside = (kp_cur[:, 0] >= 0) & (kp_cur[:, 0] <= w - 1) & (kp_cur[:, 1] >= 0) & (kp_cur[:, 1] <= h - 1)
-    z = sample_depth_nearest(depth_ref_hw, corr.kp_ref_n2)
-    ok = inside & (z > 0) & np.isfinite(z)
-    n = int(ok.sum())
+    """``refine`` overrides ``config.refine`` (a caller that may discard the pose refines it later with
+    :func:`refine_pnp`)."""
+    X_ref, pts = _points(corr, depth_ref_hw, K)
+    n = len(pts)
     if n < max(config.min_points, 4):
         return PnPResult(None, 0, n, f"only {n} points with reference depth for PnP")
-    X_ref = bearings_from_pixels(corr.kp_ref_n2[ok], K) * z[ok, None]
-    pts = kp_cur[ok]
+    # RANSAC on an evenly spread subset; its pose's inliers are then counted (and refined) on all points
+    subset = np.arange(0, n, -(-n // config.ransac_points)) if config.ransac_points else np.arange(n)
     best: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None = None
     for run in range(config.repeat):
-        order = rng.permutation(n) if config.repeat > 1 or run > 0 else np.arange(n)
+        order = subset[rng.permutation(subset.size)] if config.repeat > 1 or run > 0 else subset
         found, rvec, tvec, inl = cv2.solvePnPRansac(
             X_ref[order],
             pts[order],
@@ -65,6 +74,9 @@ def pose_from_pnp(
         if not found or inl is None:
             continue
         inl_orig = order[np.asarray(inl).ravel()]
+        if subset.size < n:
+            projected = cv2.projectPoints(X_ref, rvec, tvec, K, None)[0].reshape(-1, 2)
+            inl_orig = np.flatnonzero(np.linalg.norm(projected - pts, axis=1) < config.reprojection_px)
         if best is None or inl_orig.size > best[2].size:
             best = (np.asarray(rvec, dtype=np.float64), np.asarray(tvec, dtype=np.float64), inl_orig)
     if best is None:
@@ -72,10 +84,26 @@ def pose_from_pnp(
     rvec, tvec, inl = best
     if inl.size < max(config.min_points, config.min_inlier_ratio * n):
         return PnPResult(None, int(inl.size), n, f"PnP supported by only {inl.size} of {n} points")
-    if config.refine:
+    if config.refine if refine is None else refine:
         rvec, tvec = (
             np.asarray(v, dtype=np.float64) for v in cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
         )
     R_cur_ref = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
     T_cur_ref = se3_from_rt(R_cur_ref, tvec.ravel())
     return PnPResult(se3_inverse(T_cur_ref), int(inl.size), n)
+
+
+def refine_pnp(
+    T_ref_cur: F64, corr: Correspondences, depth_ref_hw: NDArray[np.floating], K: F64, config: PnPConfig
+) -> F64:
+    """Levenberg–Marquardt refinement of a PnP pose on the points it reprojects within the threshold."""
+    X_ref, pts = _points(corr, depth_ref_hw, K)
+    T_cur_ref = se3_inverse(T_ref_cur)
+    rvec = cv2.Rodrigues(T_cur_ref[:3, :3])[0]
+    tvec = T_cur_ref[:3, 3].reshape(3, 1).copy()
+    projected = cv2.projectPoints(X_ref, rvec, tvec, K, None)[0].reshape(-1, 2)
+    inl = np.linalg.norm(projected - pts, axis=1) < config.reprojection_px
+    if inl.sum() < max(config.min_points, 4):
+        return T_ref_cur
+    r, t = cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
+    return se3_inverse(se3_from_rt(np.asarray(cv2.Rodrigues(r)[0], dtype=np.float64), np.ravel(t)))

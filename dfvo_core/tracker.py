@@ -19,7 +19,7 @@ from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
 from dfvo_core.essential import EssentialResult, pose_from_essential
 from dfvo_core.evidence import score_motions, translation_given_rotation
-from dfvo_core.pnp import pose_from_pnp
+from dfvo_core.pnp import pose_from_pnp, refine_pnp
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
 from dfvo_core.se3 import se3_from_rt
@@ -204,7 +204,7 @@ class Tracker:
         source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
         t = self.config.tracking
         with clock.stage("pnp"):
-            pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng)
+            pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng, refine=False)
         counts["num_pnp_inliers"] = pnp.num_inliers
         if pnp.T_ref_cur is None:
             return replace(scaled, reason=f"essential: {pnp.failure}")
@@ -215,10 +215,11 @@ class Tracker:
             hypotheses[TrackingMethod.ESSENTIAL] = scaled.T_ref_cur
         with clock.stage("evidence"):
             assert ess.R_ref_cur is not None
-            T_rot = translation_given_rotation(ess.R_ref_cur, corr, depth_ref, self.K, t.evidence_px)
+            sample = corr.subset(np.arange(0, len(corr), -(-len(corr) // t.evidence_points)))
+            T_rot = translation_given_rotation(ess.R_ref_cur, sample, depth_ref, self.K, t.evidence_px)
             if T_rot is not None:
                 hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
-            scores = score_motions(hypotheses, corr, depth_ref, depth, self.K, t.evidence_sigma_floor_px,
+            scores = score_motions(hypotheses, sample, depth_ref, depth, self.K, t.evidence_sigma_floor_px,
                                    t.evidence_truncation)  # fmt: skip
         margin = {m: 0.0 if m is TrackingMethod.ESSENTIAL else t.evidence_margin for m in scores}
         best = min(scores, key=lambda m: (scores[m].cost + margin[m], m is not TrackingMethod.ESSENTIAL))
@@ -230,7 +231,11 @@ class Tracker:
             why += f"; E's translation direction ±{evidence.t_sigma_deg:.1f}° (parallax {evidence.parallax_px:.2f} px)"
         if best is TrackingMethod.ESSENTIAL:
             return replace(scaled, reason=why)
-        return _Motion(hypotheses[best], best, None, source, why)
+        T = hypotheses[best]
+        if best is TrackingMethod.PNP and self.config.pnp.refine:  # only the winner is refined
+            with clock.stage("pnp"):
+                T = refine_pnp(T, corr, depth_ref, self.K, self.config.pnp)
+        return _Motion(T, best, None, source, why)
 
     @staticmethod
     def _constant_motion(state: TrackerState, reason: str) -> _Motion:

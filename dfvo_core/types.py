@@ -34,10 +34,10 @@ class TrackingMethod(StrEnum):
     INITIAL = "initial"  # first frame of a session: identity
     ESSENTIAL = "essential"  # essential matrix + scale from depth (or ground truth / unknown)
     PNP = "pnp"  # PnP on the reference frame's depth
-    ESSENTIAL_ROTATION = "essential_rotation"  # E's rotation, translation from the reference frame's depth
     ROTATION_ONLY = "rotation_only"  # pure rotation fit: E rejected and no depth for PnP
     NO_MOTION = "no_motion"  # flow below the no-motion threshold: identity
     CONSTANT_MOTION = "constant_motion"  # correspondences failed: previous motion repeated
+    ESSENTIAL_ROTATION = "essential_rotation"  # E's rotation, translation from the reference depth (new values go last)
 
 
 class TrackingState(StrEnum):

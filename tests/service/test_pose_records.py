@@ -1,0 +1,41 @@
+"""The stored per-frame record: the tracker's evidence survives the compact form, and records written by
+the previous layout (before the direction evidence) still read back."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dfvo_core import FrameResult, ScaleSource, TrackingMethod, TrackingState
+from service.api.store.base import _LAYOUTS, PoseRecord
+
+
+def _result() -> FrameResult:
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    return FrameResult(
+        frame_index=7, timestamp=1.5, T_w_cur=T, T_ref_cur=T, method=TrackingMethod.ESSENTIAL_ROTATION,
+        state=TrackingState.TRACKING, scale=None, scale_source=ScaleSource.PNP, num_correspondences=2000,
+        num_pnp_inliers=1500, median_flow_px=3.5, t_sigma_deg=0.4, parallax_px=2.5, evidence_cost=1.25,
+        reason="essential_rotation: cost pnp 1.40, essential 1.90, essential_rotation 1.25",
+    )  # fmt: skip
+
+
+def test_the_evidence_round_trips_through_the_compact_record() -> None:
+    record = PoseRecord.of_result("s1", _result())
+    back = PoseRecord.from_compact("s1", record.to_compact()).result
+    d = back["diagnostics"]
+    assert back["method"] == "essential_rotation" and back["scale_source"] == "pnp"
+    assert d["t_sigma_deg"] == 0.4 and d["parallax_px"] == 2.5 and d["evidence_cost"] == 1.25
+    assert d["pnp_inliers"] == 1500 and d["reason"].startswith("essential_rotation: cost")
+    assert back["pose"] == record.result["pose"]
+
+
+def test_a_record_of_the_previous_layout_still_reads() -> None:
+    T = np.eye(4)[:3].ravel().tolist()
+    old = _LAYOUTS[2].pack(2, 3, 0.5, *T, *T, 0.8, 1.0, 10.0, 12.0, 2000, 900, 880, 0, 600,
+                           3, 1, 0, 1) + b"GRIC prefers a homography"  # fmt: skip
+    body = PoseRecord.from_compact("s1", old).result
+    d = body["diagnostics"]
+    assert body["frame_index"] == 3 and body["scale"] == 0.8 and d["gric_h"] == 12.0 and d["scale_inliers"] == 600
+    assert body["method"] == "rotation_only"  # the method enum only grows at its end
+    assert d["t_sigma_deg"] is None and d["evidence_cost"] is None and d["reason"] == "GRIC prefers a homography"

@@ -19,7 +19,7 @@ import numpy as np
 
 from dfvo_core import DfvoConfig, FrameResult, TrackingMethod
 from dfvo_core.config import TrackingMode
-from dfvo_core.evaluation import Alignment, aligned_positions
+from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions
 from models.recipe import DepthKind, FlowKind
 from models.registry import resolve_model_set
 from service.io.datasets import Sequence, open_sequence
@@ -87,14 +87,21 @@ def _depth_kinds(seq: Sequence) -> Iterator[DepthKind]:
     yield DepthKind.NONE
 
 
-def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Path, plot: Path | None
-         ) -> dict[str, Any]:  # fmt: skip
+def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Path, plot: Path | None,
+         seeds: tuple[int, ...] = (DfvoConfig().seed,)) -> dict[str, Any]:  # fmt: skip
+    """One (sequence, depth, mode) row; with several ``seeds`` (the RANSAC samplers' seeds) the ATE and RPE
+    figures are medians over the runs, and the per-seed ATEs are kept (methods and timing: first seed)."""
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
-    vo = build_odometry(seq, recipe, DfvoConfig().merged({"tracking": {"mode": str(mode)}}))
     label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}"
-    results = run_sequence(seq, vo, recipe.depth, out / f"{label}.txt").results
     assert seq.ground_truth is not None
-    six, seven = (evaluate_against(seq.ground_truth, results, a) for a in (Alignment.SIX_DOF, Alignment.SEVEN_DOF))
+    runs: list[tuple[list[FrameResult], OdometryMetrics, OdometryMetrics]] = []
+    for seed in seeds:
+        vo = build_odometry(seq, recipe, DfvoConfig().merged({"seed": seed, "tracking": {"mode": str(mode)}}))
+        results = run_sequence(seq, vo, recipe.depth, out / f"{label}.txt").results
+        gt = seq.ground_truth
+        runs.append((results, evaluate_against(gt, results, Alignment.SIX_DOF),
+                     evaluate_against(gt, results, Alignment.SEVEN_DOF)))  # fmt: skip
+    results, six, seven = runs[0]
     methods = {str(m): sum(r.method is m for r in results) for m in TrackingMethod}
     path = six.path_length_m
     if plot is not None:
@@ -103,14 +110,21 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
     def pct(ate: float) -> float | None:
         return 100 * ate / path if path > 0.01 else None  # a still camera has no path to divide by
 
+    def median(values: list[float | None]) -> float | None:
+        known = [v for v in values if v is not None]
+        return float(statistics.median(known)) if known else None
+
+    ate6, ate7 = float(statistics.median(r[1].ate for r in runs)), float(statistics.median(r[2].ate for r in runs))
     return {
         "sequence": name, "depth": str(depth), "mode": "auto" if mode is TrackingMode.HYBRID else str(mode),
         "frames": len(results), "path_m": path,
-        "ate_6dof_m": six.ate, "ate_6dof_pct": pct(six.ate),
-        "ate_7dof_m": seven.ate, "ate_7dof_pct": pct(seven.ate), "scale_7dof": seven.scale,
-        "rpe_m": six.rpe_m, "rpe_deg": six.rpe_deg, "methods": {k: v for k, v in methods.items() if v},
+        "ate_6dof_m": ate6, "ate_6dof_pct": pct(ate6), "ate_7dof_m": ate7, "ate_7dof_pct": pct(ate7),
+        "scale_7dof": seven.scale, "rpe_m": median([r[1].rpe_m for r in runs]),
+        "rpe_deg": median([r[1].rpe_deg for r in runs]), "methods": {k: v for k, v in methods.items() if v},
         "lost": sum(str(r.state) == "lost" for r in results),
         "ms_per_frame_p50": statistics.median(sum(r.timings_ms.values()) for r in results[1:]),
+        "seeds": list(seeds), "ate_6dof_m_per_seed": [r[1].ate for r in runs],
+        "ate_7dof_m_per_seed": [r[2].ate for r in runs],
     }  # fmt: skip
 
 
@@ -125,10 +139,12 @@ def _plot(path: Path, seq: Sequence, results: list[FrameResult], depth: DepthKin
 
 
 def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dict[str, Any]], None] | None = None,
-                cache: Path = Path("runs/cache"), plot: Path | None = None) -> dict[str, Any]:  # fmt: skip
+                cache: Path = Path("runs/cache"), plot: Path | None = None, seeds: int = 1,
+                depths: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
     """Every suite sequence under ``data`` (``only``: names containing one of these); sequences that are
     absent are listed as skipped. Synthetic sequences are rendered once into ``cache``; ``plot``: a
-    folder for one trajectory plot per row. Per (sequence, depth): whether auto is within 5 % of the
+    folder for one trajectory plot per row; ``seeds``: runs per row (medians reported, RANSAC seeds
+    4869, 4870, …); ``depths``: only these depth kinds. Per (sequence, depth): whether auto is within 5 % of the
     better fixed mode (:func:`_auto_vs_fixed`); per synthetic sequence with its exact depth: whether
     auto's ATE 6-DoF is within 2 % of the path or 1 cm (:func:`_synthetic_bound`)."""
     rows, skipped = [], []
@@ -145,8 +161,11 @@ def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dic
                 skipped.append(f"{item.name} (no ground truth)")
                 continue
             for depth in _depth_kinds(seq):
+                if depths and str(depth) not in depths:
+                    continue
                 for mode in MODES:
-                    row = {"motion": item.kind, **_row(seq, item.name, depth, mode, Path(tmp), plot)}
+                    seed_list = tuple(DfvoConfig().seed + k for k in range(seeds))
+                    row = {"motion": item.kind, **_row(seq, item.name, depth, mode, Path(tmp), plot, seed_list)}
                     rows.append(row)
                     if on_row is not None:
                         on_row(row)

@@ -103,8 +103,9 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
     if args.from_json:
         report = json.loads(Path(args.from_json).read_text())
     else:
+        depths = [d for d in (args.depth or "").split(",") if d] or None
         report = bench_suite(Path(args.data), only or None, row_line, Path(args.cache),
-                             Path(args.plot) if args.plot else None)  # fmt: skip
+                             Path(args.plot) if args.plot else None, args.seeds, depths)  # fmt: skip
     if args.markdown:
         Path(args.markdown).write_text(markdown_table(report))
         print(f"  table → {args.markdown}", file=sys.stderr)
@@ -242,6 +243,8 @@ def add_commands(sub: Any) -> None:
     su.add_argument("--plot", help="folder for one trajectory plot per row (PNG)")
     su.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
     su.add_argument("--markdown", help="also write the per-motion table (the README's) to this file")
+    su.add_argument("--seeds", type=int, default=1, help="runs per row with different RANSAC seeds (medians)")
+    su.add_argument("--depth", help="comma-separated depth kinds to run (model, stereo, image, none; default: all)")
     su.add_argument("--from-json", help="report a saved `--json` run instead of running the suite")
     su.set_defaults(func=_on_this_machine(cmd_bench_suite))
     bli = bsub.add_parser("limits", help="what limits a TUM RGB-D sequence: GT timing, depth timing, blur")

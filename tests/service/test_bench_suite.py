@@ -61,3 +61,16 @@ def test_markdown_table_from_a_saved_report(tmp_path: Path, capsys: pytest.Captu
     assert len(lines) == 4 and lines[1].startswith("|---")
     assert "**0.0021 (0.5 %)** |" in lines[2] and "pnp 119" in lines[2] and "initial" not in lines[2]
     assert "none (7-DoF)" in lines[3] and "**0.0150** ✗" in lines[3]  # 7-DoF, and 0.015 > 1.05 × 0.010
+
+
+@pytest.mark.shared_data
+def test_suite_rows_with_several_seeds_and_one_depth_kind(capsys: pytest.CaptureFixture[str]) -> None:
+    shared("euroc/v1_01_easy_static_f00-29")
+    args = ["bench", "suite", "--data", str(SHARED_DATA), "--only", "euroc", "--depth", "none", "--seeds", "2"]
+    assert main([*args, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert {(r["depth"], r["mode"]) for r in rows} == {("none", m) for m in ("auto", "essential", "pnp")}
+    for r in rows:
+        assert r["seeds"] == [4869, 4870] and len(r["ate_6dof_m_per_seed"]) == 2
+        lo, hi = sorted(r["ate_6dof_m_per_seed"])
+        assert lo <= r["ate_6dof_m"] <= hi  # the median of the runs

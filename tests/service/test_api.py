@@ -81,9 +81,9 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         results = [post_png(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames[:4])]
         assert results[0]["method"] == "initial" and results[0]["tracking_state"] == "initialising"
         assert all(r["method"] == "essential" and r["tracking_state"] == "tracking" for r in results[1:])
-        for r in results:  # every answer says which model gave the pose and why, with E's evidence
-            assert r["diagnostics"]["reason"].startswith(f"{r['method']}: ")
-        assert all(r["diagnostics"]["t_sigma_deg"] > 0 and r["diagnostics"]["parallax_px"] > 0 for r in results[1:])
+        for answer in results:  # every answer says which model gave the pose and why, with E's evidence
+            assert answer["diagnostics"]["reason"].startswith(f"{answer['method']}: ")
+        assert all(a["diagnostics"]["t_sigma_deg"] > 0 and a["diagnostics"]["parallax_px"] > 0 for a in results[1:])
         t = results[1]["timings_ms"]  # the service's own share beside the pipeline's wall time
         assert t["service_pipeline"] > 0 and 0 <= t["service_commit"] <= t["service_overhead"]
         # the default model set: metric scale from the shipped depth network

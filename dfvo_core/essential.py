@@ -21,7 +21,7 @@ from dfvo_core.model_selection import (
 )
 from dfvo_core.parallax import DirectionEvidence, direction_evidence
 from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views
-from dfvo_core.types import Correspondences
+from dfvo_core.types import Correspondences, spread_indices
 
 __all__ = ["EssentialResult", "pose_from_essential"]
 
@@ -29,6 +29,7 @@ F64 = NDArray[np.float64]
 
 _METHODS = {EssentialMethod.MAGSAC: cv2.USAC_MAGSAC, EssentialMethod.RANSAC: cv2.RANSAC}
 _H_METHODS = {HomographyMethod.RHO: cv2.RHO, HomographyMethod.RANSAC: cv2.RANSAC}
+_EVIDENCE_POINTS = 500  # inliers the translation direction's standard error is computed on
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,6 @@ def pose_from_essential(
     e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
     sigma = float(np.clip(1.4826 * np.sqrt(np.median(e_sq)), config.gric_sigma_min_px, 2.0))
     inliers_idx = np.flatnonzero(front)
-    sample = inliers_idx[:: -(-inliers_idx.size // 500)]  # evenly spread; the information scales back up
+    sample = inliers_idx[spread_indices(inliers_idx.size, _EVIDENCE_POINTS)]  # the information scales back up
     evidence = direction_evidence(corr.subset(sample), R, t, K, sigma, inliers_idx.size / sample.size)
     return EssentialResult(R, t, front, num_inliers, num_front, gric_e, gric_h, None, evidence)

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.model_selection import fundamental_from_essential, sampson_sq
+from dfvo_core.parallax import rotation_compensated_flow_px
 from dfvo_core.scale import sample_depth_bilinear, sample_depth_nearest
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.triangulation import bearings_from_pixels
@@ -67,11 +68,7 @@ def _depth_errors(T_b_a: F64, X_a: F64, kp_b: F64, K: F64) -> F64:
 def _flow_errors(T_ref_cur: F64, corr: Correspondences, K: F64) -> F64:
     R, t = T_ref_cur[:3, :3], T_ref_cur[:3, 3]
     if np.linalg.norm(t) < 1e-9:  # no translation: where R alone moves the cur points
-        f = bearings_from_pixels(corr.kp_cur_n2, K) @ R.T
-        x = K[0, 0] * f[:, 0] / f[:, 2] + K[0, 2]
-        y = K[1, 1] * f[:, 1] / f[:, 2] + K[1, 2]
-        out: F64 = np.hypot(x - corr.kp_ref_n2[:, 0], y - corr.kp_ref_n2[:, 1])
-        return out
+        return rotation_compensated_flow_px(corr, R, K)
     tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
     return np.sqrt(sampson_sq(fundamental_from_essential(tx @ R, K), corr.kp_cur_n2, corr.kp_ref_n2))
 

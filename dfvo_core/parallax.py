@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import Correspondences
 
-__all__ = ["DirectionEvidence", "direction_evidence"]
+__all__ = ["DirectionEvidence", "direction_evidence", "rotation_compensated_flow_px"]
 
 F64 = NDArray[np.float64]
 
@@ -45,8 +45,14 @@ def direction_evidence(corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K:
     P = np.eye(3) - np.outer(t, t)
     lam = np.linalg.eigvalsh(P @ M @ P)  # ascending; lam[0] ≈ 0 along t
     sigma = float(np.degrees(1.0 / np.sqrt(lam[1]))) if lam[1] > 0 else 180.0
-    # rotation-compensated flow: where cur's points land in ref under R alone, against where they are
-    rotated = f_cur_in_ref[:, :2] / f_cur_in_ref[:, 2:3]
-    px = np.column_stack([rotated[:, 0] * K[0, 0] + K[0, 2], rotated[:, 1] * K[1, 1] + K[1, 2]])
-    parallax = float(np.median(np.linalg.norm(px - corr.kp_ref_n2, axis=1)))
+    parallax = float(np.median(rotation_compensated_flow_px(corr, R_ref_cur, K)))
     return DirectionEvidence(min(sigma, 180.0), parallax)
+
+
+def rotation_compensated_flow_px(corr: Correspondences, R_ref_cur: F64, K: F64) -> F64:
+    """(N,) distance between each ref point and where R alone moves its cur point: the parallax."""
+    f = bearings_from_pixels(corr.kp_cur_n2, K) @ R_ref_cur.T
+    x = K[0, 0] * f[:, 0] / f[:, 2] + K[0, 2]
+    y = K[1, 1] * f[:, 1] / f[:, 2] + K[1, 2]
+    out: F64 = np.hypot(x - corr.kp_ref_n2[:, 0], y - corr.kp_ref_n2[:, 1])
+    return out

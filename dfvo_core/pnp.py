@@ -18,7 +18,7 @@ from dfvo_core.config import PnPConfig
 from dfvo_core.scale import sample_depth_nearest
 from dfvo_core.se3 import se3_from_rt, se3_inverse
 from dfvo_core.triangulation import bearings_from_pixels
-from dfvo_core.types import Correspondences
+from dfvo_core.types import Correspondences, spread_indices
 
 __all__ = ["PnPResult", "pose_from_pnp", "refine_pnp"]
 
@@ -58,7 +58,7 @@ def pose_from_pnp(
     if n < max(config.min_points, 4):
         return PnPResult(None, 0, n, f"only {n} points with reference depth for PnP")
     # RANSAC on an evenly spread subset; its pose's inliers are then counted (and refined) on all points
-    subset = np.arange(0, n, -(-n // config.ransac_points)) if config.ransac_points else np.arange(n)
+    subset = spread_indices(n, config.ransac_points or n)
     best: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None = None
     for run in range(config.repeat):
         order = subset[rng.permutation(subset.size)] if config.repeat > 1 or run > 0 else subset

@@ -215,7 +215,7 @@ class Tracker:
             hypotheses[TrackingMethod.ESSENTIAL] = scaled.T_ref_cur
         with clock.stage("evidence"):
             assert ess.R_ref_cur is not None
-            sample = corr.subset(np.arange(0, len(corr), -(-len(corr) // t.evidence_points)))
+            sample = corr.spread(t.evidence_points)
             T_rot = translation_given_rotation(ess.R_ref_cur, sample, depth_ref, self.K, t.evidence_px)
             if T_rot is not None:
                 hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot

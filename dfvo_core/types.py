@@ -22,6 +22,7 @@ __all__ = [
     "StageClock",
     "TrackingMethod",
     "TrackingState",
+    "spread_indices",
 ]
 
 F32 = NDArray[np.float32]
@@ -72,6 +73,11 @@ class FlowPair:
     backward_hw2: F32
 
 
+def spread_indices(n: int, at_most: int) -> NDArray[np.intp]:
+    """Every k-th of ``range(n)``, k the smallest step that keeps at most ``at_most`` of them."""
+    return np.arange(0, n, max(1, -(-n // max(at_most, 1))))
+
+
 @dataclass(frozen=True)
 class Correspondences:
     """Selected ref↔cur pixel pairs: ``kp_ref_n2`` (N,2), ``kp_cur_n2`` (N,2), ``score_n`` (N,) fb error px."""
@@ -82,6 +88,10 @@ class Correspondences:
 
     def __len__(self) -> int:
         return int(self.kp_ref_n2.shape[0])
+
+    def spread(self, at_most: int) -> Correspondences:
+        """At most ``at_most`` of them, evenly spread over the (grid-ordered) list."""
+        return self.subset(spread_indices(len(self), at_most))
 
     def subset(self, mask_or_index: NDArray[np.bool_] | NDArray[np.intp]) -> Correspondences:
         return Correspondences(

@@ -107,10 +107,10 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
     values = layout.unpack_from(data)
     frame_index, stamp = values[1:3]
     poses = values[3:27]
-    names, count_names = (_FLOATS, _COUNTS) if layout is _COMPACT else (_FLOATS_V2, _COUNTS_V2)
+    names = _FLOATS if layout is _COMPACT else _FLOATS_V2
     floats = dict(zip(names, values[28 : 28 + len(names)], strict=True))
     scale = values[27]
-    counts = dict(zip(count_names, values[28 + len(names) : -4], strict=True))
+    counts = dict(zip(_COUNTS, values[28 + len(names) : -4], strict=True))
     method, state, source, metric = values[-4:]
     reason = data[layout.size :].decode() or None
     T, T_rel = np.eye(4), np.eye(4)
@@ -132,7 +132,6 @@ _COMPACT_VERSION = 3
 # version, frame index, timestamp, 24 pose values, scale, the float diagnostics, 5 counts, 4 enum bytes
 _FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
-_COUNTS_V2 = _COUNTS
 _COMPACT = struct.Struct(f"<Bqd24d{1 + len(_FLOATS)}d{len(_COUNTS)}i4B")
 _FLOATS_V2 = ("median_flow_px", "gric_e", "gric_h")  # records written before the direction evidence
 _LAYOUTS = {2: struct.Struct("<Bqd24d4d5i4B"), _COMPACT_VERSION: _COMPACT}

@@ -48,14 +48,15 @@ def check_flow_pair(flow: FlowPair) -> tuple[int, int]:
     return fwd.shape[0], fwd.shape[1]
 
 
-def fb_inconsistency_px(flow: FlowPair) -> F32:
+def fb_inconsistency_px(flow: FlowPair, *, validate: bool = True) -> F32:
     """(H,W) ``‖F_fwd(p) + F_bwd(p + F_fwd(p))‖`` in pixels; +inf where ``p + F_fwd(p)`` leaves the image.
 
     The backward flow is sampled bilinearly at pixel-centre coordinates (``align_corners=True``
     semantics). Unlike the reference, which zero-pads and so lets small flows leaving the image pass,
-    out-of-image targets are excluded explicitly.
+    out-of-image targets are excluded explicitly. ``validate=False``: the caller has already passed the
+    pair through :func:`check_flow_pair` (it costs a pass over both maps).
     """
-    h, w = check_flow_pair(flow)
+    h, w = check_flow_pair(flow) if validate else flow.forward_hw2.shape[:2]
     fwd = np.ascontiguousarray(flow.forward_hw2, dtype=np.float32)
     bwd = np.ascontiguousarray(flow.backward_hw2, dtype=np.float32)
     target = _pixel_grid(h, w) + fwd  # (H,W,2) q = p + F_fwd(p)
@@ -143,9 +144,9 @@ def select_uniform(flow: FlowPair, score_hw: F32, config: KeypointConfig) -> Sel
     return Selection(_correspondences_at(flow.forward_hw2, ys, xs, score_hw))
 
 
-def select_correspondences(flow: FlowPair, config: KeypointConfig) -> Selection:
-    """Consistency map, then the configured selection method."""
-    score = fb_inconsistency_px(flow)
+def select_correspondences(flow: FlowPair, config: KeypointConfig, *, validate: bool = True) -> Selection:
+    """Consistency map, then the configured selection method (``validate``: see :func:`fb_inconsistency_px`)."""
+    score = fb_inconsistency_px(flow, validate=validate)
     select = {
         SelectionMethod.LOCAL_BEST_N: select_local_best_n,
         SelectionMethod.GLOBAL_BEST_N: select_global_best_n,

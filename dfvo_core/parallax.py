@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from dfvo_core.se3 import skew
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import Correspondences
 
@@ -37,8 +38,11 @@ def direction_evidence(corr: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K:
     f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
     f_cur_in_ref = bearings_from_pixels(corr.kp_cur_n2, K) @ R_ref_cur.T
     t = t_ref_cur / np.linalg.norm(t_ref_cur)
-    a = np.cross(f_cur_in_ref, f_ref)
-    var = (np.sum(np.cross(t, f_cur_in_ref) ** 2, axis=1) + np.sum(np.cross(f_ref, t) ** 2, axis=1)) * (
+    u, v = f_cur_in_ref, f_ref  # a = u × v, written out (np.cross costs ~6x more on these sizes)
+    a = np.column_stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                         u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]])  # fmt: skip
+    t_x = skew(t).T  # rows @ t_x = t × rows; |f_ref × t| = |t × f_ref|
+    var = (np.sum((f_cur_in_ref @ t_x) ** 2, axis=1) + np.sum((f_ref @ t_x) ** 2, axis=1)) * (
         sigma_px / np.sqrt(K[0, 0] * K[1, 1])
     ) ** 2
     M = weight * (a / np.maximum(var, 1e-300)[:, None]).T @ a

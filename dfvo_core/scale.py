@@ -66,14 +66,16 @@ def sample_depth_bilinear(depth_hw: NDArray[np.floating], kp_n2: F64, max_step: 
         return out
     xi, yi = x0[inside], y0[inside]
     fx, fy = x[inside] - xi, y[inside] - yi
-    d = np.stack([depth_hw[yi, xi], depth_hw[yi, xi + 1], depth_hw[yi + 1, xi], depth_hw[yi + 1, xi + 1]], axis=1)
-    d = d.astype(np.float64)
-    valid = (d > 0).all(axis=1)
+    flat = depth_hw.ravel()
+    i00 = yi * w + xi
+    d00, d01 = flat[i00].astype(np.float64), flat[i00 + 1].astype(np.float64)
+    d10, d11 = flat[i00 + w].astype(np.float64), flat[i00 + w + 1].astype(np.float64)
+    lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+    hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+    valid = (lo > 0) & (hi < (1.0 + max_step) * lo)
     with np.errstate(divide="ignore", invalid="ignore"):
-        valid &= d.max(axis=1) < (1.0 + max_step) * d.min(axis=1)
-        inv = 1.0 / d
-        wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
-        z = 1.0 / np.einsum("ij,ij->i", inv, wts)
+        inv = (1 - fy) * ((1 - fx) / d00 + fx / d01) + fy * ((1 - fx) / d10 + fx / d11)
+        z = 1.0 / inv
     out[np.flatnonzero(inside)[valid]] = z[valid]
     return out
 

@@ -19,11 +19,18 @@ __all__ = [
     "relative_se3",
     "se3_from_rt",
     "se3_inverse",
+    "skew",
     "so3_angle_deg",
     "so3_angle_rad",
 ]
 
 F64 = NDArray[np.float64]
+
+
+def skew(v: NDArray[np.floating]) -> F64:
+    """(3,3) ``[v]×``: ``skew(v) @ u == np.cross(v, u)``."""
+    x, y, z = (float(c) for c in np.ravel(v))
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def se3_from_rt(R: NDArray[np.floating], t: NDArray[np.floating]) -> F64:

@@ -27,7 +27,11 @@ __all__ = ["EssentialResult", "pose_from_essential"]
 
 F64 = NDArray[np.float64]
 
-_METHODS = {EssentialMethod.MAGSAC: cv2.USAC_MAGSAC, EssentialMethod.RANSAC: cv2.RANSAC}
+_METHODS = {
+    EssentialMethod.MAGSAC: cv2.USAC_MAGSAC,
+    EssentialMethod.USAC: cv2.USAC_DEFAULT,
+    EssentialMethod.RANSAC: cv2.RANSAC,
+}
 _H_METHODS = {HomographyMethod.RHO: cv2.RHO, HomographyMethod.RANSAC: cv2.RANSAC}
 _EVIDENCE_POINTS = 500  # inliers the translation direction's standard error is computed on
 
@@ -78,9 +82,9 @@ def gric_sigma_px(e_sq: F64, config: EssentialConfig, has_depth_fallback: bool) 
 
 
 def _gric_scores(
-    E: F64, H: F64 | None, corr: Correspondences, K: F64, config: EssentialConfig, has_depth_fallback: bool
+    E: F64, H: F64 | None, e_sq: F64, corr: Correspondences, config: EssentialConfig, has_depth_fallback: bool
 ) -> tuple[float, float]:
-    e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
+    """(GRIC of E, of H) over all correspondences; ``e_sq``: their squared Sampson distances to E."""
     sigma = gric_sigma_px(e_sq, config, has_depth_fallback)
     gric_e = gric(e_sq, sigma, d=3, k=5)
     if H is None:
@@ -103,12 +107,15 @@ def _decompose_with_cheirality(
     f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
     best: tuple[F64, F64, NDArray[np.bool_]] | None = None
     for R in (R1, R2):
-        for sign in (1.0, -1.0):
-            tt = sign * t.ravel()
-            z_ref, z_cur = depths_from_two_views(f_ref, f_cur, R, tt)
-            good = inliers & (z_ref > 0) & (z_cur > 0)
+        # the depths are linear in t: -t flips both signs (parallel rays stay +inf, in front of both)
+        z_ref, z_cur = depths_from_two_views(f_ref, f_cur, R, t.ravel())
+        parallel = np.isposinf(z_ref) & np.isposinf(z_cur)
+        for sign, good in (
+            (1.0, inliers & (z_ref > 0) & (z_cur > 0)),
+            (-1.0, inliers & (((z_ref < 0) & (z_cur < 0)) | parallel)),
+        ):
             if best is None or good.sum() > best[2].sum():
-                best = (R.astype(np.float64), tt.astype(np.float64), good)
+                best = (R.astype(np.float64), (sign * t.ravel()).astype(np.float64), good)
     assert best is not None
     return best
 
@@ -134,15 +141,16 @@ def pose_from_essential(
         return fail(f"too few correspondences for E ({n})")
     H: F64 | None = None
     if config.validity is ValidityMethod.GRIC:
+        fit = corr if config.homography_points is None else corr.spread(config.homography_points)
         H_found, _ = cv2.findHomography(
-            corr.kp_cur_n2,
-            corr.kp_ref_n2,
+            fit.kp_cur_n2,
+            fit.kp_ref_n2,
             _H_METHODS[config.homography_method],
             config.homography_threshold_px,
             confidence=0.99,
         )
         H = None if H_found is None else np.asarray(H_found, dtype=np.float64)
-    best: tuple[F64, NDArray[np.bool_]] | None = None
+    best: tuple[F64, NDArray[np.bool_], F64] | None = None  # E, its inliers, its squared Sampson distances
     best_scores: tuple[float, float] | None = None
     valid_runs = 0
     for run in range(config.repeat):
@@ -153,8 +161,9 @@ def pose_from_essential(
         E, mask_shuffled = found
         mask = np.empty(n, dtype=bool)
         mask[order] = mask_shuffled
+        e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
         if config.validity is ValidityMethod.GRIC:
-            scores = _gric_scores(E, H, corr, K, config, has_depth_fallback)
+            scores = _gric_scores(E, H, e_sq, corr, config, has_depth_fallback)
             valid_runs += scores[1] > scores[0]
         elif config.validity is ValidityMethod.FLOW:
             mean_flow = float(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1).mean())
@@ -164,10 +173,10 @@ def pose_from_essential(
             valid_runs += 1
             scores = (float("nan"), float("nan"))
         if best is None or mask.sum() > best[1].sum():
-            best, best_scores = (E, mask), scores
+            best, best_scores = (E, mask, e_sq), scores
     if best is None:
         return fail("essential-matrix estimation found no model")
-    E, inliers = best
+    E, inliers, e_sq = best
     gric_e, gric_h = (None, None) if best_scores is None or np.isnan(best_scores[0]) else best_scores
     num_inliers = int(inliers.sum())
     if valid_runs <= config.repeat / 2:
@@ -178,7 +187,6 @@ def pose_from_essential(
     if num_front <= config.min_cheirality_ratio * n:
         return fail(f"cheirality: only {num_front} of {n} points in front", num_inliers, num_front, gric_e, gric_h)
     t = t / np.linalg.norm(t)
-    e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
     sigma = float(np.clip(1.4826 * np.sqrt(np.median(e_sq)), config.gric_sigma_min_px, 2.0))
     inliers_idx = np.flatnonzero(front)
     sample = inliers_idx[spread_indices(inliers_idx.size, _EVIDENCE_POINTS)]  # the information scales back up

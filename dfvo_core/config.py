@@ -31,6 +31,7 @@ __all__ = [
     "KeypointConfig",
     "ModelChoice",
     "PnPConfig",
+    "PnPSolver",
     "ScaleConfig",
     "ScaleMethod",
     "SelectionMethod",
@@ -101,6 +102,7 @@ class KeypointConfig(_Frozen):
 
 class EssentialMethod(StrEnum):
     MAGSAC = "magsac"
+    USAC = "usac"
     RANSAC = "ransac"
 
 
@@ -142,6 +144,9 @@ class EssentialConfig(_Frozen):
     homography_method: HomographyMethod = Field(
         HomographyMethod.RHO, description="robust H fit for GRIC: RHO (ours, ~5x faster) or RANSAC"
     )
+    homography_points: int | None = Field(
+        None, ge=8, description="fit H on this many evenly spread points (GRIC still scores all; None: all)"
+    )
     flow_threshold_px: float = Field(5.0, ge=0.0, description="mean flow needed with validity=flow")
     min_cheirality_ratio: float = Field(0.1, ge=0.0, le=1.0)
 
@@ -162,6 +167,11 @@ class ScaleConfig(_Frozen):
     ransac_trials: int = Field(100, ge=1)
 
 
+class PnPSolver(StrEnum):
+    ITERATIVE = "iterative"
+    SQPNP = "sqpnp"
+
+
 class PnPConfig(_Frozen):
     """PnP on the reference frame's depth (Zhan et al., ICRA 2020, §III)."""
 
@@ -172,6 +182,15 @@ class PnPConfig(_Frozen):
     min_points: int = Field(6, ge=4)
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="else PnP counts as failed")
     refine: bool = Field(True, description="Levenberg–Marquardt refinement on the inliers (ours)")
+    guided_min_inlier_ratio: float | None = Field(
+        0.5, gt=0.0, le=1.0, description="in the per-frame competition, PnP starts from E+scale when that explains "
+        "this share of the points (LM, no RANSAC; ours); else, or None, RANSAC"
+    )
+    solver: PnPSolver = Field(
+        PnPSolver.SQPNP,
+        description="RANSAC's pose solver: SQPnP (ours, ~2x faster, then refined by LM) or OpenCV's default "
+        "iterative one (the reference: EPnP samples, LM on the inliers)",
+    )
     ransac_points: int | None = Field(
         None, ge=8, description="RANSAC on this many evenly spread points, inliers counted on all (None: all; "
         "500 is ~2x faster but measured less accurate on TUM fr1/xyz, 0.0136 → 0.0154 m)"
@@ -238,7 +257,9 @@ class DfvoConfig(_Frozen):
                 homography_method=HomographyMethod.RANSAC,
             ),
             scale=ScaleConfig(method=ScaleMethod.RANSAC),
-            pnp=PnPConfig(repeat=5, refine=False, min_inlier_ratio=0.0, ransac_points=None),
+            pnp=PnPConfig(
+                repeat=5, refine=False, min_inlier_ratio=0.0, solver=PnPSolver.ITERATIVE, guided_min_inlier_ratio=None
+            ),
             tracking=TrackingConfig(no_motion_flow_px=0.0, rotation_fallback=False, choice=ModelChoice.FALLBACK),
         )
 

@@ -14,15 +14,16 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core.config import PnPConfig
+from dfvo_core.config import PnPConfig, PnPSolver
 from dfvo_core.scale import sample_depth_nearest
 from dfvo_core.se3 import se3_from_rt, se3_inverse
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import Correspondences, spread_indices
 
-__all__ = ["PnPResult", "pose_from_pnp", "refine_pnp"]
+__all__ = ["PnPResult", "pose_from_pnp", "pose_from_pnp_guided", "refine_pnp"]
 
 F64 = NDArray[np.float64]
+_SOLVERS = {PnPSolver.ITERATIVE: cv2.SOLVEPNP_ITERATIVE, PnPSolver.SQPNP: cv2.SOLVEPNP_SQPNP}
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,21 @@ def _points(corr: Correspondences, depth_ref_hw: NDArray[np.floating], K: F64) -
     z = sample_depth_nearest(depth_ref_hw, corr.kp_ref_n2)
     ok = inside & (z > 0) & np.isfinite(z)
     return bearings_from_pixels(corr.kp_ref_n2[ok], K) * z[ok, None], kp_cur[ok]
+
+
+def _reprojection_px(X_ref: F64, T_cur_ref: F64, pts: F64, K: F64) -> F64:
+    """(M,) distance between each ref point moved into cur and projected, and its cur pixel (behind the
+    camera: +inf)."""
+    Xc = X_ref @ T_cur_ref[:3, :3].T + T_cur_ref[:3, 3]
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err: F64 = np.hypot(K[0, 0] * Xc[:, 0] / z + K[0, 2] - pts[:, 0], K[1, 1] * Xc[:, 1] / z + K[1, 2] - pts[:, 1])
+    err[~(z > 1e-9)] = np.inf
+    return err
+
+
+def _rt(rvec: NDArray[np.floating] | cv2.typing.MatLike, tvec: NDArray[np.floating] | cv2.typing.MatLike) -> F64:
+    return se3_from_rt(np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64), np.ravel(tvec))
 
 
 def pose_from_pnp(
@@ -70,13 +86,13 @@ def pose_from_pnp(
             iterationsCount=config.iterations,
             reprojectionError=config.reprojection_px,
             confidence=config.confidence,
+            flags=_SOLVERS[config.solver],
         )
         if not found or inl is None:
             continue
         inl_orig = order[np.asarray(inl).ravel()]
         if subset.size < n:
-            projected = cv2.projectPoints(X_ref, rvec, tvec, K, None)[0].reshape(-1, 2)
-            inl_orig = np.flatnonzero(np.linalg.norm(projected - pts, axis=1) < config.reprojection_px)
+            inl_orig = np.flatnonzero(_reprojection_px(X_ref, _rt(rvec, tvec), pts, K) < config.reprojection_px)
         if best is None or inl_orig.size > best[2].size:
             best = (np.asarray(rvec, dtype=np.float64), np.asarray(tvec, dtype=np.float64), inl_orig)
     if best is None:
@@ -101,9 +117,39 @@ def refine_pnp(
     T_cur_ref = se3_inverse(T_ref_cur)
     rvec = cv2.Rodrigues(T_cur_ref[:3, :3])[0]
     tvec = T_cur_ref[:3, 3].reshape(3, 1).copy()
-    projected = cv2.projectPoints(X_ref, rvec, tvec, K, None)[0].reshape(-1, 2)
-    inl = np.linalg.norm(projected - pts, axis=1) < config.reprojection_px
+    inl = _reprojection_px(X_ref, T_cur_ref, pts, K) < config.reprojection_px
     if inl.sum() < max(config.min_points, 4):
         return T_ref_cur
     r, t = cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
     return se3_inverse(se3_from_rt(np.asarray(cv2.Rodrigues(r)[0], dtype=np.float64), np.ravel(t)))
+
+
+def pose_from_pnp_guided(
+    T_guess_ref_cur: F64,
+    corr: Correspondences,
+    depth_ref_hw: NDArray[np.floating],
+    K: F64,
+    config: PnPConfig,
+    refine_points: int,
+) -> PnPResult | None:
+    """PnP seeded by another motion (E+scale) instead of RANSAC: the points that motion reprojects within
+    the threshold, LM on at most ``refine_points`` of them (evenly spread), the inliers recounted on all.
+    None when the guess explains fewer than ``config.guided_min_inlier_ratio`` of the points: then the
+    guess is no seed, and RANSAC (:func:`pose_from_pnp`) has to find PnP's own consensus."""
+    X_ref, pts = _points(corr, depth_ref_hw, K)
+    n = len(pts)
+    if config.guided_min_inlier_ratio is None or n < max(config.min_points, 4):
+        return None
+    T_cur_ref = se3_inverse(T_guess_ref_cur)
+    rvec = np.asarray(cv2.Rodrigues(T_cur_ref[:3, :3])[0], dtype=np.float64)
+    tvec = T_cur_ref[:3, 3].reshape(3, 1).copy()
+    inl = np.flatnonzero(_reprojection_px(X_ref, T_cur_ref, pts, K) < config.reprojection_px)
+    if inl.size < max(config.min_points, config.guided_min_inlier_ratio * n):
+        return None
+    pick = inl[spread_indices(inl.size, refine_points)]
+    rvec, tvec = (
+        np.asarray(v, dtype=np.float64) for v in cv2.solvePnPRefineLM(X_ref[pick], pts[pick], K, None, rvec, tvec)
+    )
+    inl = np.flatnonzero(_reprojection_px(X_ref, _rt(rvec, tvec), pts, K) < config.reprojection_px)
+    R_cur_ref = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
+    return PnPResult(se3_inverse(se3_from_rt(R_cur_ref, tvec.ravel())), int(inl.size), n)

@@ -19,7 +19,7 @@ from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
 from dfvo_core.essential import EssentialResult, pose_from_essential
 from dfvo_core.evidence import score_motions, translation_given_rotation
-from dfvo_core.pnp import pose_from_pnp, refine_pnp
+from dfvo_core.pnp import pose_from_pnp, pose_from_pnp_guided, refine_pnp
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
 from dfvo_core.se3 import se3_from_rt
@@ -91,7 +91,7 @@ class Tracker:
         assert obs.flow is not None
         # Select correspondences
         with clock.stage("select"):
-            selection = select_correspondences(obs.flow, self.config.keypoints)
+            selection = select_correspondences(obs.flow, self.config.keypoints, validate=False)  # _check did
         corr = selection.correspondences
         counts["num_correspondences"] = len(corr)
         if selection.failure is not None:
@@ -203,19 +203,26 @@ class Tracker:
         assert depth_ref is not None
         source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
         t = self.config.tracking
+        sample = corr.spread(t.evidence_points)
         with clock.stage("pnp"):
-            pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng, refine=False)
+            # seeded by E+scale where that already explains the depth, else RANSAC; refined on the sample
+            # for the competition (a full refinement follows if it wins)
+            pnp = pose_from_pnp_guided(scaled.T_ref_cur, corr, depth_ref, self.K, self.config.pnp, len(sample))
+            if pnp is None:
+                pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng, refine=False)
+                if pnp.T_ref_cur is not None and self.config.pnp.refine:
+                    pnp = replace(pnp, T_ref_cur=refine_pnp(pnp.T_ref_cur, sample, depth_ref, self.K, self.config.pnp))
         counts["num_pnp_inliers"] = pnp.num_inliers
         if pnp.T_ref_cur is None:
             return replace(scaled, reason=f"essential: {pnp.failure}")
+        T_pnp = pnp.T_ref_cur
         evidence = ess.evidence
-        hypotheses = {TrackingMethod.PNP: pnp.T_ref_cur}
+        hypotheses = {TrackingMethod.PNP: T_pnp}
         direction_ok = evidence is None or evidence.t_sigma_deg <= t.max_direction_sigma_deg
         if direction_ok:
             hypotheses[TrackingMethod.ESSENTIAL] = scaled.T_ref_cur
         with clock.stage("evidence"):
             assert ess.R_ref_cur is not None
-            sample = corr.spread(t.evidence_points)
             T_rot = translation_given_rotation(ess.R_ref_cur, sample, depth_ref, self.K, t.evidence_px)
             if T_rot is not None:
                 hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
@@ -351,7 +358,7 @@ class Tracker:
             return None
         with clock.stage("mono_depth"):
             backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
-            consistent = fb_inconsistency_px(backward) < self.config.keypoints.fb_threshold_px
+            consistent = fb_inconsistency_px(backward, validate=False) < self.config.keypoints.fb_threshold_px
             return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
 
     @staticmethod

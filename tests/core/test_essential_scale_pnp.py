@@ -1,10 +1,18 @@
 import numpy as np
 import pytest
 
-from dfvo_core.config import EssentialConfig, KeypointConfig, PnPConfig, ScaleConfig, ScaleMethod
+from dfvo_core.config import (
+    EssentialConfig,
+    EssentialMethod,
+    KeypointConfig,
+    PnPConfig,
+    PnPSolver,
+    ScaleConfig,
+    ScaleMethod,
+)
 from dfvo_core.correspondences import select_correspondences
 from dfvo_core.essential import pose_from_essential
-from dfvo_core.pnp import pose_from_pnp
+from dfvo_core.pnp import pose_from_pnp, pose_from_pnp_guided
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, sample_depth_bilinear, scale_from_depth_ratio
 from dfvo_core.se3 import relative_se3, so3_angle_deg
@@ -16,9 +24,14 @@ def corr_of(street: SyntheticSequence, k: int) -> Correspondences:
     return select_correspondences(street.flow(k), KeypointConfig()).correspondences
 
 
-def test_essential_recovers_exact_rotation_and_direction(street: SyntheticSequence) -> None:
+@pytest.mark.parametrize(
+    "config",
+    [EssentialConfig(), EssentialConfig(method=EssentialMethod.USAC), EssentialConfig(homography_points=500)],
+    ids=["magsac", "usac", "homography-on-500"],
+)
+def test_essential_recovers_exact_rotation_and_direction(street: SyntheticSequence, config: EssentialConfig) -> None:
     T = street.T_ref_cur(1)
-    ess = pose_from_essential(corr_of(street, 1), street.camera.K, EssentialConfig(), np.random.default_rng(0))
+    ess = pose_from_essential(corr_of(street, 1), street.camera.K, config, np.random.default_rng(0))
     assert ess.failure is None and ess.R_ref_cur is not None and ess.t_ref_cur is not None
     R_err = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ ess.R_ref_cur) - 1) / 2, -1, 1)))
     assert R_err < 1e-4
@@ -67,12 +80,29 @@ def test_bilinear_inverse_depth_is_exact_on_a_plane_and_refuses_edges() -> None:
     assert sample_depth_bilinear(depth, kp)[1] == 0.0
 
 
-def test_pnp_recovers_exact_metric_pose(street: SyntheticSequence) -> None:
+@pytest.mark.parametrize("solver", list(PnPSolver))
+@pytest.mark.parametrize("refine", [True, False])
+def test_pnp_recovers_exact_metric_pose(street: SyntheticSequence, solver: PnPSolver, refine: bool) -> None:
     T = street.T_ref_cur(3)
-    res = pose_from_pnp(corr_of(street, 3), street.depths[2], street.camera.K, PnPConfig(), np.random.default_rng(0))
-    assert res.T_ref_cur is not None
+    config = PnPConfig(solver=solver, refine=refine)
+    res = pose_from_pnp(corr_of(street, 3), street.depths[2], street.camera.K, config, np.random.default_rng(0))
+    assert res.T_ref_cur is not None and res.num_inliers > 0.9 * res.num_points
     assert so3_angle_deg(relative_se3(T, res.T_ref_cur)) < 1e-5
     assert np.linalg.norm(res.T_ref_cur[:3, 3] - T[:3, 3]) < 1e-5
+
+
+def test_guided_pnp_refines_a_good_seed_and_refuses_a_wrong_one(street: SyntheticSequence) -> None:
+    T = street.T_ref_cur(3)
+    corr, depth, K = corr_of(street, 3), street.depths[2], street.camera.K
+    nudged = T.copy()
+    nudged[:3, 3] *= 1.002  # E+scale a little off: PnP's own optimum is found from it
+    res = pose_from_pnp_guided(nudged, corr, depth, K, PnPConfig(), 500)
+    assert res is not None and res.T_ref_cur is not None and res.num_inliers > 0.9 * res.num_points
+    assert np.linalg.norm(res.T_ref_cur[:3, 3] - T[:3, 3]) < 1e-4
+    wrong = T.copy()
+    wrong[:3, 3] *= -1.0  # a folded direction explains little of the depth: no seed, RANSAC must run
+    assert pose_from_pnp_guided(wrong, corr, depth, K, PnPConfig(), 500) is None
+    assert pose_from_pnp_guided(nudged, corr, depth, K, PnPConfig(guided_min_inlier_ratio=None), 500) is None
 
 
 def test_pnp_without_depth_fails_as_a_value(street: SyntheticSequence) -> None:

@@ -88,15 +88,18 @@ def _depth_kinds(seq: Sequence) -> Iterator[DepthKind]:
 
 
 def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Path, plot: Path | None,
-         seeds: tuple[int, ...] = (DfvoConfig().seed,)) -> dict[str, Any]:  # fmt: skip
+         seeds: tuple[int, ...] = (DfvoConfig().seed,),
+         config: DfvoConfig | None = None) -> dict[str, Any]:  # fmt: skip
     """One (sequence, depth, mode) row; with several ``seeds`` (the RANSAC samplers' seeds) the ATE and RPE
-    figures are medians over the runs, and the per-seed ATEs are kept (methods and timing: first seed)."""
+    figures are medians over the runs, and the per-seed ATEs are kept (methods and timing: first seed).
+    ``config``: the configuration the mode and seed are set on (default: the defaults)."""
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
     label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}"
     assert seq.ground_truth is not None
     runs: list[tuple[list[FrameResult], OdometryMetrics, OdometryMetrics]] = []
     for seed in seeds:
-        vo = build_odometry(seq, recipe, DfvoConfig().merged({"seed": seed, "tracking": {"mode": str(mode)}}))
+        base = config or DfvoConfig()
+        vo = build_odometry(seq, recipe, base.merged({"seed": seed, "tracking": {"mode": str(mode)}}))
         results = run_sequence(seq, vo, recipe.depth, out / f"{label}.txt").results
         gt = seq.ground_truth
         runs.append((results, evaluate_against(gt, results, Alignment.SIX_DOF),
@@ -140,13 +143,15 @@ def _plot(path: Path, seq: Sequence, results: list[FrameResult], depth: DepthKin
 
 def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dict[str, Any]], None] | None = None,
                 cache: Path = Path("runs/cache"), plot: Path | None = None, seeds: int = 1,
-                depths: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
+                depths: list[str] | None = None, config: DfvoConfig | None = None,
+                modes: tuple[TrackingMode, ...] = MODES) -> dict[str, Any]:  # fmt: skip
     """Every suite sequence under ``data`` (``only``: names containing one of these); sequences that are
     absent are listed as skipped. Synthetic sequences are rendered once into ``cache``; ``plot``: a
     folder for one trajectory plot per row; ``seeds``: runs per row (medians reported, RANSAC seeds
     4869, 4870, …); ``depths``: only these depth kinds. Per (sequence, depth): whether auto is within 5 % of the
     better fixed mode (:func:`_auto_vs_fixed`); per synthetic sequence with its exact depth: whether
-    auto's ATE 6-DoF is within 2 % of the path or 1 cm (:func:`_synthetic_bound`)."""
+    auto's ATE 6-DoF is within 2 % of the path or 1 cm (:func:`_synthetic_bound`). ``config``: the
+    configuration every row starts from (an A/B of a tracker change); ``modes``: only these modes."""
     rows, skipped = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for item in SUITE:
@@ -163,9 +168,10 @@ def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dic
             for depth in _depth_kinds(seq):
                 if depths and str(depth) not in depths:
                     continue
-                for mode in MODES:
-                    seed_list = tuple(DfvoConfig().seed + k for k in range(seeds))
-                    row = {"motion": item.kind, **_row(seq, item.name, depth, mode, Path(tmp), plot, seed_list)}
+                for mode in modes:
+                    seed_list = tuple((config or DfvoConfig()).seed + k for k in range(seeds))
+                    row = {"motion": item.kind,
+                           **_row(seq, item.name, depth, mode, Path(tmp), plot, seed_list, config)}  # fmt: skip
                     rows.append(row)
                     if on_row is not None:
                         on_row(row)
@@ -180,6 +186,8 @@ def _auto_vs_fixed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for key in sorted({(r["sequence"], r["depth"]) for r in rows}):
         metric = "ate_7dof_m" if key[1] == DepthKind.NONE else "ate_6dof_m"
         by_mode = {r["mode"]: r[metric] for r in rows if (r["sequence"], r["depth"]) == key}
+        if "auto" not in by_mode or not {"essential", "pnp"} & by_mode.keys():
+            continue  # a run of some modes only has nothing to compare
         best_fixed = min(by_mode.get("essential", np.inf), by_mode.get("pnp", np.inf))
         auto = by_mode.get("auto", np.inf)
         checks.append({"sequence": key[0], "depth": key[1], "metric": metric, "auto_m": auto,
@@ -209,11 +217,13 @@ def markdown_table(report: dict[str, Any]) -> str:
     rows = report["rows"]
     for seq, depth in dict.fromkeys((r["sequence"], r["depth"]) for r in rows):
         by_mode = {r["mode"]: r for r in rows if (r["sequence"], r["depth"]) == (seq, depth)}
+        if "auto" not in by_mode:
+            continue
         auto = by_mode["auto"]
         key = "ate_7dof" if depth == DepthKind.NONE else "ate_6dof"
 
         methods = ", ".join(f"{k} {v}" for k, v in auto["methods"].items() if k != "initial")
-        best = min(by_mode[m][f"{key}_m"] for m in ("essential", "pnp") if m in by_mode)
+        best = min((by_mode[m][f"{key}_m"] for m in ("essential", "pnp") if m in by_mode), default=np.inf)
         mark = "" if auto[f"{key}_m"] <= 1.05 * best else " ✗"
         unit = " (7-DoF)" if depth == DepthKind.NONE else ""
         lines.append(

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from dfvo_core.config import TrackingMode
 from models.runtime import machine
 from service.cli.common import sizes_arg
 
@@ -83,8 +84,17 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     return 0
 
 
+def _suite_modes(text: str) -> tuple[TrackingMode, ...]:
+    names = {"auto": TrackingMode.HYBRID, "essential": TrackingMode.ESSENTIAL, "pnp": TrackingMode.PNP}
+    wrong = [m for m in text.split(",") if m and m not in names]
+    if wrong:
+        raise argparse.ArgumentTypeError(f"unknown mode {', '.join(wrong)}; choose from {', '.join(names)}")
+    return tuple(names[m] for m in text.split(",") if m)
+
+
 def cmd_bench_suite(args: argparse.Namespace) -> int:
-    from service.bench.suite import bench_suite, markdown_table
+    from dfvo_core import DfvoConfig
+    from service.bench.suite import MODES, bench_suite, markdown_table
 
     def row_line(r: dict[str, Any]) -> None:
         if args.json:
@@ -104,8 +114,11 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
         report = json.loads(Path(args.from_json).read_text())
     else:
         depths = [d for d in (args.depth or "").split(",") if d] or None
+        config = DfvoConfig.from_file(args.config) if args.config else None
+        modes = args.modes or ()
         report = bench_suite(Path(args.data), only or None, row_line, Path(args.cache),
-                             Path(args.plot) if args.plot else None, args.seeds, depths)  # fmt: skip
+                             Path(args.plot) if args.plot else None, args.seeds, depths, config,
+                             modes or MODES)  # fmt: skip
     if args.markdown:
         Path(args.markdown).write_text(markdown_table(report))
         print(f"  table → {args.markdown}", file=sys.stderr)
@@ -246,6 +259,9 @@ def add_commands(sub: Any) -> None:
     su.add_argument("--seeds", type=int, default=1, help="runs per row with different RANSAC seeds (medians)")
     su.add_argument("--depth", help="comma-separated depth kinds to run (model, stereo, image, none; default: all)")
     su.add_argument("--from-json", help="report a saved `--json` run instead of running the suite")
+    su.add_argument("--config", help="TOML or JSON file every row's configuration starts from (A/B a change)")
+    su.add_argument("--modes", type=_suite_modes,
+                    help="comma-separated modes to run (auto, essential, pnp; default: all three)")  # fmt: skip
     su.set_defaults(func=_on_this_machine(cmd_bench_suite))
     bli = bsub.add_parser("limits", help="what limits a TUM RGB-D sequence: GT timing, depth timing, blur")
     bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")

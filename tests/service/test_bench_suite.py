@@ -74,3 +74,21 @@ def test_suite_rows_with_several_seeds_and_one_depth_kind(capsys: pytest.Capture
         assert r["seeds"] == [4869, 4870] and len(r["ate_6dof_m_per_seed"]) == 2
         lo, hi = sorted(r["ate_6dof_m_per_seed"])
         assert lo <= r["ate_6dof_m"] <= hi  # the median of the runs
+
+
+@pytest.mark.shared_data
+def test_suite_from_a_config_file_in_some_modes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """An A/B of a tracker change: every row starts from the file's configuration (here no-motion detection off,
+    so the still drone's frames are measured instead of held), only the modes asked for."""
+    shared("euroc/v1_01_easy_static_f00-29")
+    config = tmp_path / "ab.toml"
+    config.write_text("[tracking]\nno_motion_flow_px = 0.0\n")
+    args = ["bench", "suite", "--data", str(SHARED_DATA), "--only", "euroc", "--depth", "none", "--modes", "auto"]
+    assert main([*args, "--config", str(config), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [(r["depth"], r["mode"]) for r in report["rows"]] == [("none", "auto")]
+    assert "no_motion" not in report["rows"][0]["methods"]
+    assert report["auto_vs_fixed"] == []  # nothing fixed to compare with
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "suite", "--data", str(SHARED_DATA), "--modes", "auto,sideways"])
+    assert exc.value.code == 2 and "sideways" in capsys.readouterr().err

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -18,6 +19,10 @@ import numpy as np
 from dfvo_core import Intrinsics
 from dfvo_core.synthetic import StreetScene, street_trajectory
 from service.io.trajectory import PoseEntry, TrajectoryFormat, write_trajectory
+
+if TYPE_CHECKING:
+    from service.api.settings import Settings
+    from service.api.store import SessionStore
 
 __all__ = ["DEMO_BASELINE_M", "DEMO_CAMERA", "local_service", "render_demo_sequence"]
 
@@ -52,10 +57,12 @@ def render_demo_sequence(root: Path, frames: int = 60, seed: int = 0) -> Path:
 
 
 @contextmanager
-def local_service(host: str = "127.0.0.1") -> Iterator[tuple[str, str]]:
+def local_service(
+    host: str = "127.0.0.1", settings: Settings | None = None, store: SessionStore | None = None
+) -> Iterator[tuple[str, str]]:
     """Run the service on a free loopback port in a background thread: ``(url, store backend)``.
 
-    Uses Redis when ``DFVO_REDIS_URL`` is set, else the in-process store.
+    Uses ``store``, else Redis when ``DFVO_REDIS_URL`` is set, else the in-process store.
     """
     import socket
     import threading
@@ -66,12 +73,12 @@ def local_service(host: str = "127.0.0.1") -> Iterator[tuple[str, str]]:
     from service.api.app import create_app
     from service.api.settings import Settings
 
-    settings = Settings()
+    settings = settings or Settings()
     with socket.socket() as s:
         s.bind((host, 0))
         port = int(s.getsockname()[1])
     config = uvicorn.Config(
-        create_app(settings), host=host, port=port, log_level="warning", ws_per_message_deflate=False
+        create_app(settings, store), host=host, port=port, log_level="warning", ws_per_message_deflate=False
     )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True, name="dfvo-demo-service")
@@ -82,7 +89,8 @@ def local_service(host: str = "127.0.0.1") -> Iterator[tuple[str, str]]:
             raise RuntimeError("the demo service did not start")
         time.sleep(0.05)
     try:
-        yield f"http://{host}:{port}", "redis" if settings.redis_url else "memory"
+        backend = store.backend if store is not None else "redis" if settings.redis_url else "memory"
+        yield f"http://{host}:{port}", backend
     finally:
         server.should_exit = True
         thread.join(10)

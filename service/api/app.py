@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse
 
 from service.api.errors import ServiceError
 from service.api.manager import SessionManager
-from service.api.routes import frames, health, models, sessions, stream
+from service.api.routes import frames, health, models, sessions, stream, viewer
 from service.api.settings import Settings
 from service.api.store import MemoryStore, SessionStore
 
@@ -58,4 +58,5 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.include_router(stream.router)
     app.include_router(models.router)
     app.include_router(health.router)
+    app.include_router(viewer.router)
     return app

@@ -24,14 +24,18 @@ def get_settings(request: HTTPConnection) -> Settings:
 
 
 def get_owner(request: HTTPConnection) -> str | None:
-    """The caller's identity: a digest of its bearer token (None when the service has no API keys)."""
+    """The caller's identity: a digest of its bearer token (None when the service has no API keys).
+
+    The token comes in the ``Authorization`` header, or (for a browser's ``EventSource`` and the viewer
+    page, which cannot set headers) as the ``access_token`` query parameter of RFC 6750, §2.3; a URL can
+    end up in logs and history, so the header is the way for everything else."""
     keys = get_settings(request).key_set()
     if not keys:
         return None
     header = request.headers.get("authorization", "")
-    token = header[7:].strip() if header.lower().startswith("bearer ") else ""
+    token = header[7:].strip() if header.lower().startswith("bearer ") else request.query_params.get("access_token", "")
     if token not in keys:
-        raise Unauthorized("send a valid API key as 'Authorization: Bearer <key>'")
+        raise Unauthorized("send a valid API key as 'Authorization: Bearer <key>' (or ?access_token=<key>)")
     return hashlib.sha256(token.encode()).hexdigest()[:16]
 
 

@@ -2,6 +2,7 @@
 
 ServiceError                 status  code
 ├── Unauthorized             401     unauthorized         (API keys configured, none or a wrong one sent)
+├── NotFound                 404     not_found            (an asset the viewer does not have)
 ├── SessionNotFound          404     session_not_found
 ├── FrameOutOfOrder          409     frame_out_of_order
 ├── TrajectoryHasGaps        409     trajectory_has_gaps  (a plain KITTI file cannot hold missing frames)
@@ -27,6 +28,7 @@ __all__ = [
     "InferenceUnavailable",
     "InvalidFrame",
     "InvalidParameters",
+    "NotFound",
     "PayloadTooLarge",
     "ServiceError",
     "SessionBusy",
@@ -51,6 +53,10 @@ class ServiceError(Exception):
 
 class Unauthorized(ServiceError):
     status, code = 401, "unauthorized"
+
+
+class NotFound(ServiceError):
+    status, code = 404, "not_found"
 
 
 class SessionNotFound(ServiceError):

@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -87,6 +88,17 @@ class SessionManager:
     def trajectory(self, session_id: str, owner: str | None = None) -> list[PoseRecord]:
         self.sessions.read(session_id, owner)
         return self.sessions.trajectory(session_id)
+
+    def watch(self, session_id: str, cursor: str | None, owner: str | None = None) -> Watch:
+        """One look of a watcher (the viewer's event stream) at a session: the records committed since
+        ``cursor`` by any replica, the cursor after them, and the newest frame index (None: no frames,
+        e.g. just reset). 404 once the session is gone."""
+        self.sessions.read(session_id, owner)
+        records, after = self.sessions.records_after(session_id, cursor)
+        if records:
+            return Watch(records, after, records[-1].frame_index)
+        last = self.sessions.last(session_id)
+        return Watch(records, after, None if last is None else last.frame_index)
 
     def reset(self, session_id: str, owner: str | None = None) -> None:
         self.sessions.read(session_id, owner)
@@ -209,6 +221,13 @@ class SessionManager:
         self.decoder.close()
         self.committer.close()
         self.store.close()
+
+
+@dataclass(frozen=True)
+class Watch:
+    records: list[PoseRecord]  # oldest first
+    cursor: str | None  # where the next look starts
+    newest_index: int | None  # the session's newest frame (None: it has none)
 
 
 @contextmanager

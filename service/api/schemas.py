@@ -72,11 +72,14 @@ class Links(BaseModel):
     frames: str
     stream: str
     trajectory: str
+    events: str = Field(description="server-sent events: the trajectory so far, then each new pose, resets")
+    view: str = Field(description="the live viewer page")
 
 
 def session_links(session_id: str) -> Links:
     base = f"/sessions/{session_id}"
-    return Links(self=base, frames=f"{base}/frames", stream=f"{base}/stream", trajectory=f"{base}/trajectory")
+    return Links(self=base, frames=f"{base}/frames", stream=f"{base}/stream", trajectory=f"{base}/trajectory",
+                 events=f"{base}/events", view=f"{base}/view")  # fmt: skip
 
 
 class PosePublic(BaseModel):

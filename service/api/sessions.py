@@ -82,6 +82,9 @@ class SessionRegistry:
         """The session's records in frame order, read whole (a store failure is 503, not a broken stream)."""
         return store_call(lambda: list(self.store.trajectory(session_id)))
 
+    def records_after(self, session_id: str, cursor: str | None) -> tuple[list[PoseRecord], str | None]:
+        return store_call(lambda: self.store.records_after(session_id, cursor))
+
     def state(self, session_id: str) -> bytes | None:
         return store_call(lambda: self.store.state(session_id))
 

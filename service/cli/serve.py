@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -81,8 +83,8 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, Any]]:
     answers: list[dict[str, Any]] = []
     with DfvoClient(args.url, api_key=args.api_key) as client:
         sid = client.create_session(body)
-        print(f"dfvo stream: {seq.kind} '{seq.name}' → {args.url} session {sid} ({args.transport}, depth {mode})",
-              file=sys.stderr)  # fmt: skip
+        print(f"dfvo stream: {seq.kind} '{seq.name}' → {args.url} session {sid} ({args.transport}, depth {mode})\n"
+              f"  watch it live: {args.url.rstrip('/')}/sessions/{sid}/view", file=sys.stderr)  # fmt: skip
         messages = _messages(seq, mode)
         results = (
             client.stream(sid, messages) if args.transport == "ws" else (client.post_frame(sid, m) for m in messages)
@@ -137,6 +139,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     _limit_malloc_arenas()
 
+    print(f"dfvo serve: the API on http://{args.host}:{args.port} (docs /docs, live viewer /view)", file=sys.stderr)
     # per-message deflate would spend ~10 ms per frame compressing already-compressed PNG/JPEG bytes
     uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info", ws_per_message_deflate=False)
     return 0
@@ -170,7 +173,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"  service up at {url} (store: {store}); streaming over the WebSocket", file=sys.stderr)
         args.url, args.transport, args.api_key = url, "ws", None
         answers = _stream(seq, args)
-    _report_answers(seq, args, answers, "dfvo demo through the service (stereo depth, DIS flow)")
+        _report_answers(seq, args, answers, "dfvo demo through the service (stereo depth, DIS flow)")
+        if args.keep:
+            print(f"  the service stays up for the viewer: {url}/view (Ctrl-C to stop)", file=sys.stderr)
+            with contextlib.suppress(KeyboardInterrupt):
+                threading.Event().wait()
     return 0
 
 
@@ -232,6 +239,7 @@ def add_commands(sub: Any) -> None:
     d.add_argument("--frames", type=int, default=60, help="frames to render and track")
     d.add_argument("--offline", action="store_true", help="track in-process instead of through the service")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--keep", action="store_true", help="keep the service up afterwards, for its viewer (Ctrl-C)")
     d.set_defaults(
         func=cmd_demo,
         depth="stereo",

@@ -17,6 +17,7 @@ def _result() -> FrameResult:
         state=TrackingState.TRACKING, scale=None, scale_source=ScaleSource.PNP, num_correspondences=2000,
         num_pnp_inliers=1500, median_flow_px=3.5, t_sigma_deg=0.4, parallax_px=2.5, evidence_cost=1.25,
         reason="essential_rotation: cost pnp 1.40, essential 1.90, essential_rotation 1.25",
+        timings_ms={"depth": 30.0, "flow": 25.5, "essential": 4.5},
     )  # fmt: skip
 
 
@@ -28,6 +29,15 @@ def test_the_evidence_round_trips_through_the_compact_record() -> None:
     assert d["t_sigma_deg"] == 0.4 and d["parallax_px"] == 2.5 and d["evidence_cost"] == 1.25
     assert d["pnp_inliers"] == 1500 and d["reason"].startswith("essential_rotation: cost")
     assert back["pose"] == record.result["pose"]
+    assert back["timings_ms"] == {"pipeline": 60.0}  # of the timings only the total is kept (the viewer's latency)
+
+
+def test_a_record_before_the_pipeline_time_still_reads() -> None:
+    T = np.eye(4)[:3].ravel().tolist()
+    v3 = _LAYOUTS[3].pack(3, 4, 0.5, *T, *T, 0.8, 1.0, 10.0, 12.0, 0.5, 2.0, 1.1, 2000, 900, 880, 0, 600,
+                          1, 1, 0, 1) + b"essential: GRIC E 10 < H 12"  # fmt: skip
+    body = PoseRecord.from_compact("s1", v3).result
+    assert body["diagnostics"]["evidence_cost"] == 1.1 and body["timings_ms"] == {}
 
 
 def test_a_record_of_the_previous_layout_still_reads() -> None:

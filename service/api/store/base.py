@@ -64,13 +64,14 @@ class PoseRecord:
         built from the compact form when asked for, as for a record read back from a store)."""
         pose, rel = r.T_w_cur[:3].ravel().tolist(), r.T_ref_cur[:3].ravel().tolist()
         fields = {"scale": r.scale, "method": str(r.method), "tracking_state": str(r.state),
-                  "scale_source": str(r.scale_source), "metric": r.metric, "diagnostics": r.diagnostics()}  # fmt: skip
+                  "scale_source": str(r.scale_source), "metric": r.metric, "diagnostics": r.diagnostics(),
+                  "timings_ms": {"pipeline": float(sum(r.timings_ms.values()))}}  # fmt: skip
         data = cls(r.frame_index, r.timestamp, pose, fields, rel).to_compact()
         return cls(r.frame_index, r.timestamp, pose, None, rel, (session_id, data))
 
     def to_compact(self) -> bytes:
-        """~0.27 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
-        fallback reason's text; per-stage timings are not kept."""
+        """~0.28 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
+        fallback reason's text; of the timings only the pipeline's total is kept (the viewer's latency)."""
         if self.compact is not None:
             return self.compact[1]
         r = self.result
@@ -82,6 +83,7 @@ class PoseRecord:
             *self.pose_3x4, *rel,
             nan if r["scale"] is None else float(r["scale"]),
             *(nan if d.get(k) is None else float(d[k]) for k in _FLOATS),
+            float((r.get("timings_ms") or {}).get("pipeline", nan)),
             *(int(d.get(k) or 0) for k in _COUNTS),
             _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
             int(bool(r["metric"])),
@@ -107,8 +109,9 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
     values = layout.unpack_from(data)
     frame_index, stamp = values[1:3]
     poses = values[3:27]
-    names = _FLOATS if layout is _COMPACT else _FLOATS_V2
+    names = _FLOAT_NAMES[data[0]]
     floats = dict(zip(names, values[28 : 28 + len(names)], strict=True))
+    pipeline_ms = floats.pop("pipeline_ms", float("nan"))
     scale = values[27]
     counts = dict(zip(_COUNTS, values[28 + len(names) : -4], strict=True))
     method, state, source, metric = values[-4:]
@@ -124,17 +127,22 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
         "scale_source": _SOURCES[source], "metric": bool(metric),
         "diagnostics": {**{k: int(counts.get(k, 0)) for k in _COUNTS},
                         **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS}, "reason": reason},
-        "timings_ms": {},
+        "timings_ms": {} if math.isnan(pipeline_ms) else {"pipeline": pipeline_ms},
     }  # fmt: skip
 
 
-_COMPACT_VERSION = 3
-# version, frame index, timestamp, 24 pose values, scale, the float diagnostics, 5 counts, 4 enum bytes
+_COMPACT_VERSION = 4
+# version, frame index, timestamp, 24 pose values, scale, the float diagnostics (and the pipeline's ms),
+# 5 counts, 4 enum bytes
 _FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
-_COMPACT = struct.Struct(f"<Bqd24d{1 + len(_FLOATS)}d{len(_COUNTS)}i4B")
-_FLOATS_V2 = ("median_flow_px", "gric_e", "gric_h")  # records written before the direction evidence
-_LAYOUTS = {2: struct.Struct("<Bqd24d4d5i4B"), _COMPACT_VERSION: _COMPACT}
+_FLOAT_NAMES = {
+    2: _FLOATS[:3],  # records written before the direction evidence
+    3: _FLOATS,  # before the pipeline's time
+    _COMPACT_VERSION: (*_FLOATS, "pipeline_ms"),
+}
+_LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B") for v, names in _FLOAT_NAMES.items()}
+_COMPACT = _LAYOUTS[_COMPACT_VERSION]
 
 
 def _layout(data: bytes) -> struct.Struct:
@@ -175,6 +183,9 @@ class FrameTxn(Protocol):
         ...
 
 
+RecordPage = tuple[list[PoseRecord], str | None]  # records, oldest first, and the cursor after them
+
+
 class PendingCommit(Protocol):
     def wait(self) -> None:
         """Until the commit is durable; :class:`LockLostError` when it was refused (nothing written)."""
@@ -197,6 +208,12 @@ class SessionStore(Protocol):
     def last(self, session_id: str) -> PoseRecord | None: ...
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None: ...
     def trajectory(self, session_id: str) -> Iterator[PoseRecord]: ...
+    def records_after(self, session_id: str, cursor: str | None, limit: int = 500) -> RecordPage:
+        """At most ``limit`` records committed after ``cursor`` (None: from the first), oldest first, and the
+        cursor after them (an opaque string; the same one when nothing is new). After a reset the records
+        start again from the session's first frame (a watcher sees the frame index go back)."""
+        ...
+
     def reset(self, session_id: str) -> None: ...
     def delete(self, session_id: str) -> bool: ...
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]: ...

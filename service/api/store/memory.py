@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
-from service.api.store.base import PoseRecord, SessionMissingError
+from service.api.store.base import PoseRecord, RecordPage, SessionMissingError
 
 __all__ = ["MemoryStore"]
 
@@ -21,6 +21,7 @@ class MemoryStore:
         self._state: dict[str, bytes] = {}
         self._poses: dict[str, list[PoseRecord]] = {}
         self._expiry: dict[str, float] = {}
+        self._generation: dict[str, int] = {}  # bumped by every reset: a cursor of before it starts again
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
 
@@ -65,8 +66,20 @@ class MemoryStore:
     def trajectory(self, session_id: str) -> Iterator[PoseRecord]:
         yield from list(self._poses.get(session_id, []))
 
+    def records_after(self, session_id: str, cursor: str | None, limit: int = 500) -> RecordPage:
+        with self._guard:
+            poses = list(self._poses.get(session_id, []))
+            generation = self._generation.get(session_id, 0)
+        start = 0
+        if cursor is not None:
+            gen, _, n = cursor.partition(":")
+            start = int(n) if int(gen) == generation else 0
+        page = poses[start : start + limit]
+        return page, f"{generation}:{start + len(page)}" if page or cursor is None else cursor
+
     def reset(self, session_id: str) -> None:
         with self._guard:
+            self._generation[session_id] = self._generation.get(session_id, 0) + 1
             self._poses[session_id] = []
             self._state.pop(session_id, None)
 

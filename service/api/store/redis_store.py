@@ -24,7 +24,7 @@ from typing import Any
 
 import redis
 
-from service.api.store.base import LockLostError, PoseRecord, SessionMissingError, StoreUnavailableError
+from service.api.store.base import LockLostError, PoseRecord, RecordPage, SessionMissingError, StoreUnavailableError
 
 __all__ = ["RedisStore"]
 
@@ -170,6 +170,15 @@ class RedisStore:
                 yield PoseRecord.from_compact(session_id, fields[b"r"])
             last_id = chunk[-1][0].decode()
             start = "(" + last_id
+
+    def records_after(self, session_id: str, cursor: str | None, limit: int = 500) -> RecordPage:
+        """The cursor is the last stream entry's id: a reset deletes the stream, and the entries added after
+        it have later ids, so a cursor of before the reset reads them from the new first frame."""
+        start = "-" if cursor is None else "(" + cursor
+        chunk = self._call(self.r.xrange, _k(session_id, "traj"), min=start, count=limit)
+        if not chunk:
+            return [], cursor
+        return [PoseRecord.from_compact(session_id, f[b"r"]) for _, f in chunk], chunk[-1][0].decode()
 
     def reset(self, session_id: str) -> None:
         self._call(self.r.delete, _k(session_id, "state"), _k(session_id, "traj"))

@@ -1,0 +1,137 @@
+"""The live viewer: ``/view`` (the sessions), ``/sessions/{id}/view`` (one session's page) and
+``/sessions/{id}/events``, the read-only event stream that feeds it.
+
+The stream is server-sent events, read from the store, so a viewer on any replica sees the frames every
+replica commits, and any number of viewers can watch one session while a client streams it. A viewer that
+joins late first gets the trajectory so far. Events: ``session`` (what ``GET /sessions/{id}`` answers),
+``pose`` (one per frame, oldest first), ``reset``, ``store_unavailable`` (it retries), ``gone`` (the
+session was deleted or expired: the stream ends). Every asset the page needs is served from here (no
+CDN, no build step).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from collections.abc import AsyncIterator
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import anyio
+from anyio import to_thread
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import HTMLResponse, Response, StreamingResponse
+
+from service.api.deps import ManagerDep, OwnerDep
+from service.api.errors import NotFound, SessionNotFound, StoreUnavailable
+from service.api.manager import SessionManager
+from service.api.store import PoseRecord
+
+router = APIRouter(tags=["viewer"])
+
+_HEARTBEAT_S = 10.0
+_ASSETS = {"viewer.js": "text/javascript", "viewer.css": "text/css"}
+
+
+@cache
+def _asset(name: str) -> str:
+    return resources.files("service.api").joinpath("static", name).read_text(encoding="utf-8")
+
+
+def _event(kind: str, data: Any) -> str:
+    return f"event: {kind}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+def pose_event(record: PoseRecord) -> dict[str, Any]:
+    """What the viewer draws of one frame: where the camera is, how it was tracked, what it cost."""
+    r = record.result
+    d = r["diagnostics"]
+    return {
+        "frame_index": r["frame_index"], "timestamp": r["timestamp"],
+        "position": [row[3] for row in r["pose"]["T_w_c"][:3]],
+        "tracking_state": r["tracking_state"], "method": r["method"], "scale": r["scale"],
+        "scale_source": r["scale_source"], "metric": r["metric"],
+        "inliers": {k: d.get(k) for k in ("correspondences", "essential_inliers", "pnp_inliers", "scale_inliers")},
+        "pipeline_ms": r["timings_ms"].get("pipeline"), "reason": d.get("reason"),
+    }  # fmt: skip
+
+
+async def _events(
+    request: Request, manager: SessionManager, session_id: str, owner: str | None, poll_s: float
+) -> AsyncIterator[str]:
+    described = await to_thread.run_sync(manager.describe, session_id, owner)
+    yield _event("session", described.model_dump(mode="json"))
+    cursor: str | None = None
+    last_index: int | None = None
+    quiet_s = 0.0
+    while not await request.is_disconnected():
+        try:
+            look = await to_thread.run_sync(manager.watch, session_id, cursor, owner)
+        except SessionNotFound:
+            yield _event("gone", {"session_id": session_id})
+            return
+        except StoreUnavailable as exc:
+            yield _event("store_unavailable", {"detail": exc.message, "retry_s": exc.retry_after_s})
+            await anyio.sleep(float(exc.retry_after_s or 1))
+            continue
+        chunks = []
+        if not look.records and last_index is not None and look.newest_index is None:
+            chunks.append(_event("reset", {"session_id": session_id}))  # reset, no frame since
+            last_index = None
+        for record in look.records:
+            if last_index is not None and record.frame_index <= last_index:
+                chunks.append(_event("reset", {"session_id": session_id}))  # reset, frames sent again since
+            chunks.append(_event("pose", pose_event(record)))
+            last_index = record.frame_index
+        cursor = look.cursor
+        if chunks:
+            quiet_s = 0.0
+            yield "".join(chunks)
+        elif quiet_s >= _HEARTBEAT_S:
+            quiet_s = 0.0
+            yield ": still here\n\n"  # a comment: keeps proxies from closing an idle stream
+        if len(look.records) < 500:  # a full page: the next one at once (a late viewer's catch-up)
+            await anyio.sleep(poll_s)
+            quiet_s += poll_s
+
+
+@router.get(
+    "/sessions/{session_id}/events",
+    operation_id="session_events",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}, "description": "server-sent events"}},
+)
+async def session_events(
+    session_id: str, request: Request, manager: ManagerDep, owner: OwnerDep,
+    poll_s: float = Query(0.2, ge=0.05, le=5.0, description="how often the store is looked at"),
+) -> StreamingResponse:  # fmt: skip
+    """The session as events: ``session``, the trajectory so far as ``pose`` events, then each new pose as
+    any replica commits it; ``reset``; ``gone`` ends the stream. Read-only: watching changes nothing."""
+    await to_thread.run_sync(manager.request_of, session_id, owner)  # unknown: 404 before the stream starts
+    headers = {"Cache-Control": "no-store", "X-Accel-Buffering": "no"}  # nginx: pass events on at once
+    return StreamingResponse(
+        _events(request, manager, session_id, owner, poll_s), media_type="text/event-stream", headers=headers
+    )
+
+
+@router.get("/sessions/{session_id}/view", operation_id="session_view", response_class=HTMLResponse)
+async def session_view(session_id: str, manager: ManagerDep, owner: OwnerDep) -> HTMLResponse:
+    """The live viewer of one session: the top view of the trajectory as it grows, the newest frame's
+    state, method and scale, and a timeline of state, method, scale, inliers and latency."""
+    await to_thread.run_sync(manager.request_of, session_id, owner)
+    page = _asset("viewer.html").replace("{{session_id}}", html.escape(session_id))
+    return HTMLResponse(page, headers={"Cache-Control": "no-store"})
+
+
+@router.get("/view", operation_id="viewer_index", response_class=HTMLResponse)
+async def viewer_index() -> HTMLResponse:
+    """The sessions there are, each with a link to its viewer (the page lists them from ``GET /sessions``)."""
+    return HTMLResponse(_asset("index.html"), headers={"Cache-Control": "no-store"})
+
+
+@router.get("/static/{name}", operation_id="viewer_asset", include_in_schema=False)
+async def viewer_asset(name: str) -> Response:
+    if name not in _ASSETS:
+        raise NotFound(f"no asset {name}; the viewer has {', '.join(_ASSETS)}")
+    return Response(_asset(name), media_type=_ASSETS[name], headers={"Cache-Control": "max-age=300"})

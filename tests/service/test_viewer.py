@@ -1,0 +1,106 @@
+"""The viewer's event stream and pages, over a real loopback server (server-sent events need one), on the
+in-process store and on a real Redis server."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+
+import httpx
+import numpy as np
+import pytest
+
+from service.api.settings import Settings
+from service.api.store import MemoryStore, SessionStore
+from service.demo import local_service
+from tests.service.test_api import CAMERA, stereo_frames  # noqa: F401  (the module's frames fixture)
+
+
+@pytest.fixture(params=["memory", pytest.param("redis", marks=pytest.mark.redis)])
+def store(request: pytest.FixtureRequest) -> SessionStore:
+    if request.param == "memory":
+        return MemoryStore()
+    from service.api.store.redis_store import RedisStore
+
+    return RedisStore(request.getfixturevalue("redis_url"))
+
+
+def post(c: httpx.Client, sid: str, k: int, png: bytes) -> dict:
+    r = c.post(f"/sessions/{sid}/frames", params={"frame_index": k, "timestamp": 0.1 * k}, content=png,
+               headers={"content-type": "image/png"})  # fmt: skip
+    assert r.status_code == 200, r.text
+    return dict(r.json())
+
+
+def events(lines: Iterator[str]) -> Iterator[tuple[str, dict]]:
+    """(event, data) of a server-sent event stream, comments skipped."""
+    kind = ""
+    for line in lines:
+        if line.startswith("event: "):
+            kind = line[7:]
+        elif line.startswith("data: "):
+            yield kind, json.loads(line[6:])
+
+
+def test_a_late_watcher_gets_the_trajectory_so_far_then_each_pose_then_reset_and_gone(
+    store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]  # noqa: F811
+) -> None:
+    with local_service(store=store) as (url, _), httpx.Client(base_url=url, timeout=30) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        answers = [post(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames[:3])]
+        with c.stream("GET", f"/sessions/{sid}/events", params={"poll_s": 0.05}) as r:
+            assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+            stream = events(r.iter_lines())
+            kind, session = next(stream)
+            assert kind == "session" and session["id"] == sid and session["frame_count"] == 3
+            caught_up = [next(stream) for _ in range(3)]  # joined late: the frames so far first
+            assert [k for k, _ in caught_up] == ["pose"] * 3
+            for (_, pose), answer in zip(caught_up, answers, strict=True):
+                assert pose["frame_index"] == answer["frame_index"]
+                assert pose["method"] == answer["method"] and pose["tracking_state"] == answer["tracking_state"]
+                assert np.allclose(pose["position"], [row[3] for row in answer["pose"]["T_w_c"][:3]], atol=1e-12)
+                assert pose["pipeline_ms"] > 0 and pose["reason"].startswith(answer["method"])
+            live = post(c, sid, 3, stereo_frames[3][0])  # committed while watched: it arrives
+            kind, pose = next(stream)
+            assert kind == "pose" and pose["frame_index"] == 3 and pose["scale"] == live["scale"]
+            assert c.post(f"/sessions/{sid}/reset").status_code == 200
+            assert next(stream)[0] == "reset"
+            post(c, sid, 0, stereo_frames[0][0])
+            kind, pose = next(stream)
+            assert kind == "pose" and pose["frame_index"] == 0 and pose["method"] == "initial"
+            assert c.delete(f"/sessions/{sid}").status_code == 204
+            assert next(stream)[0] == "gone"
+            assert next(stream, None) is None  # the stream ends with the session
+
+
+def test_viewer_pages_and_assets_are_served_and_unknowns_are_clear_errors(store: SessionStore) -> None:
+    with local_service(store=store) as (url, _), httpx.Client(base_url=url, timeout=30) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        links = c.get(f"/sessions/{sid}").json()["links"]
+        assert links["view"] == f"/sessions/{sid}/view" and links["events"] == f"/sessions/{sid}/events"
+        page = c.get(links["view"])
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert f'data-session="{sid}"' in page.text and "/static/viewer.js" in page.text
+        assert "http" not in page.text.replace(url, "")  # nothing from another host: it works offline
+        index = c.get("/view")
+        assert index.status_code == 200 and "fetch(`/sessions" in index.text
+        js = c.get("/static/viewer.js")
+        assert js.status_code == 200 and js.headers["content-type"].startswith("text/javascript")
+        assert "EventSource" in js.text and "window.dfvoViewer" in js.text
+        assert c.get("/static/viewer.css").status_code == 200
+        missing = c.get("/static/nothing.js")
+        assert missing.status_code == 404 and missing.json()["error"] == "not_found"
+        for path in ("/sessions/nope/view", "/sessions/nope/events"):
+            r = c.get(path)
+            assert r.status_code == 404 and r.json()["error"] == "session_not_found"
+
+
+def test_with_api_keys_a_watcher_sends_its_key_as_a_query_parameter() -> None:
+    settings = Settings(api_keys="alpha,beta")
+    with local_service(settings=settings, store=MemoryStore()) as (url, _), httpx.Client(base_url=url) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}, headers={"authorization": "Bearer alpha"}).json()["id"]
+        assert c.get(f"/sessions/{sid}/view").status_code == 401
+        assert c.get(f"/sessions/{sid}/view", params={"access_token": "beta"}).status_code == 404  # not beta's
+        assert c.get(f"/sessions/{sid}/view", params={"access_token": "alpha"}).status_code == 200
+        with c.stream("GET", f"/sessions/{sid}/events", params={"access_token": "alpha"}) as r:
+            assert r.status_code == 200 and next(events(r.iter_lines()))[0] == "session"

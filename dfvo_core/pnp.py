@@ -59,6 +59,23 @@ def _rt(rvec: NDArray[np.floating] | cv2.typing.MatLike, tvec: NDArray[np.floati
     return se3_from_rt(np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64), np.ravel(tvec))
 
 
+def _ransac(X_ref: F64, pts: F64, K: F64, config: PnPConfig) -> tuple[bool, F64, F64, NDArray[np.intp] | None]:
+    """``solvePnPRansac`` with the configured solver; SQPnP refuses points of (near) zero spread with an
+    exception (seen on triangulated monocular depth), and then the iterative solver gets them."""
+    solvers = [config.solver] if config.solver is PnPSolver.ITERATIVE else [config.solver, PnPSolver.ITERATIVE]
+    for solver in solvers:
+        try:
+            found, rvec, tvec, inl = cv2.solvePnPRansac(
+                X_ref, pts, K, None, iterationsCount=config.iterations, reprojectionError=config.reprojection_px,
+                confidence=config.confidence, flags=_SOLVERS[solver],
+            )  # fmt: skip
+        except cv2.error:
+            continue
+        kept = None if inl is None else np.asarray(inl, dtype=np.intp).ravel()
+        return bool(found), np.asarray(rvec, dtype=np.float64), np.asarray(tvec, dtype=np.float64), kept
+    return False, np.zeros(3), np.zeros(3), None
+
+
 def pose_from_pnp(
     corr: Correspondences,
     depth_ref_hw: NDArray[np.floating],
@@ -78,16 +95,7 @@ def pose_from_pnp(
     best: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None = None
     for run in range(config.repeat):
         order = subset[rng.permutation(subset.size)] if config.repeat > 1 or run > 0 else subset
-        found, rvec, tvec, inl = cv2.solvePnPRansac(
-            X_ref[order],
-            pts[order],
-            K,
-            None,
-            iterationsCount=config.iterations,
-            reprojectionError=config.reprojection_px,
-            confidence=config.confidence,
-            flags=_SOLVERS[config.solver],
-        )
+        found, rvec, tvec, inl = _ransac(X_ref[order], pts[order], K, config)
         if not found or inl is None:
             continue
         inl_orig = order[np.asarray(inl).ravel()]

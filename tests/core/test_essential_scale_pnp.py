@@ -105,6 +105,24 @@ def test_guided_pnp_refines_a_good_seed_and_refuses_a_wrong_one(street: Syntheti
     assert pose_from_pnp_guided(nudged, corr, depth, K, PnPConfig(guided_min_inlier_ratio=None), 500) is None
 
 
+@pytest.mark.parametrize("solver", list(PnPSolver))
+def test_pnp_on_points_of_no_spread_is_a_value_not_an_exception(solver: PnPSolver) -> None:
+    """Triangulated monocular depth can lift every point to (nearly) one spot: SQPnP raises on that inside
+    OpenCV, and PnP must answer with a pose or a failure, never the exception."""
+    import cv2
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    depth = np.full((480, 640), 5.0)
+    cv2.setRNGSeed(0)  # RANSAC's samples: several of these 40 reach SQPnP's refusal
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        kp_ref = 100.0 + 1e-3 * rng.uniform(-1, 1, (60, 2))  # one pixel's depth, 60 times
+        kp_cur = kp_ref + rng.normal(0.0, 0.5, kp_ref.shape)
+        res = pose_from_pnp(Correspondences(kp_ref, kp_cur, np.zeros(60)), depth, K, PnPConfig(solver=solver),
+                            np.random.default_rng(0))  # fmt: skip
+        assert (res.T_ref_cur is None) == (res.failure is not None)
+
+
 def test_pnp_without_depth_fails_as_a_value(street: SyntheticSequence) -> None:
     res = pose_from_pnp(
         corr_of(street, 1), np.zeros((192, 640)), street.camera.K, PnPConfig(), np.random.default_rng(0)

@@ -9,6 +9,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 
 from service.api.errors import ServiceError
 from service.api.manager import SessionManager
@@ -41,7 +42,9 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         yield
         app.state.manager.close()
 
-    app = FastAPI(title="dfvo", version="0.2.0", summary="DF-VO visual odometry as a service", lifespan=lifespan)
+    # /docs and /redoc from assets the service serves itself (FastAPI's own pages load them from a CDN)
+    app = FastAPIOffline(title="dfvo", version="0.2.0", summary="DF-VO visual odometry as a service",
+                         lifespan=lifespan)  # fmt: skip
 
     @app.exception_handler(ServiceError)
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
@@ -60,3 +63,4 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.include_router(health.router)
     app.include_router(viewer.router)
     return app
+

@@ -85,3 +85,31 @@ def test_the_viewer_draws_every_answered_frame_where_the_service_put_it(
             browser.close()
             assert errors == []
     assert (artifacts / "viewer.png").stat().st_size > 10_000
+
+
+def test_docs_render_with_no_network() -> None:
+    """Swagger UI at /docs with every request off the loopback host refused: the page renders the API from
+    the service's own assets and openapi.json."""
+    sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright is not installed (pip install playwright)")
+    with local_service(store=MemoryStore()) as (url, _):
+        host = url.split("//", 1)[1]
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+            page = browser.new_page()
+            refused: list[str] = []
+
+            def only_loopback(route: object) -> None:
+                request = route.request  # type: ignore[attr-defined]
+                if f"//{host}/" in request.url:
+                    route.continue_()  # type: ignore[attr-defined]
+                else:
+                    refused.append(request.url)
+                    route.abort()  # type: ignore[attr-defined]
+
+            page.route("**/*", only_loopback)
+            page.goto(f"{url}/docs")
+            page.wait_for_selector(".opblock-summary-path", timeout=20_000)
+            paths = page.eval_on_selector_all(".opblock-summary-path", "els => els.map(e => e.textContent)")
+            browser.close()
+    assert "/sessions/{session_id}/frames" in paths and "/sessions/{session_id}/events" in paths
+    assert refused == []  # nothing it needs lives elsewhere

@@ -104,3 +104,16 @@ def test_with_api_keys_a_watcher_sends_its_key_as_a_query_parameter() -> None:
         assert c.get(f"/sessions/{sid}/view", params={"access_token": "alpha"}).status_code == 200
         with c.stream("GET", f"/sessions/{sid}/events", params={"access_token": "alpha"}) as r:
             assert r.status_code == 200 and next(events(r.iter_lines()))[0] == "session"
+
+
+def test_unknown_routes_and_methods_answer_in_the_error_shape() -> None:
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    with TestClient(create_app(Settings(), MemoryStore())) as c:
+        r = c.get("/no/such/route")
+        assert r.status_code == 404 and r.json() == {"error": "not_found", "detail": "Not Found"}
+        r = c.put("/healthz")
+        assert r.status_code == 405 and r.json()["error"] == "method_not_allowed" and r.headers["allow"] == "GET"
+        assert c.get("/docs").status_code == 200 and "/static-offline-docs/swagger-ui-bundle.js" in c.get("/docs").text

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -53,11 +54,15 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         return JSONResponse({"error": exc.code, "detail": exc.message}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        """Unknown routes and methods answer in the same shape as every other error."""
-        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        """Unknown routes and methods answer in the same shape as every other error; a 405's ``Allow``
+        names the methods of every route of that path (Starlette names only the first route's)."""
+        code = {400: "invalid_body", 404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = ", ".join(_allowed(app, request.url.path))
         return JSONResponse({"error": code, "detail": str(exc.detail)}, status_code=exc.status_code,
-                            headers=exc.headers)  # fmt: skip
+                            headers=headers)  # fmt: skip
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -72,3 +77,11 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.include_router(viewer.router)
     return app
 
+
+
+def _allowed(app: FastAPI, path: str) -> list[str]:
+    """The methods the API document gives ``path`` (what a client reads an ``Allow`` against)."""
+    for template, item in app.openapi()["paths"].items():
+        if re.fullmatch(re.sub(r"\{[^}/]+\}", "[^/]+", template), path):
+            return sorted(m.upper() for m in item)
+    return []

@@ -27,7 +27,8 @@ __all__ = [
 
 
 class CameraIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: numbers only (an integer is a number; true, false and "500" are not)
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     fx: float = Field(gt=0)
     fy: float = Field(gt=0)
@@ -65,6 +66,31 @@ class SessionCreate(BaseModel):
         if self.depth is DepthKind.STEREO and self.stereo_baseline_m is None:
             raise ValueError("depth 'stereo' needs stereo_baseline_m")
         return self
+
+
+class ErrorPublic(BaseModel):
+    """Every error answer: a stable code and what went wrong (a list of fields for 422 invalid_parameters)."""
+
+    error: str = Field(description="e.g. session_not_found, frame_out_of_order, store_unavailable")
+    detail: str | list[dict[str, Any]]
+
+
+_ERROR_TEXT = {
+    400: "a body that cannot be parsed (not JSON, not UTF-8)",
+    401: "no API key or a wrong one (`Authorization: Bearer <key>`)",
+    404: "unknown session (never created, deleted or expired; another key's)",
+    409: "frame out of order, or a KITTI export of a trajectory with gaps",
+    413: "body larger than DFVO_MAX_BODY_BYTES",
+    415: "not image/jpeg, image/png or multipart/form-data",
+    422: "invalid parameters, or a corrupt or wrongly sized frame",
+    429: "too many sessions or frames too fast (Retry-After)",
+    503: "the store is unreachable, the session is busy or inference cannot run (Retry-After)",
+}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The error answers a route can give, for its OpenAPI entry."""
+    return {code: {"model": ErrorPublic, "description": _ERROR_TEXT[code]} for code in codes}
 
 
 class Links(BaseModel):

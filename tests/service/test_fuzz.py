@@ -1,4 +1,6 @@
-"""A schema-driven fuzz run of the API from the committed openapi.json: no response may be a 5xx."""
+"""A schema-driven fuzz run of the API from the committed openapi.json: no response may be a 5xx, and none
+may contradict the document (every schemathesis check: status codes, content types, response schemas,
+headers such as a 405's Allow, invalid data refused)."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import pytest
 
 schemathesis = pytest.importorskip("schemathesis", reason="needs schemathesis (the dev extra)")
 from hypothesis import HealthCheck, settings  # noqa: E402
+from schemathesis.specs.openapi.checks import positive_data_acceptance  # noqa: E402
 
 from service.api.app import create_app  # noqa: E402
 from service.api.manager import SessionManager  # noqa: E402
@@ -31,8 +34,12 @@ schema = schemathesis.openapi.from_path(str(ROOT / "openapi.json"))
 
 @schema.parametrize()  # type: ignore[untyped-decorator]
 @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
-def test_no_server_errors(case: schemathesis.Case) -> None:  # type: ignore[name-defined]
+def test_no_server_errors_and_nothing_against_the_document(case: schemathesis.Case) -> None:  # type: ignore[name-defined]
     response = case.call(app=APP)
     assert response.status_code < 500, (
         f"{case.method} {case.formatted_path} → {response.status_code}: {response.text[:300]}"
     )
+    # positive_data_acceptance is left out: it also counts as wrong a 422 for a rule that no schema can state
+    # (an unknown model set's name, a stereo session without its baseline), which the document lists as
+    # 422 invalid_parameters
+    case.validate_response(response, excluded_checks=[positive_data_acceptance])

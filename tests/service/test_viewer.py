@@ -116,4 +116,6 @@ def test_unknown_routes_and_methods_answer_in_the_error_shape() -> None:
         assert r.status_code == 404 and r.json() == {"error": "not_found", "detail": "Not Found"}
         r = c.put("/healthz")
         assert r.status_code == 405 and r.json()["error"] == "method_not_allowed" and r.headers["allow"] == "GET"
+        r = c.options("/sessions/abc")  # two routes share the path: Allow names both (Starlette named one)
+        assert r.status_code == 405 and r.headers["allow"] == "DELETE, GET"
         assert c.get("/docs").status_code == 200 and "/static-offline-docs/swagger-ui-bundle.js" in c.get("/docs").text

@@ -14,7 +14,7 @@ from service.api.decode import FrameUpload
 from service.api.deps import ManagerDep, OwnerDep, SettingsDep
 from service.api.errors import InvalidFrame, PayloadTooLarge, UnsupportedMedia
 from service.api.multipart import MultipartError, PartsReader
-from service.api.schemas import FramePublic
+from service.api.schemas import FramePublic, error_responses
 
 router = APIRouter(prefix="/sessions", tags=["frames"])
 
@@ -58,7 +58,8 @@ async def _read_body(request: Request, limit: int, sink: Callable[[bytes], None]
     return b"".join(chunks)
 
 
-@router.post("/{session_id}/frames", operation_id="post_frame", openapi_extra=_BODY_DOC, response_model=FramePublic)
+@router.post("/{session_id}/frames", operation_id="post_frame", openapi_extra=_BODY_DOC, response_model=FramePublic,
+             responses=error_responses(401, 404, 409, 413, 415, 422, 429, 503))  # fmt: skip
 async def post_frame(
     session_id: str,
     request: Request,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from typing import Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Response
@@ -28,7 +29,10 @@ async def metrics(manager: ManagerDep) -> PlainTextResponse:
     return PlainTextResponse(generate_latest(manager.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
-@router.get("/readyz", operation_id="readyz")
+_NOT_READY: dict[int | str, dict[str, Any]] = {503: {"description": "the store or the models are not ready"}}
+
+
+@router.get("/readyz", operation_id="readyz", responses=_NOT_READY)
 async def readyz(manager: ManagerDep, response: Response) -> dict[str, str]:
     store_ok = await to_thread.run_sync(manager.ping)
     models_ok, models = manager.models_ready()

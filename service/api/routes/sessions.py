@@ -13,20 +13,21 @@ from fastapi.responses import StreamingResponse
 
 from service.api.deps import ManagerDep, OwnerDep
 from service.api.errors import TrajectoryHasGaps
-from service.api.schemas import SessionCreate, SessionPublic
+from service.api.schemas import SessionCreate, SessionPublic, error_responses
 from service.api.store import PoseRecord
 from service.io.trajectory import TrajectoryFormat, format_pose_line, frame_gaps
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 
-@router.get("", operation_id="list_sessions")
+@router.get("", operation_id="list_sessions", responses=error_responses(401, 503))
 async def list_sessions(manager: ManagerDep, owner: OwnerDep) -> list[SessionPublic]:
     """The caller's sessions (every session when the service has no API keys)."""
     return await to_thread.run_sync(manager.list_sessions, owner)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, operation_id="create_session")
+@router.post("", status_code=status.HTTP_201_CREATED, operation_id="create_session",
+             responses=error_responses(400, 401, 422, 429, 503))  # fmt: skip
 async def create_session(
     body: SessionCreate, manager: ManagerDep, owner: OwnerDep, response: Response
 ) -> SessionPublic:
@@ -35,18 +36,19 @@ async def create_session(
     return await to_thread.run_sync(manager.describe, session_id, owner)
 
 
-@router.get("/{session_id}", operation_id="get_session")
+@router.get("/{session_id}", operation_id="get_session", responses=error_responses(401, 404, 503))
 async def get_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> SessionPublic:
     return await to_thread.run_sync(manager.describe, session_id, owner)
 
 
-@router.post("/{session_id}/reset", operation_id="reset_session")
+@router.post("/{session_id}/reset", operation_id="reset_session", responses=error_responses(401, 404, 503))
 async def reset_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> SessionPublic:
     await to_thread.run_sync(manager.reset, session_id, owner)
     return await to_thread.run_sync(manager.describe, session_id, owner)
 
 
-@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_session")
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_session",
+               responses=error_responses(401, 404, 503))  # fmt: skip
 async def delete_session(session_id: str, manager: ManagerDep, owner: OwnerDep) -> Response:
     await to_thread.run_sync(manager.delete, session_id, owner)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -91,7 +93,8 @@ def _records(manager: ManagerDep, session_id: str, owner: str | None, fmt: Traje
     "/{session_id}/trajectory",
     operation_id="get_trajectory",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/plain": {}, "application/json": {}}}},
+    responses={200: {"content": {"text/plain": {}, "application/json": {}}},
+               **error_responses(401, 404, 409, 422, 503)},
 )
 async def get_trajectory(
     session_id: str, manager: ManagerDep, owner: OwnerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON

@@ -26,6 +26,7 @@ from fastapi.responses import HTMLResponse, Response, StreamingResponse
 from service.api.deps import ManagerDep, OwnerDep
 from service.api.errors import NotFound, SessionNotFound, StoreUnavailable
 from service.api.manager import SessionManager
+from service.api.schemas import error_responses
 from service.api.store import PoseRecord
 
 router = APIRouter(tags=["viewer"])
@@ -100,7 +101,8 @@ async def _events(
     "/sessions/{session_id}/events",
     operation_id="session_events",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}, "description": "server-sent events"}},
+    responses={200: {"content": {"text/event-stream": {}}, "description": "server-sent events"},
+               **error_responses(401, 404, 422, 503)},
 )
 async def session_events(
     session_id: str, request: Request, manager: ManagerDep, owner: OwnerDep,
@@ -115,7 +117,11 @@ async def session_events(
     )
 
 
-@router.get("/sessions/{session_id}/view", operation_id="session_view", response_class=HTMLResponse)
+_PAGE: dict[int | str, dict[str, Any]] = {200: {"content": {"text/html": {}}, "description": "the page"}}
+
+
+@router.get("/sessions/{session_id}/view", operation_id="session_view",
+            responses={**_PAGE, **error_responses(401, 404, 503)})  # fmt: skip
 async def session_view(session_id: str, manager: ManagerDep, owner: OwnerDep) -> HTMLResponse:
     """The live viewer of one session: the top view of the trajectory as it grows, the newest frame's
     state, method and scale, and a timeline of state, method, scale, inliers and latency."""
@@ -124,7 +130,7 @@ async def session_view(session_id: str, manager: ManagerDep, owner: OwnerDep) ->
     return HTMLResponse(page, headers={"Cache-Control": "no-store"})
 
 
-@router.get("/view", operation_id="viewer_index", response_class=HTMLResponse)
+@router.get("/view", operation_id="viewer_index", responses=_PAGE)
 async def viewer_index() -> HTMLResponse:
     """The sessions there are, each with a link to its viewer (the page lists them from ``GET /sessions``)."""
     return HTMLResponse(_asset("index.html"), headers={"Cache-Control": "no-store"})

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -69,6 +70,8 @@ if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) 
 return 0
 """
 _RETRY_S = 0.02  # polling interval while another holder has the lock
+_SWEEP_S = 0.25  # how often locks left behind by a store outage are retried
+_DOWN = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
 
 
 class RedisStore:
@@ -79,6 +82,13 @@ class RedisStore:
         self.r = redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=2.0, retry_on_timeout=True)
         self._commit = self.r.register_script(_COMMIT)
         self._release = self.r.register_script(_RELEASE)
+        # locks this process holds but could not release (the store was down): released as soon as it
+        # answers again, by a thread of their own, so that a restarted Redis (its AOF keeps the lock
+        # with its 60 s expiry) does not keep the session busy until then; the token fences as before
+        self._unreleased: dict[tuple[str, str], str] = {}
+        self._unreleased_guard = threading.Lock()
+        self._sweeper: threading.Thread | None = None
+        self._closing = threading.Event()
 
     def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
         try:
@@ -136,8 +146,7 @@ class RedisStore:
             taken, raw_meta, entries = self._call(pipe.execute)
             if raw_meta is None:
                 if taken:  # a session that does not exist holds nothing
-                    with contextlib.suppress(redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
-                        self._release(keys=[lock, _staged(session_id, token)], args=[token])
+                    self._release_or_later(lock, _staged(session_id, token), token)
                 raise SessionMissingError(session_id)
             if taken:
                 break
@@ -149,9 +158,40 @@ class RedisStore:
         try:
             yield txn
         finally:
-            if not txn.committed:  # released by the commit otherwise; a dead Redis frees it by expiry
-                with contextlib.suppress(redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
-                    self._release(keys=[lock, txn.staged_key], args=[token])
+            if not txn.committed:  # released by the commit otherwise
+                self._release_or_later(lock, txn.staged_key, token)
+
+    def _release_or_later(self, lock: str, staged: str, token: str) -> None:
+        """Release a lock this process holds; while the store cannot be reached, as soon as it can."""
+        try:
+            self._release(keys=[lock, staged], args=[token])
+        except _DOWN:
+            with self._unreleased_guard:
+                self._unreleased[(lock, staged)] = token
+                if self._sweeper is None or not self._sweeper.is_alive():
+                    self._sweeper = threading.Thread(target=self._sweep, name="dfvo-redis-unlock", daemon=True)
+                    self._sweeper.start()
+
+    def _sweep(self) -> None:
+        while not self._closing.wait(_SWEEP_S):
+            with self._unreleased_guard:
+                pending = dict(self._unreleased)
+            for (lock, staged), token in pending.items():
+                try:
+                    self._release(keys=[lock, staged], args=[token])
+                except (*_DOWN, redis.exceptions.ResponseError):
+                    break  # still down (or loading its AOF): the next round
+                with self._unreleased_guard:
+                    self._unreleased.pop((lock, staged), None)
+            with self._unreleased_guard:
+                if not self._unreleased:
+                    self._sweeper = None
+                    return
+
+    def unreleased_locks(self) -> int:
+        """Locks this process still owes the store a release for (0 once it has answered again)."""
+        with self._unreleased_guard:
+            return len(self._unreleased)
 
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None:
         for record in self.trajectory(session_id):
@@ -194,7 +234,9 @@ class RedisStore:
         return _RedisLock(self, session_id, timeout_s)
 
     def close(self) -> None:
-        """Close the pooled connections (a later call opens new ones)."""
+        """Close the pooled connections (a later call opens new ones); locks still owed a release are left
+        to their expiry."""
+        self._closing.set()
         self.r.close()
 
     def ping(self) -> bool:

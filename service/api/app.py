@@ -12,6 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.errors import ServiceError
 from service.api.manager import SessionManager
@@ -69,6 +70,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         errors = [{"loc": list(e.get("loc", [])), "msg": str(e.get("msg", ""))} for e in exc.errors()]
         return JSONResponse({"error": "invalid_parameters", "detail": errors}, status_code=422)
 
+    app.add_middleware(ReplicaHeader, replica_id=settings.replica_id)
     app.include_router(sessions.router)
     app.include_router(frames.router)
     app.include_router(stream.router)
@@ -85,3 +87,23 @@ def _allowed(app: FastAPI, path: str) -> list[str]:
         if re.fullmatch(re.sub(r"\{[^}/]+\}", "[^/]+", template), path):
             return sorted(m.upper() for m in item)
     return []
+
+
+class ReplicaHeader:
+    """``X-Dfvo-Replica`` on every HTTP answer: which replica answered (behind a gateway). Plain ASGI, so it
+    costs the frame path nothing measurable and leaves streamed answers streaming."""
+
+    def __init__(self, app: ASGIApp, replica_id: str) -> None:
+        self.app, self.header = app, (b"x-dfvo-replica", replica_id.encode())
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def tagged(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", []), self.header]
+            await send(message)
+
+        await self.app(scope, receive, tagged)

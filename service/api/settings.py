@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 from typing import Literal
 
 from pydantic import Field, field_validator
@@ -30,6 +31,10 @@ class Settings(BaseSettings):
     max_fps: float | None = Field(None, gt=0, description="frames per second per session (burst of 2 s); unset = any")
     model_dir: str | None = Field(None, description="folder of extra model sets, one sub-folder per set")
     precision: str = Field("exact", pattern="^(exact|fast|auto)$", description="CNN inference path")
+    replica_id: str = Field(
+        default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}",
+        description="sent as X-Dfvo-Replica on every answer (which replica behind a gateway answered)",
+    )
 
     @field_validator("workers")
     @classmethod

@@ -10,6 +10,7 @@ made in the app's lifespan and :meth:`close` shuts down its threads and worker p
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
@@ -25,7 +26,7 @@ from models.pool import InferenceError
 from models.registry import ModelSet
 from service.api.commit import Committer, held
 from service.api.decode import Decoder, FrameUpload
-from service.api.errors import FrameOutOfOrder, InvalidFrame, ServiceError, SessionNotFound
+from service.api.errors import FrameOutOfOrder, InvalidFrame, InvalidParameters, ServiceError, SessionNotFound
 from service.api.limits import RateLimiter
 from service.api.metrics import ServiceMetrics
 from service.api.pipeline import FramePipeline
@@ -34,6 +35,7 @@ from service.api.sessions import SessionRegistry
 from service.api.settings import Settings
 from service.api.store import PoseRecord, SessionStore, StoreUnavailableError
 from service.api.store.base import FrameTxn
+from service.io.trajectory import read_trajectory
 
 __all__ = ["SessionManager"]
 
@@ -99,6 +101,25 @@ class SessionManager:
             return Watch(records, after, records[-1].frame_index)
         last = self.sessions.last(session_id)
         return Watch(records, after, None if last is None else last.frame_index)
+
+    def set_ground_truth(self, session_id: str, text: str, owner: str | None = None) -> int:
+        """Keep the session's ground truth (a KITTI or TUM trajectory) for its viewer; the number of poses."""
+        self.sessions.read(session_id, owner)
+        try:
+            entries = read_trajectory(text)
+        except DfvoError as exc:
+            raise InvalidParameters(f"ground truth: {exc}") from exc
+        if not entries:
+            raise InvalidParameters("ground truth: no poses in the body")
+        body = {"frame_index": [int(e.key) for e in entries], "timestamp": [e.timestamp for e in entries],
+                "T_w_c_3x4": [e.T_w_c[:3].ravel().tolist() for e in entries]}  # fmt: skip
+        self.sessions.set_ground_truth(session_id, json.dumps(body).encode())
+        return len(entries)
+
+    def ground_truth(self, session_id: str, owner: str | None = None) -> dict[str, Any] | None:
+        self.sessions.read(session_id, owner)
+        raw = self.sessions.ground_truth(session_id)
+        return None if raw is None else dict(json.loads(raw))
 
     def reset(self, session_id: str, owner: str | None = None) -> None:
         self.sessions.read(session_id, owner)

@@ -85,6 +85,12 @@ class SessionRegistry:
     def records_after(self, session_id: str, cursor: str | None) -> tuple[list[PoseRecord], str | None]:
         return store_call(lambda: self.store.records_after(session_id, cursor))
 
+    def set_ground_truth(self, session_id: str, data: bytes) -> None:
+        store_call(lambda: self.store.set_ground_truth(session_id, data, self.settings.session_ttl_s))
+
+    def ground_truth(self, session_id: str) -> bytes | None:
+        return store_call(lambda: self.store.ground_truth(session_id))
+
     def state(self, session_id: str) -> bytes | None:
         return store_call(lambda: self.store.state(session_id))
 

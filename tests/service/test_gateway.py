@@ -120,12 +120,12 @@ def test_posted_frames_alternate_between_replicas_and_the_websocket_goes_through
     messages, expected = drive
     with DfvoClient(url) as c:
         sid = c.create_session(BODY)
-        files = lambda m: {"image": ("l.png", m.image, "image/png"), "right": ("r.png", m.right, "image/png")}  # noqa: E731
         answers, served_by = [], []
         with httpx.Client(base_url=url, timeout=120) as h:
             for m in messages:
+                parts = {"image": ("l.png", m.image, "image/png"), "right": ("r.png", m.right, "image/png")}
                 r = h.post(f"/sessions/{sid}/frames", params={"frame_index": m.frame_index, "timestamp": m.timestamp},
-                           files=files(m))  # fmt: skip
+                           files=parts)  # fmt: skip
                 assert r.status_code == 200, r.text
                 answers.append(r.json())
                 served_by.append(r.headers["x-dfvo-replica"])

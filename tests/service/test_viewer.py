@@ -119,3 +119,27 @@ def test_unknown_routes_and_methods_answer_in_the_error_shape() -> None:
         r = c.options("/sessions/abc")  # two routes share the path: Allow names both (Starlette named one)
         assert r.status_code == 405 and r.headers["allow"] == "DELETE, GET"
         assert c.get("/docs").status_code == 200 and "/static-offline-docs/swagger-ui-bundle.js" in c.get("/docs").text
+
+
+def test_ground_truth_is_kept_for_the_viewer_and_sent_first(store: SessionStore) -> None:
+    poses = [np.eye(4) for _ in range(5)]
+    for k, T in enumerate(poses):
+        T[2, 3] = 0.9 * k
+    kitti = "".join(" ".join(f"{v:.9e}" for v in T[:3].ravel()) + "\n" for T in poses)
+    with local_service(store=store) as (url, _), httpx.Client(base_url=url, timeout=30) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        r = c.put(f"/sessions/{sid}/ground_truth", content=kitti, headers={"content-type": "text/plain"})
+        assert r.status_code == 200 and r.json() == {"poses": 5}
+        bad = c.put(f"/sessions/{sid}/ground_truth", content="1 2 3\n")
+        assert bad.status_code == 422 and bad.json()["error"] == "invalid_parameters"
+        assert "line 1" in bad.json()["detail"]
+        assert c.put("/sessions/nope/ground_truth", content=kitti).status_code == 404
+        assert c.post(f"/sessions/{sid}/reset").status_code == 200  # a reset keeps it
+        with c.stream("GET", f"/sessions/{sid}/events") as s:
+            stream = events(s.iter_lines())
+            assert next(stream)[0] == "session"
+            kind, truth = next(stream)
+        assert kind == "ground_truth" and truth["frame_index"] == [0, 1, 2, 3, 4]
+        assert np.allclose([row[11] for row in truth["T_w_c_3x4"]], [0.9 * k for k in range(5)])
+        assert c.delete(f"/sessions/{sid}").status_code == 204
+        assert store.ground_truth(sid) is None  # gone with the session

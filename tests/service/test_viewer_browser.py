@@ -17,6 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
+from dfvo_core.synthetic import street_trajectory
 from service.api.store import MemoryStore
 from service.demo import local_service
 from tests.service.test_api import CAMERA, stereo_frames  # noqa: F401  (the module's frames fixture)
@@ -40,6 +41,9 @@ def test_the_viewer_draws_every_answered_frame_where_the_service_put_it(
     blank = cv2.imencode(".png", noise)[1].tobytes()  # nothing in it matches the previous frame
     with local_service(store=MemoryStore()) as (url, _), httpx.Client(base_url=url, timeout=60) as c:
         sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        truth = street_trajectory(8, step_m=0.9, seed=4)  # the frames' own poses (tests/service/test_api.py)
+        kitti = "".join(" ".join(f"{v:.12e}" for v in T[:3].ravel()) + "\n" for T in truth)
+        assert c.put(f"/sessions/{sid}/ground_truth", content=kitti).json() == {"poses": 8}
         for k in range(4):  # before the page opens: it must catch up
             post(c, sid, k, stereo_frames[k][0])
         with sync_api.sync_playwright() as pw:
@@ -63,6 +67,10 @@ def test_the_viewer_draws_every_answered_frame_where_the_service_put_it(
                 return window.dfvoViewer.drawnVertices.map(([x, y]) => ctx.getImageData(x, y, 1, 1).data[3]);
             }""")
             assert all(alpha > 0 for alpha in pixels)  # the canvas has ink at every vertex
+            drawn_truth = page.evaluate("window.dfvoViewer.truthVertices()")
+            assert len(drawn_truth) == 8 and np.allclose(drawn_truth[0], drawn[0], atol=1e-9)  # aligned at frame 0
+            way_est, way_gt = np.array(drawn[-1]) - drawn[0], np.array(drawn_truth[-1]) - drawn_truth[0]
+            assert way_est @ way_gt > 0.99 * np.linalg.norm(way_est) * np.linalg.norm(way_gt)  # the same way
             assert page.text_content("#state") == "tracking" and page.text_content("#count") == "8 frames"
             page.screenshot(path=str(artifacts / "viewer.png"), full_page=True)
 

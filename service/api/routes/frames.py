@@ -41,7 +41,7 @@ _BODY_DOC = {
 }
 
 
-async def _read_body(request: Request, limit: int, sink: Callable[[bytes], None] | None = None) -> bytes:
+async def read_body(request: Request, limit: int, sink: Callable[[bytes], None] | None = None) -> bytes:
     """The body (or, with ``sink``, each chunk handed to it as it arrives); 413 past ``limit`` bytes."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
@@ -74,7 +74,7 @@ async def post_frame(
     right = depth = None
     decoding: dict[str, Future[Any]] = {}
     if media in _IMAGE_TYPES:
-        image = await _read_body(request, settings.max_body_bytes)
+        image = await read_body(request, settings.max_body_bytes)
     elif media == "multipart/form-data":
         # parsed as it arrives: each part starts decoding once its closing boundary is in
         def arrived(part: str, data: bytes) -> None:
@@ -82,7 +82,7 @@ async def post_frame(
 
         try:
             reader = PartsReader(request.headers["content-type"], ("image", "right", "depth"), arrived)
-            await _read_body(request, settings.max_body_bytes, reader.write)
+            await read_body(request, settings.max_body_bytes, reader.write)
             parts = reader.finish()
         except MultipartError as exc:
             raise InvalidFrame(f"malformed multipart body: {exc}") from exc

@@ -4,9 +4,9 @@
 The stream is server-sent events, read from the store, so a viewer on any replica sees the frames every
 replica commits, and any number of viewers can watch one session while a client streams it. A viewer that
 joins late first gets the trajectory so far. Events: ``session`` (what ``GET /sessions/{id}`` answers),
-``pose`` (one per frame, oldest first), ``reset``, ``store_unavailable`` (it retries), ``gone`` (the
-session was deleted or expired: the stream ends). Every asset the page needs is served from here (no
-CDN, no build step).
+``ground_truth`` (when the session was given one), ``pose`` (one per frame, oldest first), ``reset``,
+``store_unavailable`` (it retries), ``gone`` (the session was deleted or expired: the stream ends). Every
+asset the page needs is served from here (no CDN, no build step).
 """
 
 from __future__ import annotations
@@ -22,10 +22,12 @@ import anyio
 from anyio import to_thread
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
+from pydantic import BaseModel
 
-from service.api.deps import ManagerDep, OwnerDep
-from service.api.errors import NotFound, SessionNotFound, StoreUnavailable
+from service.api.deps import ManagerDep, OwnerDep, SettingsDep
+from service.api.errors import InvalidParameters, NotFound, SessionNotFound, StoreUnavailable
 from service.api.manager import SessionManager
+from service.api.routes.frames import read_body
 from service.api.schemas import error_responses
 from service.api.store import PoseRecord
 
@@ -50,7 +52,7 @@ def pose_event(record: PoseRecord) -> dict[str, Any]:
     d = r["diagnostics"]
     return {
         "frame_index": r["frame_index"], "timestamp": r["timestamp"],
-        "position": [row[3] for row in r["pose"]["T_w_c"][:3]],
+        "position": [row[3] for row in r["pose"]["T_w_c"][:3]], "T_w_c": r["pose"]["T_w_c"],
         "tracking_state": r["tracking_state"], "method": r["method"], "scale": r["scale"],
         "scale_source": r["scale_source"], "metric": r["metric"],
         "inliers": {k: d.get(k) for k in ("correspondences", "essential_inliers", "pnp_inliers", "scale_inliers")},
@@ -63,6 +65,9 @@ async def _events(
 ) -> AsyncIterator[str]:
     described = await to_thread.run_sync(manager.describe, session_id, owner)
     yield _event("session", described.model_dump(mode="json"))
+    truth = await to_thread.run_sync(manager.ground_truth, session_id, owner)
+    if truth is not None:
+        yield _event("ground_truth", truth)
     cursor: str | None = None
     last_index: int | None = None
     quiet_s = 0.0
@@ -118,6 +123,30 @@ async def session_events(
 
 
 _PAGE: dict[int | str, dict[str, Any]] = {200: {"content": {"text/html": {}}, "description": "the page"}}
+
+
+class GroundTruthStored(BaseModel):
+    poses: int
+
+
+@router.put(
+    "/sessions/{session_id}/ground_truth",
+    operation_id="put_ground_truth",
+    responses=error_responses(401, 404, 413, 422, 503),
+    openapi_extra={"requestBody": {"required": True, "content": {"text/plain": {"schema": {"type": "string"}}}}},
+)
+async def put_ground_truth(
+    session_id: str, request: Request, manager: ManagerDep, owner: OwnerDep, settings: SettingsDep
+) -> GroundTruthStored:
+    """The session's ground truth, for its viewer to draw beside the estimate: a KITTI (12 numbers a line,
+    line N is frame N; or the frame index first) or TUM (timestamp tx ty tz qx qy qz qw) trajectory as
+    text. The viewer aligns it at the first frame. A reset keeps it; a new upload replaces it."""
+    body = await read_body(request, settings.max_body_bytes)
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidParameters("ground truth: the body is not UTF-8 text") from exc
+    return GroundTruthStored(poses=await to_thread.run_sync(manager.set_ground_truth, session_id, text, owner))
 
 
 @router.get("/sessions/{session_id}/view", operation_id="session_view",

@@ -19,10 +19,41 @@
 
   const frames = []; // the pose events since the stream (re)started or the session was reset
   const view = {
-    frames, resets: 0, status: "connecting", drawnVertices: [],
+    frames, resets: 0, status: "connecting", drawnVertices: [], groundTruth: null,
     // world (x, z) of every vertex of the drawn path, in frame order
     vertices: () => frames.map((f) => [f.position[0], f.position[2]]),
+    // the ground truth's (x, z), moved so that it starts where the estimate does (at its first frame)
+    truthVertices: () => alignedTruth().map((p) => [p[0], p[2]]),
   };
+
+  // 4x4 from 12 row-major numbers, and the few matrix operations the alignment needs
+  const mat = (v) => [[v[0], v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]], [v[8], v[9], v[10], v[11]], [0, 0, 0, 1]];
+  const mul = (a, b) => a.map((row) => b[0].map((_, j) => row.reduce((s, x, k) => s + x * b[k][j], 0)));
+  const inv = (T) => {
+    const R = [0, 1, 2].map((i) => [0, 1, 2].map((j) => T[j][i]));
+    const t = [0, 1, 2].map((i) => -(R[i][0] * T[0][3] + R[i][1] * T[1][3] + R[i][2] * T[2][3]));
+    return [[...R[0], t[0]], [...R[1], t[1]], [...R[2], t[2]], [0, 0, 0, 1]];
+  };
+
+  // the ground-truth entry of the estimate's first frame: by timestamp where both have one (TUM), else by index
+  function truthIndex(f, gt) {
+    if (f.timestamp !== null && gt.timestamp.every((t) => t !== null)) {
+      let best = 0;
+      gt.timestamp.forEach((t, i) => { if (Math.abs(t - f.timestamp) < Math.abs(gt.timestamp[best] - f.timestamp)) best = i; });
+      return best;
+    }
+    const i = gt.frame_index.indexOf(f.frame_index);
+    return i < 0 ? null : i;
+  }
+
+  function alignedTruth() {
+    const gt = view.groundTruth;
+    if (!gt || !frames.length || !frames[0].T_w_c) return [];
+    const i = truthIndex(frames[0], gt);
+    if (i === null) return [];
+    const align = mul(frames[0].T_w_c, inv(mat(gt.T_w_c_3x4[i])));
+    return gt.T_w_c_3x4.map((v) => { const T = mul(align, mat(v)); return [T[0][3], T[1][3], T[2][3]]; });
+  }
   window.dfvoViewer = view;
 
   const pathCanvas = document.getElementById("path");
@@ -57,9 +88,10 @@
     const w = pathCanvas.width, h = pathCanvas.height, pad = 36;
     ctx.clearRect(0, 0, w, h);
     const pts = view.vertices();
+    const truth = view.truthVertices();
     let xmin = pts.length ? Infinity : -1, xmax = pts.length ? -Infinity : 1;
     let zmin = xmin, zmax = xmax;
-    for (const [x, z] of pts) {
+    for (const [x, z] of [...pts, ...truth]) {
       xmin = Math.min(xmin, x); xmax = Math.max(xmax, x); zmin = Math.min(zmin, z); zmax = Math.max(zmax, z);
     }
     const span = Math.max(xmax - xmin, zmax - zmin, 0.05);
@@ -67,6 +99,12 @@
     const cx = (xmin + xmax) / 2, cz = (zmin + zmax) / 2;
     const toCanvas = (p) => [w / 2 + (p[0] - cx) * s, h / 2 - (p[1] - cz) * s];
     drawGrid(ctx, w, h, s, cx, cz);
+    if (truth.length) {
+      ctx.lineWidth = 2; ctx.strokeStyle = "#b0b7c2"; ctx.setLineDash([5, 4]);
+      ctx.beginPath();
+      truth.map(toCanvas).forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+      ctx.stroke(); ctx.setLineDash([]);
+    }
     const drawn = pts.map(toCanvas);
     ctx.lineWidth = 2;
     ctx.strokeStyle = "#2f6fde";
@@ -193,6 +231,12 @@
   events.addEventListener("session", () => {
     frames.length = 0; // a (re)connected stream sends the trajectory so far again
     setStatus("connected", "initialising");
+    schedule();
+  });
+  events.addEventListener("ground_truth", (e) => {
+    view.groundTruth = JSON.parse(e.data);
+    document.getElementById("legend").insertAdjacentHTML("beforeend",
+      `<span><i style="background:#b0b7c2"></i>ground truth (${view.groundTruth.frame_index.length} poses, aligned at the first frame)</span>`);
     schedule();
   });
   events.addEventListener("pose", (e) => {

@@ -21,7 +21,8 @@ class MemoryStore:
         self._state: dict[str, bytes] = {}
         self._poses: dict[str, list[PoseRecord]] = {}
         self._expiry: dict[str, float] = {}
-        self._generation: dict[str, int] = {}  # bumped by every reset: a cursor of before it starts again
+        self._generation: dict[str, int] = {}
+        self._ground_truth: dict[str, bytes] = {}  # bumped by every reset: a cursor of before it starts again
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
 
@@ -77,6 +78,13 @@ class MemoryStore:
         page = poses[start : start + limit]
         return page, f"{generation}:{start + len(page)}" if page or cursor is None else cursor
 
+    def set_ground_truth(self, session_id: str, data: bytes, ttl_s: int) -> None:
+        with self._guard:
+            self._ground_truth[session_id] = data
+
+    def ground_truth(self, session_id: str) -> bytes | None:
+        return self._ground_truth.get(session_id)
+
     def reset(self, session_id: str) -> None:
         with self._guard:
             self._generation[session_id] = self._generation.get(session_id, 0) + 1
@@ -89,6 +97,7 @@ class MemoryStore:
             self._state.pop(session_id, None)
             self._poses.pop(session_id, None)
             self._expiry.pop(session_id, None)
+            self._ground_truth.pop(session_id, None)
             return existed
 
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]:

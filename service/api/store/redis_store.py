@@ -46,7 +46,7 @@ def _k(session_id: str, what: str) -> str:
 # tracked, or in the same MULTI as this script), which the script moves into place (RENAME: no copy)
 # only while the lock holds the token: a blob passed to a script as an argument is copied twice
 # (~1.5 ms more per frame). A staged bulk gets the checkpoint's rest appended (a few hundred bytes).
-# KEYS: lock, traj, state, meta, staged state; ARGV: token, record, ttl (s), rest ('' = none).
+# KEYS: lock, traj, state, meta, staged state, ground truth; ARGV: token, record, ttl (s), rest ('' = none).
 # 1 = committed, 0 = lock lost, -1 = the staged bulk is gone
 _COMMIT = """
 if redis.call('get', KEYS[1]) ~= ARGV[1] then
@@ -59,7 +59,7 @@ if ARGV[4] ~= '' then
 end
 redis.call('rename', KEYS[5], KEYS[3])
 redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
-for i = 2, 4 do redis.call('expire', KEYS[i], ARGV[3]) end
+for _, i in ipairs({2, 3, 4, 6}) do redis.call('expire', KEYS[i], ARGV[3]) end
 redis.call('del', KEYS[1])
 return 1
 """
@@ -220,12 +220,19 @@ class RedisStore:
             return [], cursor
         return [PoseRecord.from_compact(session_id, f[b"r"]) for _, f in chunk], chunk[-1][0].decode()
 
+    def set_ground_truth(self, session_id: str, data: bytes, ttl_s: int) -> None:
+        self._call(self.r.set, _k(session_id, "gt"), data, ex=ttl_s)  # each commit renews it with the session
+
+    def ground_truth(self, session_id: str) -> bytes | None:
+        raw = self._call(self.r.get, _k(session_id, "gt"))
+        return None if raw is None else bytes(raw)
+
     def reset(self, session_id: str) -> None:
         self._call(self.r.delete, _k(session_id, "state"), _k(session_id, "traj"))
 
     def delete(self, session_id: str) -> bool:
         pipe = self.r.pipeline(transaction=True)
-        pipe.delete(_k(session_id, "meta"), _k(session_id, "state"), _k(session_id, "traj"))
+        pipe.delete(*(_k(session_id, what) for what in ("meta", "state", "traj", "gt")))
         pipe.srem(_INDEX, session_id)
         removed, _ = self._call(pipe.execute)
         return bool(removed)
@@ -252,7 +259,8 @@ class _RedisFrame:
         self.store, self.session_id, self.token, self.meta, self.last = store, session_id, token, meta, last
         self.staged_key = _staged(session_id, token)
         # the commit script's keys
-        self.keys = [_k(session_id, what) for what in ("lock", "traj", "state", "meta")] + [self.staged_key]
+        self.keys = [_k(session_id, what) for what in ("lock", "traj", "state", "meta")]
+        self.keys += [self.staged_key, _k(session_id, "gt")]
         self.expiry_ms = expiry_ms
         self.committed = False
 

@@ -83,6 +83,10 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, Any]]:
     answers: list[dict[str, Any]] = []
     with DfvoClient(args.url, api_key=args.api_key) as client:
         sid = client.create_session(body)
+        if seq.ground_truth:  # for the viewer, beside the estimate (frame index first, then the 12 numbers)
+            text = "".join(f"{k} " + " ".join(f"{v:.12e}" for v in T[:3].ravel()) + "\n"
+                           for k, T in sorted(seq.ground_truth.items()))  # fmt: skip
+            client.http.put(f"/sessions/{sid}/ground_truth", content=text).raise_for_status()
         print(f"dfvo stream: {seq.kind} '{seq.name}' → {args.url} session {sid} ({args.transport}, depth {mode})\n"
               f"  watch it live: {args.url.rstrip('/')}/sessions/{sid}/view", file=sys.stderr)  # fmt: skip
         messages = _messages(seq, mode)

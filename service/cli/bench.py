@@ -54,6 +54,22 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_gateway(args: argparse.Namespace) -> int:
+    from service.bench.gateway import bench_gateway
+
+    r = bench_gateway(args.source, args.frames)
+    if args.json:
+        print(json.dumps(r | {"machine": machine()}))
+        return 0
+    print(f"dfvo bench gateway: {r['frames']} frames of {r['source']} ({r['depth']} depth, DIS), one at a time, "
+          f"nginx in front of {r['replicas']} replicas against one replica straight")  # fmt: skip
+    for path in ("direct", "gateway"):
+        print(f"  {path:<8} latency p50 {r['latency_ms_p50'][path]:.1f} ms, overhead beyond the pipeline p50 "
+              f"{r['overhead_ms_p50'][path]:.2f} ms")  # fmt: skip
+    print(f"  the gateway adds p50 {r['gateway_added_ms_p50']:.2f} ms, p90 {r['gateway_added_ms_p90']:.2f} ms a frame")
+    return 0
+
+
 def cmd_bench_load(args: argparse.Namespace) -> int:
     from service.bench.load import bench_load
 
@@ -248,6 +264,12 @@ def add_commands(sub: Any) -> None:
                     help="also stream the sessions through a service measuring in its request threads")
     bl.add_argument("--json", action="store_true", help="print the report as JSON")
     bl.set_defaults(func=_on_this_machine(cmd_bench_load))
+
+    bg = bsub.add_parser("gateway", help="what nginx in front of two replicas adds to a frame (needs nginx, redis)")
+    bg.add_argument("source", help="a sequence folder (stereo when it has right images)")
+    bg.add_argument("--frames", type=int, help="only the first N frames")
+    bg.add_argument("--json", action="store_true", help="print the report as JSON")
+    bg.set_defaults(func=_on_this_machine(cmd_bench_gateway))
 
     su = bsub.add_parser("suite", help="every shared sequence × depth kind × tracking mode: ATE, RPE, methods, ms")
     su.add_argument("--data", default="../shared/data", help="the shared datasets folder")

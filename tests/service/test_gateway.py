@@ -6,13 +6,8 @@ to the other; every trajectory equals the in-process one (what ``dfvo run`` comp
 from __future__ import annotations
 
 import itertools
-import re
-import shutil
 import signal
-import subprocess
-import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -21,16 +16,15 @@ import pytest
 from dfvo_core import DfvoConfig, OdometryState
 from models.recipe import DepthKind, FlowKind, SourceRecipe
 from service.api.protocol import StreamMessage
-from service.bench.local_redis import LocalRedis, free_port
-from service.bench.service import start_service
+from service.bench.gateway import nginx_binary
+from service.bench.gateway import topology as gateway_topology
 from service.client import DfvoClient
 from service.demo import DEMO_BASELINE_M, render_demo_sequence
 from service.io.datasets import open_sequence
 from service.runner import build_odometry
 from tests.service.test_stream import BODY
 
-ROOT = Path(__file__).resolve().parents[2]
-NGINX = shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if Path(p).is_file()), None)
+NGINX = nginx_binary()
 FRAMES, KILL_AFTER = 32, 25
 
 pytestmark = [
@@ -39,58 +33,10 @@ pytestmark = [
 ]
 
 
-def gateway_config(upstream_ports: list[int], port: int, workdir: Path) -> Path:
-    """``docker/nginx.conf`` with loopback upstreams and listen address; logs and temp files in ``workdir``."""
-    text = (ROOT / "docker" / "nginx.conf").read_text()
-    servers = "".join(f"\n    server 127.0.0.1:{p} max_fails=1 fail_timeout=10s;" for p in upstream_ports)
-    text, n = re.subn(r"(upstream dfvo \{)(?:\n\s*server [^\n]+;)+", lambda m: m.group(1) + servers, text)
-    assert n == 1, "docker/nginx.conf has no upstream block to point at the replicas"
-    text, n = re.subn(r"listen 8080;", f"listen 127.0.0.1:{port};", text)
-    assert n == 1
-    text = text.replace("access_log /dev/stdout;", f"access_log {workdir}/access.log;")
-    text = f"pid {workdir}/nginx.pid;\nerror_log {workdir}/error.log warn;\nuser root;\n" + text
-    conf = workdir / "nginx.conf"
-    conf.write_text(text)
-    return conf
-
-
 @pytest.fixture(scope="module")
 def topology(tmp_path_factory: pytest.TempPathFactory, redis_binary: str) -> Iterator[tuple[str, list]]:
-    workdir = tmp_path_factory.mktemp("gateway")
-    redis = LocalRedis(redis_binary, workdir)
-    redis.start()
-    replicas, ports = [], [free_port(), free_port()]
-    gateway: subprocess.Popen[bytes] | None = None
-    try:
-        for k, p in enumerate(ports):
-            replicas.append(start_service(p, redis.url, {"DFVO_REPLICA_ID": f"replica-{k + 1}", "DFVO_WORKERS": "0"}))
-        port = free_port()
-        conf = gateway_config(ports, port, workdir)
-        assert NGINX is not None
-        gateway = subprocess.Popen([NGINX, "-p", str(workdir), "-c", str(conf), "-g", "daemon off;"],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline or gateway.poll() is not None:
-                log = (workdir / "error.log").read_text() if (workdir / "error.log").exists() else ""
-                raise RuntimeError(f"nginx did not come up: {log[-2000:]}")
-            time.sleep(0.1)
+    with gateway_topology(redis_binary, tmp_path_factory.mktemp("gateway")) as (url, _, replicas):
         yield url, replicas
-    finally:
-        if gateway is not None:
-            gateway.terminate()
-            gateway.wait(10)
-        for proc in replicas:
-            if proc.poll() is None:
-                proc.terminate()
-                proc.wait(10)
-        redis.stop()
 
 
 @pytest.fixture(scope="module")

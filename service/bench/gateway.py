@@ -10,27 +10,36 @@ the difference of the two paths' overheads.
 
 from __future__ import annotations
 
+import itertools
+import os
 import re
 import shutil
 import statistics
 import subprocess
 import tempfile
+import threading
 import time
+from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
+from dfvo_core import DfvoConfig, OdometryState
+from models.recipe import DepthKind, FlowKind, SourceRecipe
 from service.api.protocol import StreamMessage
 from service.api.schemas import CameraIn
 from service.bench.local_redis import LocalRedis, free_port
 from service.bench.service import start_service
 from service.client import DfvoClient
 from service.io.datasets import open_sequence
+from service.runner import build_odometry
 
-__all__ = ["bench_gateway", "gateway_config", "nginx_binary", "topology"]
+__all__ = ["bench_gateway", "bench_gateway_load", "gateway_config", "nginx_binary", "topology"]
 
 NGINX_CONF = Path(__file__).resolve().parents[2] / "docker" / "nginx.conf"
 
@@ -144,3 +153,98 @@ def bench_gateway(source: str, frames: int | None = None) -> dict[str, Any]:
 
 def _read(path: Path | None) -> bytes | None:
     return None if path is None else path.read_bytes()
+
+
+def bench_gateway_load(source: str, sessions: int = 64, frames: int = 10) -> dict[str, Any]:
+    """``sessions`` clients streaming at once through the gateway, each the first ``frames`` frames, one at a
+    time, waiting as long as a 429 or 503 answer's ``Retry-After`` says: the answers by status, whether
+    every refusal carried Retry-After, each session's frames per second (its first answer to its last),
+    the topology's resident memory at its peak, and whether every trajectory equals the in-process one."""
+    binary = shutil.which("redis-server")
+    if binary is None:
+        raise RuntimeError("needs redis-server (the replicas share one)")
+    seq = open_sequence(source)
+    stereo = bool(seq.has_right and seq.baseline_m)
+    recipe = SourceRecipe(DepthKind.STEREO if stereo else DepthKind.NONE, FlowKind.DIS,
+                          stereo_baseline_m=seq.baseline_m if stereo else None)  # fmt: skip
+    vo = build_odometry(seq, recipe, DfvoConfig())
+    state, expected = OdometryState(), []
+    for frame in itertools.islice(seq.frames(right=stereo), frames):
+        state, r = vo.process(state, frame)
+        expected.append(r.T_w_cur[:3, 3])
+    body: dict[str, Any] = {"camera": CameraIn.of(seq.camera).model_dump(), "depth": "stereo" if stereo else "none",
+                            "flow": "dis"}  # fmt: skip
+    if stereo:
+        body["stereo_baseline_m"] = seq.baseline_m
+    parts = [{"image": ("l.png", _read(s.image) or b"", "image/png"),
+              **({"right": ("r.png", _read(s.right_image) or b"", "image/png")} if stereo else {})}
+             for s in seq.specs[:frames]]  # fmt: skip
+    statuses: Counter[int] = Counter()
+    refusals_without_retry_after = 0
+    guard = threading.Lock()
+
+    def call(c: httpx.Client, method: str, path: str, **kw: Any) -> httpx.Response:
+        nonlocal refusals_without_retry_after
+        while True:
+            r = c.request(method, path, **kw)
+            with guard:
+                statuses[r.status_code] += 1
+            if r.status_code not in (429, 503):
+                return r
+            retry = r.headers.get("retry-after")
+            if retry is None:
+                with guard:
+                    refusals_without_retry_after += 1
+            time.sleep(min(float(retry or 1), 5.0))
+
+    def session(url: str) -> tuple[list[list[float]], float]:
+        with httpx.Client(base_url=url, timeout=300) as c:
+            sid = call(c, "POST", "/sessions", json=body).json()["id"]
+            xyz, stamps = [], []
+            for k, files in enumerate(parts):
+                r = call(c, "POST", f"/sessions/{sid}/frames", params={"frame_index": k}, files=files)
+                r.raise_for_status()
+                xyz.append(r.json()["pose"]["translation"])
+                stamps.append(time.perf_counter())
+            return xyz, (len(stamps) - 1) / max(stamps[-1] - stamps[0], 1e-9)
+
+    with tempfile.TemporaryDirectory() as folder, topology(binary, Path(folder)) as (gw, _, _procs):
+        peak = [0.0]
+        done = threading.Event()
+
+        def watch_memory() -> None:
+            while not done.wait(0.5):
+                # this process's children: the replicas, nginx (master and worker), Redis
+                peak[0] = max(peak[0], _tree_rss_mb(os.getpid(), own=False))
+
+        watcher = threading.Thread(target=watch_memory, daemon=True)
+        watcher.start()
+        start = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=sessions) as pool:
+            results = list(pool.map(session, [gw] * sessions))
+        wall_s = time.perf_counter() - start
+        done.set()
+        watcher.join()
+    fps = [f for _, f in results]
+    diff = max(float(np.abs(np.array(xyz) - np.array(expected)).max()) for xyz, _ in results)
+    return {
+        "source": source, "sessions": sessions, "frames_per_session": frames, "replicas": 2,
+        "answers_by_status": dict(sorted(statuses.items())),
+        "refusals_without_retry_after": refusals_without_retry_after,
+        "wall_s": wall_s, "frames_per_s_total": sessions * frames / wall_s,
+        "session_fps_min": min(fps), "session_fps_max": max(fps), "slowest_over_fastest": min(fps) / max(fps),
+        "rss_peak_mb_replicas_gateway_redis": peak[0], "max_position_diff_vs_in_process_m": diff,
+    }
+
+
+def _tree_rss_mb(pid: int, own: bool = True) -> float:
+    """Resident memory of a process (``own=False``: 0 for itself) and all its descendants, from /proc."""
+    total = 0.0
+    if own:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines() if Path(f"/proc/{pid}").exists() else []:
+            if line.startswith("VmRSS:"):
+                total += int(line.split()[1]) / 1024
+    for task in Path(f"/proc/{pid}/task").glob("*") if Path(f"/proc/{pid}").exists() else []:
+        children = (task / "children").read_text().split() if (task / "children").exists() else []
+        total += sum(_tree_rss_mb(int(c)) for c in children)
+    return total

@@ -55,8 +55,15 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_gateway(args: argparse.Namespace) -> int:
-    from service.bench.gateway import bench_gateway
+    from service.bench.gateway import bench_gateway, bench_gateway_load
 
+    if args.sessions:
+        r = bench_gateway_load(args.source, args.sessions, args.frames or 10)
+        if not args.json:
+            print(json.dumps(r, indent=2))
+            return 0
+        print(json.dumps(r | {"machine": machine()}))
+        return 0
     r = bench_gateway(args.source, args.frames)
     if args.json:
         print(json.dumps(r | {"machine": machine()}))
@@ -267,7 +274,8 @@ def add_commands(sub: Any) -> None:
 
     bg = bsub.add_parser("gateway", help="what nginx in front of two replicas adds to a frame (needs nginx, redis)")
     bg.add_argument("source", help="a sequence folder (stereo when it has right images)")
-    bg.add_argument("--frames", type=int, help="only the first N frames")
+    bg.add_argument("--frames", type=int, help="only the first N frames (with --sessions: 10)")
+    bg.add_argument("--sessions", type=int, help="N sessions streaming at once through the gateway (the load mode)")
     bg.add_argument("--json", action="store_true", help="print the report as JSON")
     bg.set_defaults(func=_on_this_machine(cmd_bench_gateway))
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import signal
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -101,3 +102,13 @@ def test_a_replica_killed_mid_stream_leaves_the_stream_to_the_other(
         assert np.abs(_positions(answers) - expected).max() <= 1e-6
         final = np.array([r["pose"]["translation"] for r in c.http.get(f"/sessions/{sid}/trajectory").json()])
         assert np.abs(final - expected).max() <= 1e-6
+
+
+def test_the_load_mode_counts_every_answer_and_compares_every_trajectory(tmp_path: Path) -> None:
+    from service.bench.gateway import bench_gateway_load
+
+    root = render_demo_sequence(tmp_path / "seq", frames=4)
+    r = bench_gateway_load(str(root), sessions=3, frames=4)
+    assert r["answers_by_status"] == {200: 12, 201: 3} and r["refusals_without_retry_after"] == 0
+    assert r["max_position_diff_vs_in_process_m"] <= 1e-6
+    assert 0 < r["slowest_over_fastest"] <= 1 and r["rss_peak_mb_replicas_gateway_redis"] > 50

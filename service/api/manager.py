@@ -96,11 +96,11 @@ class SessionManager:
         ``cursor`` by any replica, the cursor after them, and the newest frame index (None: no frames,
         e.g. just reset). 404 once the session is gone."""
         self.sessions.read(session_id, owner)
-        records, after = self.sessions.records_after(session_id, cursor)
-        if records:
-            return Watch(records, after, records[-1].frame_index)
+        page = self.sessions.records_after(session_id, cursor)
+        if page.records:
+            return Watch(page.records, page.cursor, page.records[-1].frame_index, page.restarted)
         last = self.sessions.last(session_id)
-        return Watch(records, after, None if last is None else last.frame_index)
+        return Watch(page.records, page.cursor, None if last is None else last.frame_index, page.restarted)
 
     def set_ground_truth(self, session_id: str, text: str, owner: str | None = None) -> int:
         """Keep the session's ground truth (a KITTI or TUM trajectory) for its viewer; the number of poses."""
@@ -249,6 +249,7 @@ class Watch:
     records: list[PoseRecord]  # oldest first
     cursor: str | None  # where the next look starts
     newest_index: int | None  # the session's newest frame (None: it has none)
+    restarted: bool = False  # reset since the cursor: ``records`` start from its first frame
 
 
 @contextmanager

@@ -19,6 +19,7 @@ from service.api.pipeline import SessionOptions
 from service.api.schemas import SessionCreate
 from service.api.settings import Settings
 from service.api.store import PoseRecord, SessionStore
+from service.api.store.base import RecordPage
 
 __all__ = ["SessionRegistry"]
 
@@ -82,7 +83,7 @@ class SessionRegistry:
         """The session's records in frame order, read whole (a store failure is 503, not a broken stream)."""
         return store_call(lambda: list(self.store.trajectory(session_id)))
 
-    def records_after(self, session_id: str, cursor: str | None) -> tuple[list[PoseRecord], str | None]:
+    def records_after(self, session_id: str, cursor: str | None) -> RecordPage:
         return store_call(lambda: self.store.records_after(session_id, cursor))
 
     def set_ground_truth(self, session_id: str, data: bytes) -> None:

@@ -143,3 +143,25 @@ def test_ground_truth_is_kept_for_the_viewer_and_sent_first(store: SessionStore)
         assert np.allclose([row[11] for row in truth["T_w_c_3x4"]], [0.9 * k for k in range(5)])
         assert c.delete(f"/sessions/{sid}").status_code == 204
         assert store.ground_truth(sid) is None  # gone with the session
+
+
+def test_a_reset_between_two_looks_is_seen_even_when_the_next_frame_index_is_higher(
+    store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]  # noqa: F811
+) -> None:
+    """The reset and the next frame both land between two of the watcher's looks, and the frame index goes up
+    (a client that keeps counting): only the store's reset generation can tell the watcher to start again."""
+    import time
+
+    with local_service(store=store) as (url, _), httpx.Client(base_url=url, timeout=30) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        post(c, sid, 0, stereo_frames[0][0])
+        with c.stream("GET", f"/sessions/{sid}/events", params={"poll_s": 3.0}) as r:
+            stream = events(r.iter_lines())
+            assert [next(stream)[0] for _ in range(2)] == ["session", "pose"]
+            time.sleep(0.5)  # the watcher has looked once and sleeps for 3 s
+            assert c.post(f"/sessions/{sid}/reset").status_code == 200
+            post(c, sid, 7, stereo_frames[1][0])  # a new first frame, with a higher index
+            kind, _ = next(stream)
+            assert kind == "reset"
+            kind, pose = next(stream)
+            assert kind == "pose" and pose["frame_index"] == 7 and pose["method"] == "initial"

@@ -82,7 +82,10 @@ async def _events(
             await anyio.sleep(float(exc.retry_after_s or 1))
             continue
         chunks = []
-        if not look.records and last_index is not None and look.newest_index is None:
+        if look.restarted and last_index is not None:
+            chunks.append(_event("reset", {"session_id": session_id}))  # the store says so
+            last_index = None
+        elif not look.records and last_index is not None and look.newest_index is None:
             chunks.append(_event("reset", {"session_id": session_id}))  # reset, no frame since
             last_index = None
         for record in look.records:

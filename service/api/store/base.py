@@ -183,7 +183,11 @@ class FrameTxn(Protocol):
         ...
 
 
-RecordPage = tuple[list[PoseRecord], str | None]  # records, oldest first, and the cursor after them
+@dataclass(frozen=True)
+class RecordPage:
+    records: list[PoseRecord]  # oldest first
+    cursor: str | None  # where the next page starts (opaque)
+    restarted: bool = False  # the session was reset since the cursor: the records start from its first frame
 
 
 class PendingCommit(Protocol):
@@ -211,7 +215,7 @@ class SessionStore(Protocol):
     def records_after(self, session_id: str, cursor: str | None, limit: int = 500) -> RecordPage:
         """At most ``limit`` records committed after ``cursor`` (None: from the first), oldest first, and the
         cursor after them (an opaque string; the same one when nothing is new). After a reset the records
-        start again from the session's first frame (a watcher sees the frame index go back)."""
+        start again from the session's first frame, and the page says so (``restarted``)."""
         ...
 
     def set_ground_truth(self, session_id: str, data: bytes, ttl_s: int) -> None:

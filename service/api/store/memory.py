@@ -71,12 +71,13 @@ class MemoryStore:
         with self._guard:
             poses = list(self._poses.get(session_id, []))
             generation = self._generation.get(session_id, 0)
-        start = 0
+        start, restarted = 0, False
         if cursor is not None:
             gen, _, n = cursor.partition(":")
-            start = int(n) if int(gen) == generation else 0
+            restarted = int(gen) != generation
+            start = 0 if restarted else int(n)
         page = poses[start : start + limit]
-        return page, f"{generation}:{start + len(page)}" if page or cursor is None else cursor
+        return RecordPage(page, f"{generation}:{start + len(page)}", restarted)
 
     def set_ground_truth(self, session_id: str, data: bytes, ttl_s: int) -> None:
         with self._guard:

@@ -46,7 +46,8 @@ def _k(session_id: str, what: str) -> str:
 # tracked, or in the same MULTI as this script), which the script moves into place (RENAME: no copy)
 # only while the lock holds the token: a blob passed to a script as an argument is copied twice
 # (~1.5 ms more per frame). A staged bulk gets the checkpoint's rest appended (a few hundred bytes).
-# KEYS: lock, traj, state, meta, staged state, ground truth; ARGV: token, record, ttl (s), rest ('' = none).
+# KEYS: lock, traj, state, meta, staged state, ground truth, reset generation;
+# ARGV: token, record, ttl (s), rest ('' = none).
 # 1 = committed, 0 = lock lost, -1 = the staged bulk is gone
 _COMMIT = """
 if redis.call('get', KEYS[1]) ~= ARGV[1] then
@@ -59,7 +60,7 @@ if ARGV[4] ~= '' then
 end
 redis.call('rename', KEYS[5], KEYS[3])
 redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
-for _, i in ipairs({2, 3, 4, 6}) do redis.call('expire', KEYS[i], ARGV[3]) end
+for _, i in ipairs({2, 3, 4, 6, 7}) do redis.call('expire', KEYS[i], ARGV[3]) end
 redis.call('del', KEYS[1])
 return 1
 """
@@ -214,11 +215,18 @@ class RedisStore:
     def records_after(self, session_id: str, cursor: str | None, limit: int = 500) -> RecordPage:
         """The cursor is the last stream entry's id: a reset deletes the stream, and the entries added after
         it have later ids, so a cursor of before the reset reads them from the new first frame."""
-        start = "-" if cursor is None else "(" + cursor
-        chunk = self._call(self.r.xrange, _k(session_id, "traj"), min=start, count=limit)
-        if not chunk:
-            return [], cursor
-        return [PoseRecord.from_compact(session_id, f[b"r"]) for _, f in chunk], chunk[-1][0].decode()
+        gen_seen, _, last_id = (cursor or "").partition("/")
+        pipe = self.r.pipeline(transaction=False)
+        pipe.get(_k(session_id, "gen"))
+        pipe.xrange(_k(session_id, "traj"), min="(" + last_id if last_id else "-", count=limit)
+        raw_gen, chunk = self._call(pipe.execute)
+        gen = (raw_gen or b"0").decode()
+        restarted = cursor is not None and gen != gen_seen
+        if restarted and last_id:  # reset since the cursor: from the new first frame
+            chunk = self._call(self.r.xrange, _k(session_id, "traj"), min="-", count=limit)
+        records = [PoseRecord.from_compact(session_id, f[b"r"]) for _, f in chunk]
+        after = chunk[-1][0].decode() if chunk else ("" if restarted else last_id)
+        return RecordPage(records, f"{gen}/{after}", restarted)
 
     def set_ground_truth(self, session_id: str, data: bytes, ttl_s: int) -> None:
         self._call(self.r.set, _k(session_id, "gt"), data, ex=ttl_s)  # each commit renews it with the session
@@ -228,11 +236,19 @@ class RedisStore:
         return None if raw is None else bytes(raw)
 
     def reset(self, session_id: str) -> None:
-        self._call(self.r.delete, _k(session_id, "state"), _k(session_id, "traj"))
+        """Drop the trajectory and the checkpoint; the generation counter tells watchers (its TTL: the
+        meta key's, renewed by each commit)."""
+        pipe = self.r.pipeline(transaction=True)
+        pipe.delete(_k(session_id, "state"), _k(session_id, "traj"))
+        pipe.incr(_k(session_id, "gen"))
+        pipe.pttl(_k(session_id, "meta"))
+        *_, ttl_ms = self._call(pipe.execute)
+        if ttl_ms and ttl_ms > 0:
+            self._call(self.r.pexpire, _k(session_id, "gen"), ttl_ms)
 
     def delete(self, session_id: str) -> bool:
         pipe = self.r.pipeline(transaction=True)
-        pipe.delete(*(_k(session_id, what) for what in ("meta", "state", "traj", "gt")))
+        pipe.delete(*(_k(session_id, what) for what in ("meta", "state", "traj", "gt", "gen")))
         pipe.srem(_INDEX, session_id)
         removed, _ = self._call(pipe.execute)
         return bool(removed)
@@ -260,7 +276,7 @@ class _RedisFrame:
         self.staged_key = _staged(session_id, token)
         # the commit script's keys
         self.keys = [_k(session_id, what) for what in ("lock", "traj", "state", "meta")]
-        self.keys += [self.staged_key, _k(session_id, "gt")]
+        self.keys += [self.staged_key, _k(session_id, "gt"), _k(session_id, "gen")]
         self.expiry_ms = expiry_ms
         self.committed = False
 

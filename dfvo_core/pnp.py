@@ -56,7 +56,18 @@ def _reprojection_px(X_ref: F64, T_cur_ref: F64, pts: F64, K: F64) -> F64:
 
 
 def _rt(rvec: NDArray[np.floating] | cv2.typing.MatLike, tvec: NDArray[np.floating] | cv2.typing.MatLike) -> F64:
+    """``T_cur_ref`` of OpenCV's rotation and translation vectors."""
     return se3_from_rt(np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64), np.ravel(tvec))
+
+
+def _vectors(T_cur_ref: F64) -> tuple[F64, F64]:
+    """OpenCV's (rvec, tvec) of ``T_cur_ref``: the inverse of :func:`_rt`."""
+    return np.asarray(cv2.Rodrigues(T_cur_ref[:3, :3])[0], dtype=np.float64), T_cur_ref[:3, 3].reshape(3, 1).copy()
+
+
+def _refine_lm(X_ref: F64, pts: F64, K: F64, rvec: F64, tvec: F64) -> tuple[F64, F64]:
+    r, t = cv2.solvePnPRefineLM(X_ref, pts, K, None, rvec, tvec)
+    return np.asarray(r, dtype=np.float64), np.asarray(t, dtype=np.float64)
 
 
 def _ransac(X_ref: F64, pts: F64, K: F64, config: PnPConfig) -> tuple[bool, F64, F64, NDArray[np.intp] | None]:
@@ -102,19 +113,15 @@ def pose_from_pnp(
         if subset.size < n:
             inl_orig = np.flatnonzero(_reprojection_px(X_ref, _rt(rvec, tvec), pts, K) < config.reprojection_px)
         if best is None or inl_orig.size > best[2].size:
-            best = (np.asarray(rvec, dtype=np.float64), np.asarray(tvec, dtype=np.float64), inl_orig)
+            best = (rvec, tvec, inl_orig)
     if best is None:
         return PnPResult(None, 0, n, "PnP RANSAC found no pose")
     rvec, tvec, inl = best
     if inl.size < max(config.min_points, config.min_inlier_ratio * n):
         return PnPResult(None, int(inl.size), n, f"PnP supported by only {inl.size} of {n} points")
     if config.refine if refine is None else refine:
-        rvec, tvec = (
-            np.asarray(v, dtype=np.float64) for v in cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
-        )
-    R_cur_ref = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
-    T_cur_ref = se3_from_rt(R_cur_ref, tvec.ravel())
-    return PnPResult(se3_inverse(T_cur_ref), int(inl.size), n)
+        rvec, tvec = _refine_lm(X_ref[inl], pts[inl], K, rvec, tvec)
+    return PnPResult(se3_inverse(_rt(rvec, tvec)), int(inl.size), n)
 
 
 def refine_pnp(
@@ -123,13 +130,10 @@ def refine_pnp(
     """Levenberg–Marquardt refinement of a PnP pose on the points it reprojects within the threshold."""
     X_ref, pts = _points(corr, depth_ref_hw, K)
     T_cur_ref = se3_inverse(T_ref_cur)
-    rvec = cv2.Rodrigues(T_cur_ref[:3, :3])[0]
-    tvec = T_cur_ref[:3, 3].reshape(3, 1).copy()
     inl = _reprojection_px(X_ref, T_cur_ref, pts, K) < config.reprojection_px
     if inl.sum() < max(config.min_points, 4):
         return T_ref_cur
-    r, t = cv2.solvePnPRefineLM(X_ref[inl], pts[inl], K, None, rvec, tvec)
-    return se3_inverse(se3_from_rt(np.asarray(cv2.Rodrigues(r)[0], dtype=np.float64), np.ravel(t)))
+    return se3_inverse(_rt(*_refine_lm(X_ref[inl], pts[inl], K, *_vectors(T_cur_ref))))
 
 
 def pose_from_pnp_guided(
@@ -149,15 +153,10 @@ def pose_from_pnp_guided(
     if config.guided_min_inlier_ratio is None or n < max(config.min_points, 4):
         return None
     T_cur_ref = se3_inverse(T_guess_ref_cur)
-    rvec = np.asarray(cv2.Rodrigues(T_cur_ref[:3, :3])[0], dtype=np.float64)
-    tvec = T_cur_ref[:3, 3].reshape(3, 1).copy()
     inl = np.flatnonzero(_reprojection_px(X_ref, T_cur_ref, pts, K) < config.reprojection_px)
     if inl.size < max(config.min_points, config.guided_min_inlier_ratio * n):
         return None
     pick = inl[spread_indices(inl.size, refine_points)]
-    rvec, tvec = (
-        np.asarray(v, dtype=np.float64) for v in cv2.solvePnPRefineLM(X_ref[pick], pts[pick], K, None, rvec, tvec)
-    )
-    inl = np.flatnonzero(_reprojection_px(X_ref, _rt(rvec, tvec), pts, K) < config.reprojection_px)
-    R_cur_ref = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
-    return PnPResult(se3_inverse(se3_from_rt(R_cur_ref, tvec.ravel())), int(inl.size), n)
+    T_cur_ref = _rt(*_refine_lm(X_ref[pick], pts[pick], K, *_vectors(T_cur_ref)))
+    inl = np.flatnonzero(_reprojection_px(X_ref, T_cur_ref, pts, K) < config.reprojection_px)
+    return PnPResult(se3_inverse(T_cur_ref), int(inl.size), n)

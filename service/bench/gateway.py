@@ -28,6 +28,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+from numpy.typing import NDArray
 
 from dfvo_core import DfvoConfig, OdometryState
 from models.recipe import DepthKind, FlowKind, SourceRecipe
@@ -36,10 +37,10 @@ from service.api.schemas import CameraIn
 from service.bench.local_redis import LocalRedis, free_port
 from service.bench.service import start_service
 from service.client import DfvoClient
-from service.io.datasets import open_sequence
+from service.io.datasets import Sequence, open_sequence
 from service.runner import build_odometry
 
-__all__ = ["bench_gateway", "bench_gateway_load", "gateway_config", "nginx_binary", "topology"]
+__all__ = ["bench_gateway", "bench_gateway_load", "gateway_config", "in_process_positions", "nginx_binary", "topology"]
 
 NGINX_CONF = Path(__file__).resolve().parents[2] / "docker" / "nginx.conf"
 
@@ -165,13 +166,7 @@ def bench_gateway_load(source: str, sessions: int = 64, frames: int = 10) -> dic
         raise RuntimeError("needs redis-server (the replicas share one)")
     seq = open_sequence(source)
     stereo = bool(seq.has_right and seq.baseline_m)
-    recipe = SourceRecipe(DepthKind.STEREO if stereo else DepthKind.NONE, FlowKind.DIS,
-                          stereo_baseline_m=seq.baseline_m if stereo else None)  # fmt: skip
-    vo = build_odometry(seq, recipe, DfvoConfig())
-    state, expected = OdometryState(), []
-    for frame in itertools.islice(seq.frames(right=stereo), frames):
-        state, r = vo.process(state, frame)
-        expected.append(r.T_w_cur[:3, 3])
+    expected = in_process_positions(seq, frames)
     body: dict[str, Any] = {"camera": CameraIn.of(seq.camera).model_dump(), "depth": "stereo" if stereo else "none",
                             "flow": "dis"}  # fmt: skip
     if stereo:
@@ -235,6 +230,20 @@ def bench_gateway_load(source: str, sessions: int = 64, frames: int = 10) -> dic
         "session_fps_min": min(fps), "session_fps_max": max(fps), "slowest_over_fastest": min(fps) / max(fps),
         "rss_peak_mb_replicas_gateway_redis": peak[0], "max_position_diff_vs_in_process_m": diff,
     }
+
+
+def in_process_positions(seq: Sequence, frames: int | None = None) -> NDArray[np.float64]:
+    """(N,3) camera positions of the first ``frames`` frames tracked in this process as the service tracks
+    them (stereo depth where the sequence has it, else none; DIS flow): what ``dfvo run`` gives."""
+    stereo = bool(seq.has_right and seq.baseline_m)
+    recipe = SourceRecipe(DepthKind.STEREO if stereo else DepthKind.NONE, FlowKind.DIS,
+                          stereo_baseline_m=seq.baseline_m if stereo else None)  # fmt: skip
+    vo = build_odometry(seq, recipe, DfvoConfig())
+    state, xyz = OdometryState(), []
+    for frame in itertools.islice(seq.frames(right=stereo), frames):
+        state, r = vo.process(state, frame)
+        xyz.append(r.T_w_cur[:3, 3])
+    return np.array(xyz)
 
 
 def _tree_rss_mb(pid: int, own: bool = True) -> float:

@@ -14,15 +14,12 @@ import httpx
 import numpy as np
 import pytest
 
-from dfvo_core import DfvoConfig, OdometryState
-from models.recipe import DepthKind, FlowKind, SourceRecipe
 from service.api.protocol import StreamMessage
-from service.bench.gateway import nginx_binary
+from service.bench.gateway import in_process_positions, nginx_binary
 from service.bench.gateway import topology as gateway_topology
 from service.client import DfvoClient
-from service.demo import DEMO_BASELINE_M, render_demo_sequence
+from service.demo import render_demo_sequence
 from service.io.datasets import open_sequence
-from service.runner import build_odometry
 from tests.service.test_stream import BODY
 
 NGINX = nginx_binary()
@@ -43,17 +40,10 @@ def topology(tmp_path_factory: pytest.TempPathFactory, redis_binary: str) -> Ite
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[StreamMessage], np.ndarray]:
     """The demo drive's frames as a client sends them, and the in-process positions (``dfvo run``'s)."""
-    root = render_demo_sequence(tmp_path_factory.mktemp("drive") / "seq", frames=FRAMES)
-    seq = open_sequence(root)
-    vo = build_odometry(seq, SourceRecipe(DepthKind.STEREO, FlowKind.DIS, stereo_baseline_m=DEMO_BASELINE_M),
-                        DfvoConfig())  # fmt: skip
-    state, xyz = OdometryState(), []
-    for frame in seq.frames(right=True):
-        state, r = vo.process(state, frame)
-        xyz.append(r.T_w_cur[:3, 3])
+    seq = open_sequence(render_demo_sequence(tmp_path_factory.mktemp("drive") / "seq", frames=FRAMES))
     messages = [StreamMessage(s.index, s.timestamp, s.image.read_bytes(), s.right_image.read_bytes())  # type: ignore[union-attr]
                 for s in seq.specs]  # fmt: skip
-    return messages, np.array(xyz)
+    return messages, in_process_positions(seq)
 
 
 def _positions(answers: list[dict]) -> np.ndarray:

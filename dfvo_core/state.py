@@ -40,6 +40,11 @@ class TrackerState:
     mono_depth_ref_hw: NDArray[np.float32] | None = None  # triangulated depth, trajectory units (no sensor)
 
     @property
+    def reference_depth_hw(self) -> NDArray[np.float32] | None:
+        """The depth PnP lifts the reference frame's points with: metric, else monocular triangulated."""
+        return self.depth_ref_hw if self.depth_ref_hw is not None else self.mono_depth_ref_hw
+
+    @property
     def started(self) -> bool:
         return self.frame_index >= 0
 

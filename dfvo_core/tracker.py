@@ -146,7 +146,7 @@ class Tracker:
                     candidate = scaled or self._with_previous_scale(ess, state, reason)
                     if candidate is not None:
                         return self._choose(candidate, ess, state, corr, depth, rng, clock, counts)
-        depth_ref = _reference_depth(state)
+        depth_ref = state.reference_depth_hw
         if mode is not TrackingMode.ESSENTIAL and depth_ref is not None:
             with clock.stage("pnp"):
                 pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng)
@@ -199,7 +199,7 @@ class Tracker:
         counts: dict[str, int | float | None],
     ) -> _Motion:
         """E+scale against PnP on the same correspondences and depth (:mod:`dfvo_core.evidence`)."""
-        depth_ref = _reference_depth(state)
+        depth_ref = state.reference_depth_hw
         assert depth_ref is not None
         source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
         t = self.config.tracking
@@ -381,11 +381,6 @@ class Tracker:
             np.isfinite(obs.translation_norm_m) and obs.translation_norm_m >= 0
         ):
             raise InvalidInputError("translation_norm_m must be a finite non-negative number")
-
-
-def _reference_depth(state: TrackerState) -> NDArray[np.float32] | None:
-    """The depth PnP lifts the reference frame's points with: metric, else monocular triangulated."""
-    return state.depth_ref_hw if state.depth_ref_hw is not None else state.mono_depth_ref_hw
 
 
 def _explain(motion: _Motion, counts: dict[str, int | float | None]) -> str:

@@ -105,7 +105,7 @@ class Tracker:
             else:
                 # Essential matrix with GRIC → scale from depth → PnP fallback → pure rotation
                 motion = self._with_hint(self._track(state, obs, corr, depth, clock, counts), obs, state)
-        return self._finish(state, obs, depth, motion, counts, clock)
+        return self._finish(state, obs, depth, motion, counts, clock, corr)
 
     def _track(
         self,
@@ -305,6 +305,7 @@ class Tracker:
         motion: _Motion,
         counts: dict[str, int | float | None],
         clock: StageClock,
+        corr: Correspondences | None = None,
     ) -> tuple[TrackerState, FrameResult]:
         # Update the pose: T_w_cur = T_w_ref · T_ref_cur
         T_w_cur = state.T_w_ref @ motion.T_ref_cur
@@ -336,6 +337,7 @@ class Tracker:
             scale_source=motion.scale_source,
             reason=reason,
             timings_ms=dict(clock.ms),
+            correspondences=corr,
             **{k: v for k, v in counts.items() if v is not None},  # type: ignore[arg-type]
         )
         return new_state, result

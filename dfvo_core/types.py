@@ -124,6 +124,8 @@ class FrameResult:
     evidence_cost: float | None = None  # the chosen motion's cost when the models competed (dfvo_core.evidence)
     reason: str | None = None  # why this model was chosen, or why a fallback was taken
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # the selected ref↔cur correspondences in the working image's pixels (None on a first frame)
+    correspondences: Correspondences | None = field(default=None, repr=False, compare=False)
 
     def diagnostics(self) -> dict[str, int | float | str | None]:
         """Counts, scores and the fallback reason, by name (what a per-frame log or response carries)."""

@@ -18,7 +18,7 @@ from service.api.errors import ServiceError
 from service.api.manager import SessionManager
 from service.api.routes import frames, health, models, sessions, stream, viewer
 from service.api.settings import Settings
-from service.api.store import MemoryStore, SessionStore
+from service.api.store import MemoryStore, SessionStore, StoreUnavailableError
 
 __all__ = ["create_app"]
 
@@ -26,11 +26,19 @@ log = logging.getLogger("dfvo.service")
 
 
 def open_store(settings: Settings) -> SessionStore:
-    if settings.redis_url:
+    if settings.redis_url or settings.redis_cluster_nodes:
         from service.api.store.redis_store import RedisStore
 
-        log.info("session store: Redis at %s", settings.redis_url)
-        return RedisStore(settings.redis_url)
+        store = RedisStore(settings.redis_url, cluster_nodes=settings.redis_cluster_nodes,
+                           wait_replicas=settings.redis_wait_replicas,
+                           wait_timeout_ms=settings.redis_wait_timeout_ms)  # fmt: skip
+        log.info("session store: Redis at %s (frames acknowledged once %d replicas have them)", store.url,
+                 settings.redis_wait_replicas)  # fmt: skip
+        try:
+            store.migrate()  # sessions of the layout before hash tags (a single server)
+        except StoreUnavailableError as exc:
+            log.warning("session store: not reachable at start-up (%s); requests answer 503 until it is", exc)
+        return store
     log.warning("session store: in-process memory (DFVO_REDIS_URL unset): single process, nothing survives a restart")
     return MemoryStore()
 

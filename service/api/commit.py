@@ -8,6 +8,7 @@ still this holder's. Its round trip runs while the answer is built, in the same 
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -20,10 +21,12 @@ from service.api.errors import SessionBusy, SessionNotFound, StoreUnavailable
 from service.api.schemas import FramePublic, result_to_public
 from service.api.store import PoseRecord, StoreUnavailableError
 from service.api.store.base import FrameTxn, LockLostError, SessionMissingError
+from service.api.view import encode_view
 
 __all__ = ["Committer", "held", "store_call"]
 
 T = TypeVar("T")
+log = logging.getLogger("dfvo.service")
 
 
 def store_call(fn: Callable[[], T]) -> T:
@@ -88,6 +91,18 @@ class Committer:
             except LockLostError as exc:
                 raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
         return public, record_s
+
+    def publish_view(self, put: Callable[[bytes], None], result: FrameResult, measured: Measurement) -> None:
+        """Store the frame's view for its watchers (``put``), in a writer thread, off the answer's path; best
+        effort: a view that cannot be encoded or stored is skipped (the next frame brings another)."""
+
+        def write() -> None:
+            try:
+                put(encode_view(result.frame_index, measured.prepared.image_work, result.correspondences))
+            except (StoreUnavailableError, ValueError) as exc:
+                log.debug("the view of frame %d was not stored: %s", result.frame_index, exc)
+
+        self._writes.submit(write)
 
     def close(self) -> None:
         self._writes.shutdown(wait=True)

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from dfvo_core import DfvoError
 from models.pool import InferenceError
 from models.registry import ModelSet
-from service.api.commit import Committer, held
+from service.api.commit import Committer, held, store_call
 from service.api.decode import Decoder, FrameUpload
 from service.api.errors import FrameOutOfOrder, InvalidFrame, InvalidParameters, ServiceError, SessionNotFound
 from service.api.limits import RateLimiter
@@ -35,6 +35,7 @@ from service.api.sessions import SessionRegistry
 from service.api.settings import Settings
 from service.api.store import PoseRecord, SessionStore, StoreUnavailableError
 from service.api.store.base import FrameTxn
+from service.api.view import VIEW_TTL_S, WATCH_TTL_S
 from service.io.trajectory import read_trajectory
 
 __all__ = ["SessionManager"]
@@ -101,6 +102,16 @@ class SessionManager:
             return Watch(page.records, page.cursor, page.records[-1].frame_index, page.restarted)
         last = self.sessions.last(session_id)
         return Watch(page.records, page.cursor, None if last is None else last.frame_index, page.restarted)
+
+    def mark_watched(self, session_id: str, owner: str | None = None) -> None:
+        """A viewer is open on the session: its next frames keep their view (for ``WATCH_TTL_S``)."""
+        self.sessions.read(session_id, owner)
+        store_call(lambda: self.store.mark_watched(session_id, WATCH_TTL_S))
+
+    def view(self, session_id: str, owner: str | None = None) -> bytes | None:
+        """The newest watched frame's view (``service.api.view``), if one is kept."""
+        self.sessions.read(session_id, owner)
+        return store_call(lambda: self.store.view(session_id))
 
     def set_ground_truth(self, session_id: str, text: str, owner: str | None = None) -> int:
         """Keep the session's ground truth (a KITTI or TUM trajectory) for its viewer; the number of poses."""
@@ -189,6 +200,7 @@ class SessionManager:
             self._touch(session_id)
             self.limits.admit(session_id)
             if txn.last is not None and upload.frame_index <= txn.last.frame_index:
+                store_call(txn.replicated)  # a frame whose first answer was refused for want of replicas
                 return self._replay(session_id, upload.frame_index, txn.last)
             vo = self.frames.pipeline(session_id, options)
             t = {"admitted": time.perf_counter()}
@@ -205,6 +217,8 @@ class SessionManager:
                     staged = staging.exception() is None  # waits: nothing staged outlives the lock
             t["tracked"] = time.perf_counter()
             public, record_s = self.committer.commit(txn, session_id, state, result, measured, staged)
+            if txn.watched:  # a viewer is open: the frame's image and correspondences for it
+                self.committer.publish_view(lambda b: self.store.set_view(session_id, b, VIEW_TTL_S), result, measured)
             self.frames.remember(session_id, state, result)
             return _timed(public, upload.received_at, t, record_s)
 

@@ -15,7 +15,18 @@ __all__ = ["Settings"]
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DFVO_", frozen=True)
 
-    redis_url: str | None = Field(None, description="redis://host:port/db; unset = in-process store (one process)")
+    redis_url: str | None = Field(
+        None, description="redis://host:port/db (a cluster node's URL with ?cluster=true: a Redis Cluster); unset and "
+        "no cluster nodes = in-process store (one process)",
+    )
+    redis_cluster_nodes: str | None = Field(
+        None, description="host:port,host:port,...: some nodes of a Redis Cluster (the rest are discovered)",
+    )
+    redis_wait_replicas: int = Field(
+        0, ge=0, le=16, description="a frame is acknowledged once this many replicas of its Redis primary have it "
+        "(WAIT after the commit); 1 on a cluster with a replica per primary: a failover loses no acknowledged frame",
+    )
+    redis_wait_timeout_ms: int = Field(1000, ge=1, description="how long a commit waits for its replicas (else 503)")
     session_ttl_s: int = Field(3600, ge=10, description="idle sessions expire after this")
     max_sessions: int = Field(64, ge=1)
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)

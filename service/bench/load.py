@@ -32,11 +32,12 @@ import numpy as np
 from models.registry import resolve_model_set
 from service.api.protocol import StreamMessage
 from service.api.schemas import CameraIn
+from service.api.store.redis_keys import key
 from service.bench.service import bench_store, start_service
 from service.client import DfvoClient
 from service.io.datasets import open_sequence
 
-__all__ = ["bench_load"]
+__all__ = ["bench_load", "marginal_stream_bytes"]
 
 
 def _descendants(pid: int) -> list[int]:
@@ -126,7 +127,7 @@ def _pool_throughput(model_dir: Path, set_name: str, seq_frames: list[Any], came
         pool.close()
 
 
-def _marginal_stream_bytes(rc: Any, key: str, n: int = 500) -> float:
+def marginal_stream_bytes(rc: Any, key: str, n: int = 500) -> float:
     """Redis bytes per trajectory entry without the stream's fixed cost and allocation rounding: a probe
     stream of ``n`` of the session's own records (repeated) against one of a single record."""
     entries = rc.xrange(key)
@@ -269,9 +270,9 @@ def _service_load_on(model_dir: Path, model_set: str, seq: Any, messages: list[S
 
             rc = redis.Redis.from_url(redis_url)
             out["redis_state_bytes_per_session"] = float(
-                np.mean([rc.memory_usage(f"dfvo:{sid}:state") or 0 for sid in ids])
+                np.mean([rc.memory_usage(key(sid, "state")) or 0 for sid in ids])
             )
-            per_frame = [_marginal_stream_bytes(rc, f"dfvo:{sid}:traj") for sid in ids]
+            per_frame = [marginal_stream_bytes(rc, key(sid, "traj")) for sid in ids]
             out["redis_bytes_per_frame"] = float(np.mean(per_frame))
     finally:
         proc.terminate()

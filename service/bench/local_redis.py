@@ -8,7 +8,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["LocalRedis", "free_port"]
+__all__ = ["LocalRedis", "LocalRedisCluster", "free_port"]
 
 
 class LocalRedis:
@@ -77,3 +77,115 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+class LocalRedisCluster:
+    """A private Redis Cluster on loopback: ``masters`` primaries with ``replicas_per_master`` replicas
+    each (``redis-server --cluster-enabled``, joined by ``redis-cli --cluster create``), append-only files
+    on, a node timeout of ``node_timeout_ms`` (how soon a dead primary's replica takes over) and full slot
+    coverage not required (the other primaries keep answering while one fails over)."""
+
+    def __init__(self, binary: str, directory: Path, masters: int = 3, replicas_per_master: int = 1,
+                 node_timeout_ms: int = 1000) -> None:  # fmt: skip
+        cli = Path(binary).with_name("redis-cli")
+        self.cli = str(cli) if cli.is_file() else "redis-cli"
+        # validity factor 0: a replica takes over however long ago it last heard from its primary (an idle
+        # primary pings it only every 10 s, which the default factor counts against a failover)
+        args = ("--cluster-enabled", "yes", "--cluster-config-file", "nodes.conf",
+                "--cluster-node-timeout", str(node_timeout_ms), "--cluster-require-full-coverage", "no",
+                "--cluster-replica-validity-factor", "0", "--appendonly", "yes",
+                "--appendfsync", "everysec")  # fmt: skip
+        self.nodes = [LocalRedis(binary, _mkdir(directory / f"node{k}"), args)
+                      for k in range(masters * (1 + replicas_per_master))]  # fmt: skip
+        self.masters, self.replicas_per_master = masters, replicas_per_master
+
+    @property
+    def startup_nodes(self) -> str:
+        """``host:port,host:port,...``: what ``DFVO_REDIS_CLUSTER_NODES`` takes."""
+        return ",".join(f"127.0.0.1:{n.port}" for n in self.nodes)
+
+    @property
+    def startup_nodes_alive(self) -> str:
+        return ",".join(f"127.0.0.1:{n.port}" for n in self.nodes if n.proc is not None)
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        for node in self.nodes:
+            node.port = _cluster_port()  # its bus listens 10000 above
+            node.start()
+        addresses = [f"127.0.0.1:{n.port}" for n in self.nodes]
+        subprocess.run(
+            [self.cli, "--cluster", "create", *addresses, "--cluster-replicas", str(self.replicas_per_master),
+             "--cluster-yes"],
+            check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=60,
+        )  # fmt: skip
+        self.wait_ok(timeout_s)
+
+    def wait_ok(self, timeout_s: float = 30.0) -> None:
+        """Until every live node says ``cluster_state:ok`` and sees ``masters`` primaries serving slots."""
+        import redis
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            states = []
+            for node in self.nodes:
+                if node.proc is None:
+                    continue
+                client = redis.Redis(host="127.0.0.1", port=node.port, socket_timeout=1.0)
+                try:
+                    info = client.cluster("info")
+                    ok = info.get("cluster_state") == "ok"
+                    states.append(ok and int(info.get("cluster_size", 0)) == self.masters)
+                except redis.exceptions.RedisError:
+                    states.append(False)
+                finally:
+                    client.close()
+            if states and all(states):
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the private Redis Cluster did not become ok within {timeout_s} s")
+            time.sleep(0.1)
+
+    def node_serving(self, key: str) -> LocalRedis:
+        """The node that is the primary for ``key``'s slot now."""
+        import redis
+
+        for node in self.nodes:
+            if node.proc is None:
+                continue
+            client = redis.Redis(host="127.0.0.1", port=node.port, socket_timeout=1.0)
+            try:
+                slot = int(client.cluster("keyslot", key))
+                for start, end, primary, *_ in client.cluster("slots"):
+                    if start <= slot <= end:
+                        port = int(primary[1])
+                        return next(n for n in self.nodes if n.port == port)
+            except redis.exceptions.RedisError:
+                continue
+            finally:
+                client.close()
+        raise RuntimeError(f"no live node knows the slot of {key}")
+
+    def stop(self) -> None:
+        for node in self.nodes:
+            node.stop()
+
+
+def _cluster_port() -> int:
+    """A free port below 55536 whose cluster-bus port (10000 above) is free too."""
+    import random
+
+    for _ in range(200):
+        port = random.randint(20000, 45000)
+        try:
+            for p in (port, port + 10000):
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        return port
+    raise RuntimeError("no free pair of loopback ports for a cluster node")
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path

@@ -41,6 +41,7 @@ from models.recipe import DepthKind, FlowKind, SourceRecipe
 from service.api.decode import decode_image
 from service.api.protocol import StreamMessage
 from service.api.schemas import CameraIn
+from service.api.store.redis_keys import key
 from service.bench.local_redis import LocalRedis, free_port
 from service.client import DfvoClient
 from service.io.datasets import open_sequence
@@ -227,8 +228,8 @@ def _bench_service(source: str, kill_after: int, encoding: str, redis_url: str |
                 import redis
 
                 rc = redis.Redis.from_url(redis_url)
-                state_bytes = rc.memory_usage(f"dfvo:{sid}:state") or 0
-                traj_bytes = rc.memory_usage(f"dfvo:{sid}:traj") or 0
+                state_bytes = rc.memory_usage(key(sid, "state")) or 0
+                traj_bytes = rc.memory_usage(key(sid, "traj")) or 0
                 report["redis_state_bytes"] = int(state_bytes)
                 report["redis_bytes_per_frame"] = traj_bytes / (kill_after + 1)
         proc.send_signal(signal.SIGKILL)

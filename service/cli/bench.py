@@ -77,6 +77,14 @@ def cmd_bench_gateway(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_cluster(args: argparse.Namespace) -> int:
+    from service.bench.cluster import bench_cluster
+
+    r = bench_cluster(args.source, args.sessions, args.frames, None if args.kill_after < 0 else args.kill_after)
+    print(json.dumps(r | {"machine": machine()}) if args.json else json.dumps(r, indent=2))
+    return 0
+
+
 def cmd_bench_load(args: argparse.Namespace) -> int:
     from service.bench.load import bench_load
 
@@ -278,6 +286,15 @@ def add_commands(sub: Any) -> None:
     bg.add_argument("--sessions", type=int, help="N sessions streaming at once through the gateway (the load mode)")
     bg.add_argument("--json", action="store_true", help="print the report as JSON")
     bg.set_defaults(func=_on_this_machine(cmd_bench_gateway))
+
+    bc = bsub.add_parser("cluster", help="sessions on one Redis against a 3-primary Redis Cluster, then a primary "
+                         "killed mid-stream (needs redis-server)")  # fmt: skip
+    bc.add_argument("source", help="a sequence folder (stereo when it has right images)")
+    bc.add_argument("--sessions", type=int, default=8, help="sessions streaming at once")
+    bc.add_argument("--frames", type=int, default=50, help="frames per session")
+    bc.add_argument("--kill-after", type=int, default=25, help="kill a primary after this frame (-1: no failover)")
+    bc.add_argument("--json", action="store_true", help="print the report as JSON")
+    bc.set_defaults(func=_on_this_machine(cmd_bench_cluster))
 
     su = bsub.add_parser("suite", help="every shared sequence × depth kind × tracking mode: ATE, RPE, methods, ms")
     su.add_argument("--data", default="../shared/data", help="the shared datasets folder")

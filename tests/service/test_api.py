@@ -15,6 +15,7 @@ from dfvo_core.synthetic import StreetScene, street_trajectory
 from service.api.app import create_app
 from service.api.settings import Settings
 from service.api.store import MemoryStore, SessionStore
+from service.api.store.redis_keys import key
 from service.demo import DEMO_BASELINE_M, DEMO_CAMERA
 from service.io.trajectory import read_trajectory
 
@@ -215,18 +216,18 @@ def test_frame_commit_is_fenced_by_the_lock(redis_store: RedisStore, stereo_fram
         assert txn.last is not None and txn.last.frame_index == 0
         with pytest.raises(TimeoutError), store.frame(sid, timeout_s=0.1):  # a second holder waits, gives up
             pass
-        store.r.set(f"dfvo:{sid}:lock", "someone-else")  # our lock expired and another replica took it
+        store.r.set(key(sid, "lock"), "someone-else")  # our lock expired and another replica took it
         with pytest.raises(LockLostError):
             txn.commit(later, b"state", 60)
     assert store.last(sid).frame_index == 0 and store.state(sid) != b"state"  # type: ignore[union-attr]
-    assert store.r.get(f"dfvo:{sid}:lock") == b"someone-else"  # not released by the loser
-    store.r.delete(f"dfvo:{sid}:lock")
+    assert store.r.get(key(sid, "lock")) == b"someone-else"  # not released by the loser
+    store.r.delete(key(sid, "lock"))
     store.r.script_flush()  # what a restarted Redis forgets: the commit loads its script again
     with store.frame(sid, timeout_s=1.0) as txn:
         txn.commit(later, b"state", 60)
     assert store.last(sid).frame_index == 1 and store.state(sid) == b"state"  # type: ignore[union-attr]
-    assert store.r.get(f"dfvo:{sid}:lock") is None and store.r.ttl(f"dfvo:{sid}:meta") > 0
-    assert sorted(store.r.keys(f"dfvo:{sid}:*")) == [f"dfvo:{sid}:{k}".encode() for k in ("meta", "state", "traj")]
+    assert store.r.get(key(sid, "lock")) is None and store.r.ttl(key(sid, "meta")) > 0
+    assert sorted(store.r.keys(key(sid, "*"))) == [key(sid, k).encode() for k in ("meta", "state", "traj")]
 
 
 def test_staged_checkpoint_becomes_the_state_only_with_its_commit(
@@ -258,23 +259,23 @@ def test_staged_checkpoint_becomes_the_state_only_with_its_commit(
         pending.wait()
     assert store.state(sid) == b"bulk+rest" and store.last(sid).frame_index == 2  # type: ignore[union-attr]
     if isinstance(store, RedisStore):
-        keys = [f"dfvo:{sid}:{k}".encode() for k in ("meta", "state", "traj")]
-        assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys
+        keys = [key(sid, k).encode() for k in ("meta", "state", "traj")]
+        assert sorted(store.r.keys(key(sid, "*"))) == keys
         lost = PoseRecord(3, 0.3, record.pose_3x4, dict(second, frame_index=3), record.relative_3x4)
         for send in (True, False):
             with store.frame(sid, timeout_s=1.0) as txn:
                 txn.stage(b"bulk of a frame whose lock expired")
-                store.r.set(f"dfvo:{sid}:lock", "someone-else")
+                store.r.set(key(sid, "lock"), "someone-else")
                 with pytest.raises(LockLostError):
                     txn.send_commit(lost, b"rest", 60).wait() if send else txn.commit(lost, b"rest", 60, staged=True)
-            store.r.delete(f"dfvo:{sid}:lock")
-            assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys and store.state(sid) == b"bulk+rest"
+            store.r.delete(key(sid, "lock"))
+            assert sorted(store.r.keys(key(sid, "*"))) == keys and store.state(sid) == b"bulk+rest"
         store.r.script_flush()  # a restarted Redis forgot the script: the sent commit loads it, commits
         with store.frame(sid, timeout_s=1.0) as txn:
             txn.stage(b"bulk2+")
             txn.send_commit(lost, b"rest", 60).wait()
         assert store.state(sid) == b"bulk2+rest" and store.last(sid).frame_index == 3  # type: ignore[union-attr]
-        assert sorted(store.r.keys(f"dfvo:{sid}:*")) == keys
+        assert sorted(store.r.keys(key(sid, "*"))) == keys
         # every connection the commits took went back to the pool
         assert not store.r.connection_pool._in_use_connections
 
@@ -302,7 +303,7 @@ def test_frame_lock_reads_the_metadata_and_refuses_unknown_sessions(store: Sessi
                    headers={"content-type": "image/png"})  # fmt: skip
         assert r.status_code == 404 and r.json()["error"] == "session_not_found"
     if isinstance(store, RedisStore):
-        assert store.r.keys(f"dfvo:{sid}:*") == [] and store.r.keys(f"dfvo:{'f' * 32}:*") == []
+        assert store.r.keys(key(sid, "*")) == [] and store.r.keys(key("f" * 32, "*")) == []
 
 
 def test_sessions_left_to_expire_are_dropped_from_the_process(stereo_frames: list[tuple[bytes, bytes]]) -> None:
@@ -428,12 +429,12 @@ def test_frame_rate_limit_per_session(store: SessionStore, stereo_frames: list[t
 
 
 def test_bench_measures_redis_bytes_per_frame_without_the_streams_fixed_cost(redis_store: RedisStore) -> None:
-    from service.bench.load import _marginal_stream_bytes
+    from service.bench.load import marginal_stream_bytes
 
     store = redis_store
     for _ in range(3):  # a short stream: its fixed cost and allocation rounding dominate MEMORY USAGE
         store.r.xadd("dfvo:probe:traj", {"r": b"x" * 270})
-    per_frame = _marginal_stream_bytes(store.r, "dfvo:probe:traj")
+    per_frame = marginal_stream_bytes(store.r, "dfvo:probe:traj")
     assert 270 < per_frame < 400  # the payload plus the entry's id and header
     assert (store.r.memory_usage("dfvo:probe:traj") or 0) / 3 > per_frame
     assert not store.r.exists("dfvo:probe:traj:probe")

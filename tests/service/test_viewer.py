@@ -32,13 +32,14 @@ def post(c: httpx.Client, sid: str, k: int, png: bytes) -> dict:
     return dict(r.json())
 
 
-def events(lines: Iterator[str]) -> Iterator[tuple[str, dict]]:
-    """(event, data) of a server-sent event stream, comments skipped."""
+def events(lines: Iterator[str], skip: tuple[str, ...] = ("frame",)) -> Iterator[tuple[str, dict]]:
+    """(event, data) of a server-sent event stream, comments and the ``skip`` kinds left out (by default the
+    newest frame's image, which comes when it is stored: its own test follows it)."""
     kind = ""
     for line in lines:
         if line.startswith("event: "):
             kind = line[7:]
-        elif line.startswith("data: "):
+        elif line.startswith("data: ") and kind not in skip:
             yield kind, json.loads(line[6:])
 
 
@@ -71,6 +72,45 @@ def test_a_late_watcher_gets_the_trajectory_so_far_then_each_pose_then_reset_and
             assert c.delete(f"/sessions/{sid}").status_code == 204
             assert next(stream)[0] == "gone"
             assert next(stream, None) is None  # the stream ends with the session
+
+
+def test_a_watched_frame_comes_with_its_image_and_correspondences_and_nothing_is_kept_unwatched(
+    store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]  # noqa: F811
+) -> None:
+    import base64
+
+    import cv2
+
+    from service.api.view import MAX_MATCHES, decode_view
+
+    with local_service(store=store) as (url, _), httpx.Client(base_url=url, timeout=30) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        post(c, sid, 0, stereo_frames[0][0])
+        post(c, sid, 1, stereo_frames[1][0])
+        assert store.view(sid) is None  # nobody watched: no image kept
+        with c.stream("GET", f"/sessions/{sid}/events", params={"poll_s": 0.05}) as r:
+            stream = events(r.iter_lines(), skip=())
+            assert [next(stream)[0] for _ in range(3)] == ["session", "pose", "pose"]  # no frame: none was kept
+            answer = post(c, sid, 2, stereo_frames[2][0])
+            kinds = []
+            for kind, data in stream:  # noqa: B007  (data: the frame event's, after the loop)
+                kinds.append(kind)
+                if kind == "frame":
+                    break
+            assert kinds == ["pose", "frame"] and data["frame_index"] == 2
+            image = cv2.imdecode(np.frombuffer(base64.b64decode(data["image"].split(",", 1)[1]), np.uint8),
+                                 cv2.IMREAD_UNCHANGED)  # fmt: skip
+            assert image.shape[:2] == (data["height"], data["width"]) and image.std() > 5  # the scene, not blank
+            matches = np.array(data["matches"])
+            assert 0.8 * MAX_MATCHES <= len(matches) <= min(MAX_MATCHES, answer["diagnostics"]["correspondences"])
+            assert ((matches >= 0) & (matches < [data["width"], data["height"]] * 2)).all()
+            flow = matches[:, 2:] - matches[:, :2]
+            assert np.median(np.linalg.norm(flow, axis=1)) > 0.5  # the drive moves: the points do too
+        head, jpeg = decode_view(store.view(sid) or b"")
+        assert head["frame_index"] == 2 and jpeg[:2] == b"\xff\xd8"
+        assert c.post(f"/sessions/{sid}/reset").status_code == 200
+        assert store.view(sid) is None  # a reset drops it
+        assert c.delete(f"/sessions/{sid}").status_code == 204
 
 
 def test_viewer_pages_and_assets_are_served_and_unknowns_are_clear_errors(store: SessionStore) -> None:

@@ -56,6 +56,18 @@ def test_the_viewer_draws_every_answered_frame_where_the_service_put_it(
             for k in range(4, 8):  # while it watches
                 post(c, sid, k, stereo_frames[k][0])
             page.wait_for_function("window.dfvoViewer.drawnVertices.length === 8", timeout=20_000)
+            # the newest frame, watched: its image with its selected correspondences drawn on it
+            page.wait_for_function("window.dfvoViewer.image && window.dfvoViewer.image.frame_index === 7",
+                                   timeout=20_000)  # fmt: skip
+            image = page.evaluate("window.dfvoViewer.image")
+            assert image["matches"] > 100 and image["drawnMatches"] == image["matches"]
+            assert (image["width"], image["height"]) == (640, 192)  # the tracker's working size (the default)
+            ink = page.evaluate("""() => {
+                const c = document.getElementById('image');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i + 1] > 200 && d[i] < 80) n++;
+                return n; }""")
+            assert ink >= image["matches"]  # a green dot (3x3) at every correspondence, at least a pixel each
 
             served = c.get(f"/sessions/{sid}/trajectory").json()
             expected = [[r["pose"]["T_w_c"][0][3], r["pose"]["T_w_c"][2][3]] for r in served]

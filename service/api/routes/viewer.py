@@ -4,7 +4,9 @@
 The stream is server-sent events, read from the store, so a viewer on any replica sees the frames every
 replica commits, and any number of viewers can watch one session while a client streams it. A viewer that
 joins late first gets the trajectory so far. Events: ``session`` (what ``GET /sessions/{id}`` answers),
-``ground_truth`` (when the session was given one), ``pose`` (one per frame, oldest first), ``reset``,
+``ground_truth`` (when the session was given one), ``pose`` (one per frame, oldest first), ``frame`` (the
+newest frame's image and selected correspondences: kept only while a viewer watches, so sent for the frames
+committed since it joined, at most one per look), ``reset``,
 ``store_unavailable`` (it retries), ``gone`` (the session was deleted or expired: the stream ends). Every
 asset the page needs is served from here (no CDN, no build step).
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import html
 import json
+import time
 from collections.abc import AsyncIterator
 from functools import cache
 from importlib import resources
@@ -30,10 +33,13 @@ from service.api.manager import SessionManager
 from service.api.routes.frames import read_body
 from service.api.schemas import error_responses
 from service.api.store import PoseRecord
+from service.api.view import view_event
 
 router = APIRouter(tags=["viewer"])
 
 _HEARTBEAT_S = 10.0
+_VIEW_LOOKS = 10  # looks at the store for the newest pose's view after the last new pose
+_MARK_S = 5.0  # how often a watcher renews its mark (service.api.view.WATCH_TTL_S: how long it lasts)
 _ASSETS = {"viewer.js": "text/javascript", "viewer.css": "text/css"}
 
 
@@ -71,8 +77,12 @@ async def _events(
     cursor: str | None = None
     last_index: int | None = None
     quiet_s = 0.0
+    marked_at, view_index, view_looks = -_MARK_S, None, 0
     while not await request.is_disconnected():
         try:
+            if time.monotonic() - marked_at >= _MARK_S:  # the frames from now on keep their view for us
+                await to_thread.run_sync(manager.mark_watched, session_id, owner)
+                marked_at = time.monotonic()
             look = await to_thread.run_sync(manager.watch, session_id, cursor, owner)
         except SessionNotFound:
             yield _event("gone", {"session_id": session_id})
@@ -93,6 +103,11 @@ async def _events(
                 chunks.append(_event("reset", {"session_id": session_id}))  # reset, frames sent again since
             chunks.append(_event("pose", pose_event(record)))
             last_index = record.frame_index
+        # the view of a frame is stored just after its commit: looked for until it is the newest pose's,
+        # for a few looks after the last new pose (a frame of before the viewer joined has none)
+        view_looks = 0 if look.records or look.restarted else view_looks + 1
+        if view_looks < _VIEW_LOOKS and last_index is not None and view_index != last_index:
+            view_index = await _newest_view(manager, session_id, owner, view_index, chunks)
         cursor = look.cursor
         if chunks:
             quiet_s = 0.0
@@ -103,6 +118,24 @@ async def _events(
         if len(look.records) < 500:  # a full page: the next one at once (a late viewer's catch-up)
             await anyio.sleep(poll_s)
             quiet_s += poll_s
+
+
+async def _newest_view(manager: SessionManager, session_id: str, owner: str | None, sent: int | None,
+                       chunks: list[str]) -> int | None:  # fmt: skip
+    """A ``frame`` event of the newest view when it is not the one sent last; the index of the one sent."""
+    try:
+        data = await to_thread.run_sync(manager.view, session_id, owner)
+    except (StoreUnavailable, SessionNotFound):
+        return sent  # the next look says what happened
+    if data is None:
+        return sent
+    try:
+        event = view_event(data)
+    except ValueError:
+        return sent
+    if event["frame_index"] != sent:
+        chunks.append(_event("frame", event))
+    return int(event["frame_index"])
 
 
 @router.get(
@@ -117,7 +150,10 @@ async def session_events(
     poll_s: float = Query(0.2, ge=0.05, le=5.0, description="how often the store is looked at"),
 ) -> StreamingResponse:  # fmt: skip
     """The session as events: ``session``, the trajectory so far as ``pose`` events, then each new pose as
-    any replica commits it; ``reset``; ``gone`` ends the stream. Read-only: watching changes nothing."""
+    any replica commits it; ``frame``, the newest frame's working image (a JPEG data URL) and up to 300 of
+    its selected correspondences (``[x_ref, y_ref, x_cur, y_cur]`` px), for frames committed while a viewer
+    watches; ``reset``; ``gone`` ends the stream. Watching changes no pose: it only makes the frames keep
+    their image while someone looks (for 15 s after the last watcher leaves)."""
     await to_thread.run_sync(manager.request_of, session_id, owner)  # unknown: 404 before the stream starts
     headers = {"Cache-Control": "no-store", "X-Accel-Buffering": "no"}  # nginx: pass events on at once
     return StreamingResponse(

@@ -20,6 +20,8 @@
   const frames = []; // the pose events since the stream (re)started or the session was reset
   const view = {
     frames, resets: 0, status: "connecting", drawnVertices: [], groundTruth: null,
+    // the newest frame's image as drawn: its index, the correspondences served and those drawn
+    image: null,
     // world (x, z) of every vertex of the drawn path, in frame order
     vertices: () => frames.map((f) => [f.position[0], f.position[2]]),
     // the ground truth's (x, z), moved so that it starts where the estimate does (at its first frame)
@@ -224,6 +226,29 @@
     }));
   }
 
+  // The newest frame (its working image) with its selected correspondences: a line from where each point
+  // was in the previous frame to where it is now, a dot at the latter.
+  const imageCanvas = document.getElementById("image");
+  const imageCaption = document.getElementById("image-caption");
+  function drawImage(f) {
+    const img = new Image();
+    img.onload = () => {
+      imageCanvas.width = f.width; imageCanvas.height = f.height;
+      const ctx = imageCanvas.getContext("2d");
+      ctx.drawImage(img, 0, 0, f.width, f.height);
+      ctx.lineWidth = 1; ctx.strokeStyle = "rgba(255, 214, 0, 0.9)"; ctx.fillStyle = "#2fe37a";
+      let drawn = 0;
+      for (const [xr, yr, xc, yc] of f.matches) {
+        ctx.beginPath(); ctx.moveTo(xr, yr); ctx.lineTo(xc, yc); ctx.stroke();
+        ctx.fillRect(xc - 1.5, yc - 1.5, 3, 3);
+        drawn += 1;
+      }
+      view.image = { frame_index: f.frame_index, width: f.width, height: f.height, matches: f.matches.length, drawnMatches: drawn };
+      imageCaption.textContent = `frame ${f.frame_index}: ${f.matches.length} of its selected correspondences (previous → now)`;
+    };
+    img.src = f.image;
+  }
+
   document.getElementById("legend").innerHTML = Object.entries(METHOD_COLOURS)
     .map(([m, c]) => `<span><i style="background:${c}"></i>${m}</span>`).join("");
 
@@ -245,6 +270,7 @@
     setStatus(f.tracking_state);
     schedule();
   });
+  events.addEventListener("frame", (e) => drawImage(JSON.parse(e.data)));
   events.addEventListener("reset", () => {
     frames.length = 0;
     view.resets += 1;

@@ -23,6 +23,8 @@ class MemoryStore:
         self._expiry: dict[str, float] = {}
         self._generation: dict[str, int] = {}
         self._ground_truth: dict[str, bytes] = {}  # bumped by every reset: a cursor of before it starts again
+        self._watched: dict[str, float] = {}  # until when a viewer watches
+        self._views: dict[str, bytes] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
 
@@ -86,8 +88,24 @@ class MemoryStore:
     def ground_truth(self, session_id: str) -> bytes | None:
         return self._ground_truth.get(session_id)
 
+    def mark_watched(self, session_id: str, ttl_s: int) -> None:
+        with self._guard:
+            self._watched[session_id] = time.monotonic() + ttl_s
+
+    def is_watched(self, session_id: str) -> bool:
+        return self._watched.get(session_id, 0.0) > time.monotonic()
+
+    def set_view(self, session_id: str, data: bytes, ttl_s: int) -> None:
+        with self._guard:
+            if session_id in self._meta:
+                self._views[session_id] = data
+
+    def view(self, session_id: str) -> bytes | None:
+        return self._views.get(session_id)
+
     def reset(self, session_id: str) -> None:
         with self._guard:
+            self._views.pop(session_id, None)
             self._generation[session_id] = self._generation.get(session_id, 0) + 1
             self._poses[session_id] = []
             self._state.pop(session_id, None)
@@ -99,6 +117,8 @@ class MemoryStore:
             self._poses.pop(session_id, None)
             self._expiry.pop(session_id, None)
             self._ground_truth.pop(session_id, None)
+            self._views.pop(session_id, None)
+            self._watched.pop(session_id, None)
             return existed
 
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]:
@@ -127,7 +147,11 @@ class _MemoryFrame:
     def __init__(self, store: MemoryStore, session_id: str, meta: dict[str, Any]) -> None:
         self.store, self.session_id, self.meta = store, session_id, meta
         self.last = store.last(session_id)
+        self.watched = store.is_watched(session_id)
         self._bulk: bytes | None = None
+
+    def replicated(self) -> None:
+        """Nothing to wait for: the process is the store."""
 
     def stage(self, bulk: bytes) -> None:
         self._bulk = bulk

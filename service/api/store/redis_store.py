@@ -1,15 +1,21 @@
-"""Redis store: what must survive a process, shared by replicas.
+"""Redis store: what must survive a process, shared by replicas; one server or a Redis Cluster.
 
-Keys per session ``s`` (all expire together after the idle TTL):
-``dfvo:s:meta`` (JSON), ``dfvo:s:state`` (tracker checkpoint bytes), ``dfvo:s:traj`` (a Redis Stream,
-one entry per frame, field ``r`` = the compact pose record), ``dfvo:s:lock`` (per-session lock for
-replicas taking turns, holding its holder's random token).
+Keys per session ``s`` (all expire together after the idle TTL; ``{s}`` is the hash tag, so that a
+session's keys share one cluster slot, see :mod:`service.api.store.redis_keys`):
+``dfvo:{s}:meta`` (JSON), ``dfvo:{s}:state`` (tracker checkpoint bytes), ``dfvo:{s}:traj`` (a Redis
+Stream, one entry per frame, field ``r`` = the compact pose record), ``dfvo:{s}:lock`` (per-session lock
+for replicas taking turns, holding its holder's random token), ``dfvo:{s}:gt`` and ``dfvo:{s}:gen`` (the
+viewer's ground truth and reset generation).
 
 A frame costs three round trips: taking the lock reads the newest record in the same pipeline; while
 the frame is tracked, the bulk of its checkpoint (~0.6 MB of arrays) is staged under the holder's own
 key; then one script appends the rest of the checkpoint, moves it into place, adds the pose and
 releases the lock atomically, only while the lock still holds the caller's token (a replica whose
 lock expired cannot overwrite its successor's frames). Only the last carries the answer's latency.
+
+With ``wait_replicas`` (a cluster's or a replicated server's), the commit is followed on the same
+connection by ``WAIT``: a frame is acknowledged only once that many replicas have it, so that a primary
+that dies and is replaced by its replica loses no acknowledged frame.
 """
 
 from __future__ import annotations
@@ -24,65 +30,58 @@ from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 import redis
+from redis.cluster import RedisCluster
 
-from service.api.store.base import LockLostError, PoseRecord, RecordPage, SessionMissingError, StoreUnavailableError
+from service.api.store.base import PoseRecord, RecordPage, SessionMissingError, StoreUnavailableError
+from service.api.store.redis_frame import COMMIT_SCRIPT, RedisFrame, staged_key
+from service.api.store.redis_keys import DOWN, INDEX, connect, key
 
 __all__ = ["RedisStore"]
 
-_PREFIX = "dfvo:"
-_INDEX = "dfvo:sessions"
+_k = key
 
 
-def _staged(session_id: str, token: str) -> str:
-    """The key a lock holder stages its checkpoint's bulk under."""
-    return _k(session_id, f"state:{token}")
-
-
-def _k(session_id: str, what: str) -> str:
-    return f"{_PREFIX}{session_id}:{what}"
-
-
-# The state blob (~0.6 MB) is SET under a key of the holder's own first (staged while the frame is
-# tracked, or in the same MULTI as this script), which the script moves into place (RENAME: no copy)
-# only while the lock holds the token: a blob passed to a script as an argument is copied twice
-# (~1.5 ms more per frame). A staged bulk gets the checkpoint's rest appended (a few hundred bytes).
-# KEYS: lock, traj, state, meta, staged state, ground truth, reset generation;
-# ARGV: token, record, ttl (s), rest ('' = none).
-# 1 = committed, 0 = lock lost, -1 = the staged bulk is gone
-_COMMIT = """
-if redis.call('get', KEYS[1]) ~= ARGV[1] then
-  redis.call('del', KEYS[5])
-  return 0
-end
-if ARGV[4] ~= '' then
-  if redis.call('exists', KEYS[5]) == 0 then return -1 end
-  redis.call('append', KEYS[5], ARGV[4])
-end
-redis.call('rename', KEYS[5], KEYS[3])
-redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
-for _, i in ipairs({2, 3, 4, 6, 7}) do redis.call('expire', KEYS[i], ARGV[3]) end
-redis.call('del', KEYS[1])
-return 1
-"""
 # KEYS: lock, staged state; ARGV: token
 _RELEASE = """
 redis.call('del', KEYS[2])
 if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) end
 return 0
 """
+# KEYS: meta, state, traj; ARGV: meta, ttl (s)
+_CREATE = """
+redis.call('set', KEYS[1], ARGV[1], 'EX', ARGV[2])
+redis.call('del', KEYS[2], KEYS[3])
+return 1
+"""
+# KEYS: state, traj, gen, meta, view: drops the trajectory, the checkpoint and the newest view, counts the
+# reset (the counter expires with the metadata, whose expiry each commit renews)
+_RESET = """
+redis.call('del', KEYS[1], KEYS[2], KEYS[5])
+redis.call('incr', KEYS[3])
+local ttl = redis.call('pttl', KEYS[4])
+if ttl > 0 then redis.call('pexpire', KEYS[3], ttl) end
+return 1
+"""
+_CREATING_S = 60.0  # an index entry without metadata younger than this may be a session being created
 _RETRY_S = 0.02  # polling interval while another holder has the lock
 _SWEEP_S = 0.25  # how often locks left behind by a store outage are retried
-_DOWN = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
+_DOWN = DOWN
+_DOWN_OR_LOADING: tuple[type[Exception], ...] = (*DOWN, redis.exceptions.ResponseError)
 
 
 class RedisStore:
     backend = "redis"
 
-    def __init__(self, url: str) -> None:
-        self.url = url
-        self.r = redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=2.0, retry_on_timeout=True)
-        self._commit = self.r.register_script(_COMMIT)
+    def __init__(self, url: str | None = None, *, cluster_nodes: str | None = None, wait_replicas: int = 0,
+                 wait_timeout_ms: int = 1000) -> None:  # fmt: skip
+        self.r: Any = connect(url, cluster_nodes)
+        self.cluster = isinstance(self.r, RedisCluster)
+        self.url = f"cluster {cluster_nodes}" if cluster_nodes else str(url)
+        self.wait_replicas, self.wait_timeout_ms = wait_replicas, wait_timeout_ms
+        self._commit = self.r.register_script(COMMIT_SCRIPT)
         self._release = self.r.register_script(_RELEASE)
+        self._create = self.r.register_script(_CREATE)
+        self._reset = self.r.register_script(_RESET)
         # locks this process holds but could not release (the store was down): released as soon as it
         # answers again, by a thread of their own, so that a restarted Redis (its AOF keeps the lock
         # with its 60 s expiry) does not keep the session busy until then; the token fences as before
@@ -94,17 +93,35 @@ class RedisStore:
     def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except redis.exceptions.ConnectionError as exc:
-            raise StoreUnavailableError(f"Redis at {self.url} is unreachable: {exc}") from exc
         except redis.exceptions.TimeoutError as exc:
             raise StoreUnavailableError(f"Redis at {self.url} timed out: {exc}") from exc
+        except _DOWN as exc:
+            raise StoreUnavailableError(f"Redis at {self.url} is unreachable: {exc}") from exc
+
+    def node(self, session_id: str) -> redis.Redis:
+        """A client of the server that holds the session's keys (the cluster's primary for its slot)."""
+        if not self.cluster:
+            return self.r  # type: ignore[no-any-return]
+        return self.r.get_redis_connection(self.r.get_node_from_key(_k(session_id, "meta")))  # type: ignore[no-any-return]
+
+    def refresh_topology(self) -> None:
+        """After a node failed under a call made to it directly: learn the cluster's slots again (a
+        primary may have been replaced by its replica); nothing on a single server."""
+        if self.cluster:
+            with contextlib.suppress(redis.exceptions.RedisError, redis.exceptions.RedisClusterException):
+                self.r.nodes_manager.initialize()
+
+    def migrate(self) -> int:
+        """Move sessions written in the layout before hash tags (see :mod:`.redis_keys`)."""
+        from service.api.store.redis_keys import migrate_legacy_keys
+
+        return int(self._call(migrate_legacy_keys, self.r))
 
     def create(self, session_id: str, meta: dict[str, Any], ttl_s: int) -> None:
-        pipe = self.r.pipeline(transaction=True)
-        pipe.set(_k(session_id, "meta"), json.dumps(meta), ex=ttl_s)
-        pipe.delete(_k(session_id, "state"), _k(session_id, "traj"))
-        pipe.sadd(_INDEX, session_id)
-        self._call(pipe.execute)
+        # the index first (another slot on a cluster): it may name a session that never came to be
+        self._call(self.r.zadd, INDEX, {session_id: time.time()})
+        keys = [_k(session_id, p) for p in ("meta", "state", "traj")]
+        self._call(self._create, keys=keys, args=[json.dumps(meta), ttl_s])
 
     def meta(self, session_id: str) -> dict[str, Any] | None:
         raw = self._call(self.r.get, _k(session_id, "meta"))
@@ -115,11 +132,18 @@ class RedisStore:
 
     def ids(self) -> list[str]:
         """The index less the sessions whose keys expired (pruned from it on the way)."""
-        ids = self._call(self.r.smembers, _INDEX)
-        alive = [sid.decode() for sid in ids if self._call(self.r.exists, _k(sid.decode(), "meta"))]
-        stale = set(ids) - {a.encode() for a in alive}
+        entries = self._call(self.r.zrange, INDEX, 0, -1, withscores=True)
+        pipe = self.r.pipeline(transaction=False)
+        for sid, _ in entries:
+            pipe.exists(_k(sid.decode(), "meta"))
+        exists = self._call(pipe.execute) if entries else []
+        alive = [sid.decode() for (sid, _), e in zip(entries, exists, strict=True) if e]
+        # a session without metadata is pruned from the index once it is older than a creation takes (it
+        # may be one being created this instant: the index is written first)
+        young = time.time() - _CREATING_S
+        stale = [sid for (sid, since), e in zip(entries, exists, strict=True) if not e and since < young]
         if stale:
-            self._call(self.r.srem, _INDEX, *stale)
+            self._call(self.r.zrem, INDEX, *stale)
         return alive
 
     def state(self, session_id: str) -> bytes | None:
@@ -134,7 +158,7 @@ class RedisStore:
         return PoseRecord.from_compact(session_id, entries[0][1][b"r"]) if entries else None
 
     @contextmanager
-    def frame(self, session_id: str, timeout_s: float) -> Iterator[_RedisFrame]:
+    def frame(self, session_id: str, timeout_s: float) -> Iterator[RedisFrame]:
         lock, token = _k(session_id, "lock"), uuid.uuid4().hex
         expiry_ms = int(1000 * max(60.0, 2 * timeout_s))  # a holder that dies frees the session after this
         deadline = time.monotonic() + timeout_s
@@ -144,10 +168,11 @@ class RedisStore:
             pipe.set(lock, token, nx=True, px=expiry_ms)
             pipe.get(_k(session_id, "meta"))
             pipe.xrevrange(_k(session_id, "traj"), count=1)
-            taken, raw_meta, entries = self._call(pipe.execute)
+            pipe.exists(_k(session_id, "watched"))
+            taken, raw_meta, entries, watched = self._call(pipe.execute)
             if raw_meta is None:
                 if taken:  # a session that does not exist holds nothing
-                    self._release_or_later(lock, _staged(session_id, token), token)
+                    self._release_or_later(lock, staged_key(session_id, token), token)
                 raise SessionMissingError(session_id)
             if taken:
                 break
@@ -155,7 +180,7 @@ class RedisStore:
                 raise TimeoutError("the session is busy with another frame (another replica holds it)")
             time.sleep(_RETRY_S)
         meta = dict(json.loads(raw_meta))
-        txn = _RedisFrame(self, session_id, token, meta, self._newest(session_id, entries), expiry_ms)
+        txn = RedisFrame(self, session_id, token, meta, self._newest(session_id, entries), expiry_ms, bool(watched))
         try:
             yield txn
         finally:
@@ -180,7 +205,7 @@ class RedisStore:
             for (lock, staged), token in pending.items():
                 try:
                     self._release(keys=[lock, staged], args=[token])
-                except (*_DOWN, redis.exceptions.ResponseError):
+                except _DOWN_OR_LOADING:
                     break  # still down (or loading its AOF): the next round
                 with self._unreleased_guard:
                     self._unreleased.pop((lock, staged), None)
@@ -235,22 +260,25 @@ class RedisStore:
         raw = self._call(self.r.get, _k(session_id, "gt"))
         return None if raw is None else bytes(raw)
 
+    def mark_watched(self, session_id: str, ttl_s: int) -> None:
+        self._call(self.r.set, _k(session_id, "watched"), b"1", ex=ttl_s)
+
+    def set_view(self, session_id: str, data: bytes, ttl_s: int) -> None:
+        self._call(self.r.set, _k(session_id, "view"), data, ex=ttl_s)
+
+    def view(self, session_id: str) -> bytes | None:
+        raw = self._call(self.r.get, _k(session_id, "view"))
+        return None if raw is None else bytes(raw)
+
     def reset(self, session_id: str) -> None:
         """Drop the trajectory and the checkpoint; the generation counter tells watchers (its TTL: the
         meta key's, renewed by each commit)."""
-        pipe = self.r.pipeline(transaction=True)
-        pipe.delete(_k(session_id, "state"), _k(session_id, "traj"))
-        pipe.incr(_k(session_id, "gen"))
-        pipe.pttl(_k(session_id, "meta"))
-        *_, ttl_ms = self._call(pipe.execute)
-        if ttl_ms and ttl_ms > 0:
-            self._call(self.r.pexpire, _k(session_id, "gen"), ttl_ms)
+        self._call(self._reset, keys=[_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")])
 
     def delete(self, session_id: str) -> bool:
-        pipe = self.r.pipeline(transaction=True)
-        pipe.delete(*(_k(session_id, what) for what in ("meta", "state", "traj", "gt", "gen")))
-        pipe.srem(_INDEX, session_id)
-        removed, _ = self._call(pipe.execute)
+        parts = ("meta", "state", "traj", "gt", "gen", "view", "watched")
+        removed = self._call(self.r.delete, *(_k(session_id, what) for what in parts))
+        self._call(self.r.zrem, INDEX, session_id)  # another slot on a cluster: after the keys
         return bool(removed)
 
     def lock(self, session_id: str, timeout_s: float) -> AbstractContextManager[None]:
@@ -265,83 +293,8 @@ class RedisStore:
     def ping(self) -> bool:
         try:
             return bool(self.r.ping())
-        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError):
+        except (redis.exceptions.RedisError, redis.exceptions.RedisClusterException):
             return False
-
-
-class _RedisFrame:
-    def __init__(self, store: RedisStore, session_id: str, token: str, meta: dict[str, Any],
-                 last: PoseRecord | None, expiry_ms: int) -> None:  # fmt: skip
-        self.store, self.session_id, self.token, self.meta, self.last = store, session_id, token, meta, last
-        self.staged_key = _staged(session_id, token)
-        # the commit script's keys
-        self.keys = [_k(session_id, what) for what in ("lock", "traj", "state", "meta")]
-        self.keys += [self.staged_key, _k(session_id, "gt"), _k(session_id, "gen")]
-        self.expiry_ms = expiry_ms
-        self.committed = False
-
-    def stage(self, bulk: bytes) -> None:
-        # lives no longer than the lock: a holder that dies leaves nothing behind for long
-        self.store._call(self.store.r.set, self.staged_key, bulk, px=self.expiry_ms)
-
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
-        args: list[str | bytes | int] = [self.token, record.to_compact(), ttl_s, state if staged else b""]
-        if staged and not state:
-            raise ValueError("a staged commit needs the checkpoint's rest")
-        for attempt in range(2):
-            # EVALSHA directly: a Script object in a pipeline costs a SCRIPT EXISTS round trip per call
-            pipe = self.store.r.pipeline(transaction=not staged)
-            if not staged:
-                pipe.set(self.staged_key, state, ex=ttl_s)
-            pipe.evalsha(self.store._commit.sha, len(self.keys), *self.keys, *args)
-            try:
-                done = self.store._call(pipe.execute)[-1]
-                break
-            except redis.exceptions.NoScriptError:  # a restarted Redis forgot it: load it, commit again
-                if attempt:
-                    raise
-                self.store._call(self.store.r.script_load, _COMMIT)
-        self._check(done)
-
-    def _check(self, done: int) -> None:
-        if done == -1:
-            raise LockLostError(f"the staged checkpoint of session {self.session_id} is gone (Redis restarted?)")
-        if not done:
-            raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
-        self.committed = True
-
-    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _PendingCommit:
-        if not rest:
-            raise ValueError("a staged commit needs the checkpoint's rest")
-        pool = self.store.r.connection_pool
-        conn = self.store._call(pool.get_connection)  # connects when the pool has none: may fail
-        try:
-            self.store._call(conn.send_command, "EVALSHA", self.store._commit.sha, len(self.keys), *self.keys,
-                             self.token, record.to_compact(), ttl_s, rest)  # fmt: skip
-        except BaseException:
-            pool.release(conn)
-            raise
-        return _PendingCommit(self, conn, (record, rest, ttl_s))
-
-
-class _PendingCommit:
-    """A commit script sent on a connection taken from the pool, its reply not read yet."""
-
-    def __init__(self, txn: _RedisFrame, conn: Any, args: tuple[PoseRecord, bytes, int]) -> None:
-        self.txn, self.conn, self.args = txn, conn, args
-
-    def wait(self) -> None:
-        store = self.txn.store
-        try:
-            done = store._call(self.conn.read_response)
-        except redis.exceptions.NoScriptError:  # a restarted Redis forgot the script: nothing ran
-            done = None
-        finally:
-            store.r.connection_pool.release(self.conn)
-        if done is None:
-            self.txn.commit(*self.args, staged=True)  # loads it and commits
-        else:
-            self.txn._check(done)
 
 
 class _RedisLock:

@@ -1,0 +1,189 @@
+"""One frame's transaction on the Redis store: staging the checkpoint's bulk, and the fenced commit
+(sent on the session node's own connection, with its ``WAIT`` where replicas must have the frame)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import redis
+
+from service.api.store.base import LockLostError, PoseRecord, StoreUnavailableError
+from service.api.store.redis_keys import DOWN, key
+
+if TYPE_CHECKING:
+    from service.api.store.redis_store import RedisStore
+
+__all__ = ["COMMIT_SCRIPT", "RedisFrame", "staged_key"]
+
+_NOT_RUN = (redis.exceptions.NoScriptError, redis.exceptions.AskError)  # the script did not run: send it again
+_DOWN = DOWN
+
+
+def staged_key(session_id: str, token: str) -> str:
+    """The key a lock holder stages its checkpoint's bulk under."""
+    return key(session_id, f"state:{token}")
+
+
+# The state blob (~0.6 MB) is SET under a key of the holder's own first (staged while the frame is
+# tracked, or just before this script on the same connection), which the script moves into place
+# (RENAME: no copy) only while the lock holds the token: a blob passed to a script as an argument is
+# copied twice (~1.5 ms more per frame). A staged bulk gets the checkpoint's rest appended (a few
+# hundred bytes).
+# KEYS: lock, traj, state, meta, staged state, ground truth, reset generation;
+# ARGV: token, record, ttl (s), rest ('' = none).
+# 1 = committed, 0 = lock lost, -1 = the staged bulk is gone
+COMMIT_SCRIPT = """
+if redis.call('get', KEYS[1]) ~= ARGV[1] then
+  redis.call('del', KEYS[5])
+  return 0
+end
+if ARGV[4] ~= '' then
+  if redis.call('exists', KEYS[5]) == 0 then return -1 end
+  redis.call('append', KEYS[5], ARGV[4])
+end
+redis.call('rename', KEYS[5], KEYS[3])
+redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
+for _, i in ipairs({2, 3, 4, 6, 7}) do redis.call('expire', KEYS[i], ARGV[3]) end
+redis.call('del', KEYS[1])
+return 1
+"""
+
+
+class RedisFrame:
+    def __init__(self, store: RedisStore, session_id: str, token: str, meta: dict[str, Any],
+                 last: PoseRecord | None, expiry_ms: int, watched: bool = False) -> None:  # fmt: skip
+        self.store, self.session_id, self.token, self.meta, self.last = store, session_id, token, meta, last
+        self.watched = watched
+        self.staged_key = staged_key(session_id, token)
+        # the commit script's keys
+        self.keys = [key(session_id, what) for what in ("lock", "traj", "state", "meta")]
+        self.keys += [self.staged_key, key(session_id, "gt"), key(session_id, "gen")]
+        self.expiry_ms = expiry_ms
+        self.committed = False
+
+    def stage(self, bulk: bytes) -> None:
+        # lives no longer than the lock: a holder that dies leaves nothing behind for long
+        self.store._call(self.store.r.set, self.staged_key, bulk, px=self.expiry_ms)
+
+    def replicated(self) -> None:
+        if not self.store.wait_replicas:
+            return
+        # a write of its own (the lock rewritten as it is) on the session's node, then WAIT: replication is
+        # in order, so replicas that have it have every earlier write of the session, its last commit too
+        pipe = self.store._call(self.store.node, self.session_id).pipeline(transaction=False)
+        pipe.set(key(self.session_id, "lock"), self.token, xx=True, keepttl=True)
+        pipe.execute_command("WAIT", self.store.wait_replicas, self.store.wait_timeout_ms)
+        _, acked = self.store._call(pipe.execute)
+        self._check_replicated(acked)
+
+    def _script(self, record: PoseRecord, rest: bytes, ttl_s: int) -> list[tuple[Any, ...]]:
+        """The commit as commands for one connection: the script (EVALSHA directly: a Script object in a
+        pipeline costs a SCRIPT EXISTS round trip per call), then WAIT where replicas must have it."""
+        out: list[tuple[Any, ...]] = [("EVALSHA", self.store._commit.sha, len(self.keys), *self.keys, self.token,
+                                       record.to_compact(), ttl_s, rest)]  # fmt: skip
+        if self.store.wait_replicas:
+            out.append(("WAIT", self.store.wait_replicas, self.store.wait_timeout_ms))
+        return out
+
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
+        if staged and not state:
+            raise ValueError("a staged commit needs the checkpoint's rest")
+        store = self.store
+        for attempt in range(3):
+            # on the session's own node: WAIT counts the writes of the connection it is sent on
+            pipe = store._call(store.node, self.session_id).pipeline(transaction=False)
+            if not staged:
+                pipe.set(self.staged_key, state, px=self.expiry_ms)
+            for command in self._script(record, state if staged else b"", ttl_s):
+                pipe.execute_command(*command)
+            try:
+                replies = store._call(pipe.execute)
+                break
+            except redis.exceptions.NoScriptError:  # a restarted Redis (or a promoted replica) forgot it
+                store._call(lambda: store.node(self.session_id).script_load(COMMIT_SCRIPT))
+            except redis.exceptions.AskError:  # MOVED or ASK: the slot has a new primary, nothing ran
+                store.refresh_topology()
+            except StoreUnavailableError:
+                store.refresh_topology()  # the next frame goes to the new primary, if one took over
+                raise
+            if attempt == 2:
+                raise StoreUnavailableError(f"the session's slot kept moving while committing to {store.url}")
+        replies = replies[1:] if not staged else replies
+        self._check(replies[0])
+        if store.wait_replicas:
+            self._check_replicated(replies[1])
+
+    def _check(self, done: int) -> None:
+        if done == -1:
+            raise LockLostError(f"the staged checkpoint of session {self.session_id} is gone (Redis restarted?)")
+        if not done:
+            raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
+        self.committed = True
+
+    def _check_replicated(self, acked: int) -> None:
+        want, ms = self.store.wait_replicas, self.store.wait_timeout_ms
+        if int(acked) < want:
+            raise StoreUnavailableError(
+                f"the frame was stored but reached {acked} of {want} replicas within {ms} ms, so it was not "
+                "acknowledged; send it again (it is answered from the store once the replicas have it)"
+            )
+
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _PendingCommit:
+        if not rest:
+            raise ValueError("a staged commit needs the checkpoint's rest")
+        store = self.store
+        commands = self._script(record, rest, ttl_s)
+        try:
+            pool = store.node(self.session_id).connection_pool
+            conn = pool.get_connection()  # connects when the pool has none: may fail
+        except _DOWN:
+            if not store.cluster:
+                raise StoreUnavailableError(f"Redis at {store.url} is unreachable") from None
+            # a primary gone: committed at wait() through the cluster's own retries (nothing was sent)
+            store.refresh_topology()
+            return _PendingCommit(self, None, None, (record, rest, ttl_s), len(commands))
+        try:
+            store._call(conn.send_packed_command, conn.pack_commands(commands))  # type: ignore[no-untyped-call]
+        except BaseException:
+            pool.release(conn)
+            raise
+        return _PendingCommit(self, conn, pool, (record, rest, ttl_s), len(commands))
+
+
+class _PendingCommit:
+    """A commit (and its WAIT) sent on a connection taken from the session node's pool, the replies not
+    read yet; ``conn`` None: nothing was sent, the commit runs at :meth:`wait`."""
+
+    def __init__(self, txn: RedisFrame, conn: Any, pool: Any, args: tuple[PoseRecord, bytes, int],
+                 replies: int) -> None:  # fmt: skip
+        self.txn, self.conn, self.pool, self.args, self.replies = txn, conn, pool, args, replies
+
+    def wait(self) -> None:
+        store = self.txn.store
+        if self.conn is None:
+            self.txn.commit(*self.args, staged=True)
+            return
+        replies: list[Any] = []
+        try:
+            for _ in range(self.replies):  # every reply is read, errors too: the connection goes back clean
+                try:
+                    replies.append(self.conn.read_response())
+                except redis.exceptions.ResponseError as exc:
+                    replies.append(exc)
+        except _DOWN as exc:
+            self.conn.disconnect()
+            store.refresh_topology()
+            raise StoreUnavailableError(f"Redis at {store.url} went away during a commit: {exc}") from exc
+        finally:
+            self.pool.release(self.conn)
+        done = replies[0]
+        if isinstance(done, _NOT_RUN):  # a restarted Redis forgot the script, or the slot moved: nothing ran
+            if isinstance(done, redis.exceptions.AskError):
+                store.refresh_topology()
+            self.txn.commit(*self.args, staged=True)  # loads it where needed and commits
+            return
+        if isinstance(done, Exception):
+            raise done
+        self.txn._check(done)
+        if self.replies > 1:
+            self.txn._check_replicated(replies[1])

@@ -1,0 +1,142 @@
+"""The store on a Redis Cluster: three primaries with a replica each, ``redis-server`` processes on loopback
+ports (``service.bench.local_redis.LocalRedisCluster``), in front of a real ``dfvo serve`` process.
+
+Sessions spread over the cluster's slots give the in-process trajectory (what ``dfvo run`` computes); a
+primary killed mid-stream is replaced by its replica, and with ``DFVO_REDIS_WAIT_REPLICAS=1`` no frame that
+was acknowledged is missing afterwards. And the keys of the layout before hash tags are moved on a single
+server."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.api.settings import Settings
+from service.api.store.redis_keys import key, parse_nodes
+from service.api.store.redis_store import RedisStore
+from service.bench.cluster import _failover, _frames, _served, stream_sessions
+from service.bench.local_redis import LocalRedisCluster
+from service.demo import render_demo_sequence
+
+pytestmark = pytest.mark.redis
+needs_cli = pytest.mark.skipif(shutil.which("redis-cli") is None,
+                               reason="no redis-cli (Debian's redis-tools) to join a cluster")
+FRAMES = 10
+
+
+@pytest.fixture
+def cluster(tmp_path: Path, redis_binary: str) -> Iterator[LocalRedisCluster]:
+    c = LocalRedisCluster(redis_binary, tmp_path / "cluster")
+    c.start()
+    try:
+        yield c
+    finally:
+        c.stop()
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, list[dict], np.ndarray]:
+    """The demo drive (stereo) as a client posts it, and the in-process positions."""
+    return _frames(str(render_demo_sequence(tmp_path_factory.mktemp("drive") / "seq", frames=FRAMES)), FRAMES)
+
+
+@needs_cli
+def test_sessions_spread_over_the_cluster_give_the_in_process_trajectories(
+    cluster: LocalRedisCluster, drive: tuple[dict, list[dict], np.ndarray]
+) -> None:
+    body, parts, expected = drive
+    with _served(None, {"DFVO_REDIS_CLUSTER_NODES": cluster.startup_nodes}) as (url, _):
+        streamed = stream_sessions(url, body, parts, sessions=8)
+    assert streamed.statuses == Counter({200: 8 * FRAMES, 201: 8})
+    for positions in streamed.positions.values():
+        assert np.abs(np.array([positions[k] for k in range(FRAMES)]) - expected).max() <= 1e-6
+    # the sessions live on more than one primary, and each session's keys on one
+    owners = Counter(cluster.node_serving(key(sid, "meta")).port for sid in streamed.positions)
+    assert len(owners) >= 2, owners
+    store = RedisStore(cluster_nodes=cluster.startup_nodes)
+    try:
+        assert sorted(store.ids()) == sorted(streamed.positions)
+        for sid in streamed.positions:
+            assert {cluster.node_serving(key(sid, p)).port for p in ("meta", "state", "traj", "lock")} == {
+                cluster.node_serving(key(sid, "meta")).port
+            }
+            assert [r.frame_index for r in store.trajectory(sid)] == list(range(FRAMES))
+        sid = next(iter(streamed.positions))
+        store.reset(sid)
+        assert store.last(sid) is None and store.meta(sid) is not None
+        assert store.delete(sid) and sid not in store.ids()
+    finally:
+        store.close()
+
+
+@needs_cli
+def test_a_primary_killed_mid_stream_loses_no_acknowledged_frame(
+    cluster: LocalRedisCluster, drive: tuple[dict, list[dict], np.ndarray]
+) -> None:
+    """SIGKILL of the primary holding most sessions after frame 4: frames are refused (503, Retry-After)
+    until its replica has taken over, then the streams go on; every acknowledged pose is in the store."""
+    _, _, expected = drive
+    settings = {"DFVO_REDIS_CLUSTER_NODES": cluster.startup_nodes, "DFVO_REDIS_WAIT_REPLICAS": "1"}
+    with _served(None, settings) as (url, _):
+        r = _failover(url, drive[0], drive[1], 4, 4, expected, cluster)
+    assert r["acknowledged_frames"] == 4 * FRAMES and r["acknowledged_frames_lost"] == 0, r
+    assert r["max_position_diff_vs_in_process_m"] <= 1e-6, r
+    assert r["refusals_without_retry_after"] == 0 and set(r["answers_by_status"]) <= {200, 201, 503}, r
+    assert r["sessions_on_killed_primary"] >= 1
+
+
+def test_a_commit_short_of_its_replicas_is_refused_and_not_answered_as_replicated(
+    redis_url: str, drive: tuple[dict, list[dict], np.ndarray]
+) -> None:
+    """A lone server has no replica: with ``wait_replicas=1`` the frame is stored but not acknowledged
+    (503), and sending it again is refused the same way, never answered as if it were replicated."""
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    store = RedisStore(redis_url, wait_replicas=1, wait_timeout_ms=20)
+    body, parts, _ = drive
+    with TestClient(create_app(Settings(workers=0), store)) as c:
+        sid = c.post("/sessions", json=body).json()["id"]
+        files = parts[0]
+        for _ in range(2):
+            r = c.post(f"/sessions/{sid}/frames", params={"frame_index": 0}, files=files)
+            assert r.status_code == 503 and r.headers["retry-after"], r.text
+            assert r.json()["error"] == "store_unavailable" and "0 of 1 replicas" in r.json()["detail"]
+        assert [rec.frame_index for rec in store.trajectory(sid)] == [0]  # stored on the primary all along
+
+
+def test_sessions_of_the_layout_before_hash_tags_are_moved(redis_url: str) -> None:
+    store = RedisStore(redis_url)
+    sid = "legacy0123456789abcdef0123456789"
+    store.create(sid, {"hello": 1}, ttl_s=600)
+    store.set_ground_truth(sid, b"0 0 0", ttl_s=600)
+    store.r.xadd(key(sid, "traj"), {"r": b"x"})
+    for part in ("meta", "gt", "traj"):  # what a deployment before hash tags wrote
+        store.r.rename(key(sid, part), f"dfvo:{sid}:{part}")
+    store.r.zrem("dfvo:index", sid)
+    store.r.sadd("dfvo:sessions", sid)
+    assert store.meta(sid) is None and sid not in store.ids()
+    assert store.migrate() == 1
+    assert store.meta(sid) == {"hello": 1} and store.ground_truth(sid) == b"0 0 0" and sid in store.ids()
+    assert not store.r.exists("dfvo:sessions")
+    assert store.r.xlen(key(sid, "traj")) == 1 and 0 < store.r.ttl(key(sid, "meta")) <= 600
+    assert not store.r.exists(f"dfvo:{sid}:meta", f"dfvo:{sid}:gt", f"dfvo:{sid}:traj")
+    assert store.migrate() == 0
+    store.delete(sid)
+
+
+def test_cluster_nodes_are_read_from_the_settings_or_refused() -> None:
+    nodes = parse_nodes(" 10.0.0.1:7000, redis-b:7001 ,")
+    assert [(n.host, n.port) for n in nodes] == [("10.0.0.1", 7000), ("redis-b", 7001)]
+    for bad in ("", "10.0.0.1", "host:port", ":7000"):
+        with pytest.raises(ValueError, match=r"cluster node|no cluster nodes"):
+            parse_nodes(bad)
+    settings = Settings.model_validate(json.loads('{"redis_cluster_nodes": "a:1", "redis_wait_replicas": 1}'))
+    assert settings.redis_cluster_nodes == "a:1" and settings.redis_wait_replicas == 1

@@ -85,6 +85,26 @@ def cmd_bench_cluster(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_flows(args: argparse.Namespace) -> int:
+    from service.bench.flows import bench_flows
+
+    r = bench_flows(Path(args.data), args.repeats, only=args.only.split(",") if args.only else None)
+    if args.json:
+        print(json.dumps(r | {"machine": machine()}))
+        return 0
+    print(f"dfvo bench flows: forward + backward at 640x192 (median of {r['repeats']}), EPE on the shared pairs, "
+          "ATE 6-DoF (m) with the default set's depth (KITTI) or the depth images (TUM)")  # fmt: skip
+    head = ["flow", "ms", "x medium", "KITTI EPE", "selected EPE", "RubberWhale EPE", *r["sequences"]]
+    print(" | ".join(head))
+    for row in r["rows"]:
+        cells = [row["flow"], f"{row['pair_ms_640x192']:.1f}", f"{row['time_vs_dis_medium']:.2f}",
+                 f"{row['kitti_epe_px']:.2f}", f"{row['kitti_selected_epe_px']:.3f}",
+                 f"{row['rubberwhale_epe_px']:.3f}"]  # fmt: skip
+        cells += [f"{row[s]['ate_6dof_m']:.4f}" if s in row else "-" for s in r["sequences"]]
+        print(" | ".join(cells))
+    return 0
+
+
 def cmd_bench_load(args: argparse.Namespace) -> int:
     from service.bench.load import bench_load
 
@@ -295,6 +315,14 @@ def add_commands(sub: Any) -> None:
     bc.add_argument("--kill-after", type=int, default=25, help="kill a primary after this frame (-1: no failover)")
     bc.add_argument("--json", action="store_true", help="print the report as JSON")
     bc.set_defaults(func=_on_this_machine(cmd_bench_cluster))
+
+    bf = bsub.add_parser("flows", help="OpenCV's dense flows (DIS presets, Farneback): time, EPE and VO ATE")
+    bf.add_argument("--data", default="../shared/data", help="the shared datasets folder")
+    bf.add_argument("--repeats", type=int, default=30, help="timed flow pairs per candidate")
+    bf.add_argument("--only", help="comma-separated candidates: dis-ultrafast, dis-fast, dis-medium, dis-fine, "
+                    "farneback (default: all)")  # fmt: skip
+    bf.add_argument("--json", action="store_true", help="print the report as JSON")
+    bf.set_defaults(func=_on_this_machine(cmd_bench_flows))
 
     su = bsub.add_parser("suite", help="every shared sequence × depth kind × tracking mode: ATE, RPE, methods, ms")
     su.add_argument("--data", default="../shared/data", help="the shared datasets folder")

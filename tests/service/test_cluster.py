@@ -140,3 +140,16 @@ def test_cluster_nodes_are_read_from_the_settings_or_refused() -> None:
             parse_nodes(bad)
     settings = Settings.model_validate(json.loads('{"redis_cluster_nodes": "a:1", "redis_wait_replicas": 1}'))
     assert settings.redis_cluster_nodes == "a:1" and settings.redis_wait_replicas == 1
+
+
+def test_a_cluster_that_is_not_there_is_503_not_a_service_that_does_not_start() -> None:
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    store = RedisStore(cluster_nodes="127.0.0.1:1")  # nothing listens on port 1
+    assert store.cluster and not store.ping()
+    with TestClient(create_app(Settings(workers=0), store)) as c:
+        r = c.post("/sessions", json={"camera": {"fx": 100, "fy": 100, "cx": 32, "cy": 24, "width": 64, "height": 48}})
+        assert r.status_code == 503 and r.json()["error"] == "store_unavailable" and r.headers["retry-after"]
+        assert c.get("/readyz").status_code == 503

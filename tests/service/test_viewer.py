@@ -100,7 +100,8 @@ def test_a_watched_frame_comes_with_its_image_and_correspondences_and_nothing_is
             assert kinds == ["pose", "frame"] and data["frame_index"] == 2
             image = cv2.imdecode(np.frombuffer(base64.b64decode(data["image"].split(",", 1)[1]), np.uint8),
                                  cv2.IMREAD_UNCHANGED)  # fmt: skip
-            assert image.shape[:2] == (data["height"], data["width"]) and image.std() > 5  # the scene, not blank
+            assert image is not None and image.shape[:2] == (data["height"], data["width"])
+            assert image.std() > 5  # the scene, not a blank
             matches = np.array(data["matches"])
             assert 0.8 * MAX_MATCHES <= len(matches) <= min(MAX_MATCHES, answer["diagnostics"]["correspondences"])
             assert ((matches >= 0) & (matches < [data["width"], data["height"]] * 2)).all()

@@ -151,6 +151,8 @@ def _layout(data: bytes) -> struct.Struct:
     if layout is None:
         raise ValueError(f"unknown trajectory record version {data[0] if data else None}")
     return layout
+
+
 _METHODS = [str(m) for m in TrackingMethod]
 _STATES = [str(s) for s in TrackingState]
 _SOURCES = [str(s) for s in ScaleSource]

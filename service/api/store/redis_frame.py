@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from typing import TYPE_CHECKING, Any
 
 import redis
@@ -13,7 +14,7 @@ from service.api.store.redis_keys import DOWN, key
 if TYPE_CHECKING:
     from service.api.store.redis_store import RedisStore
 
-__all__ = ["COMMIT_SCRIPT", "RedisFrame", "staged_key"]
+__all__ = ["COMMIT_SCRIPT", "RedisFrame", "script_sha", "staged_key"]
 
 _NOT_RUN = (redis.exceptions.NoScriptError, redis.exceptions.AskError)  # the script did not run: send it again
 _DOWN = DOWN
@@ -47,6 +48,12 @@ for _, i in ipairs({2, 3, 4, 6, 7}) do redis.call('expire', KEYS[i], ARGV[3]) en
 redis.call('del', KEYS[1])
 return 1
 """
+COMMIT_SHA = hashlib.sha1(COMMIT_SCRIPT.encode()).hexdigest()
+
+
+def script_sha(text: str) -> str:
+    """The digest a server knows a script by (EVALSHA)."""
+    return hashlib.sha1(text.encode()).hexdigest()
 
 
 class RedisFrame:
@@ -79,7 +86,7 @@ class RedisFrame:
     def _script(self, record: PoseRecord, rest: bytes, ttl_s: int) -> list[tuple[Any, ...]]:
         """The commit as commands for one connection: the script (EVALSHA directly: a Script object in a
         pipeline costs a SCRIPT EXISTS round trip per call), then WAIT where replicas must have it."""
-        out: list[tuple[Any, ...]] = [("EVALSHA", self.store._commit.sha, len(self.keys), *self.keys, self.token,
+        out: list[tuple[Any, ...]] = [("EVALSHA", COMMIT_SHA, len(self.keys), *self.keys, self.token,
                                        record.to_compact(), ttl_s, rest)]  # fmt: skip
         if self.store.wait_replicas:
             out.append(("WAIT", self.store.wait_replicas, self.store.wait_timeout_ms))

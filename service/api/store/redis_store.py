@@ -30,10 +30,9 @@ from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 import redis
-from redis.cluster import RedisCluster
 
 from service.api.store.base import PoseRecord, RecordPage, SessionMissingError, StoreUnavailableError
-from service.api.store.redis_frame import COMMIT_SCRIPT, RedisFrame, staged_key
+from service.api.store.redis_frame import RedisFrame, script_sha, staged_key
 from service.api.store.redis_keys import DOWN, INDEX, connect, key
 
 __all__ = ["RedisStore"]
@@ -74,14 +73,12 @@ class RedisStore:
 
     def __init__(self, url: str | None = None, *, cluster_nodes: str | None = None, wait_replicas: int = 0,
                  wait_timeout_ms: int = 1000) -> None:  # fmt: skip
-        self.r: Any = connect(url, cluster_nodes)
-        self.cluster = isinstance(self.r, RedisCluster)
+        self._address = (url, cluster_nodes)
+        self._client: Any = None  # made on first use: a cluster client reads the slots when it is made
+        self._client_guard = threading.Lock()
+        self.cluster = bool(cluster_nodes) or "cluster=true" in (url or "").partition("?")[2].split("&")
         self.url = f"cluster {cluster_nodes}" if cluster_nodes else str(url)
         self.wait_replicas, self.wait_timeout_ms = wait_replicas, wait_timeout_ms
-        self._commit = self.r.register_script(COMMIT_SCRIPT)
-        self._release = self.r.register_script(_RELEASE)
-        self._create = self.r.register_script(_CREATE)
-        self._reset = self.r.register_script(_RESET)
         # locks this process holds but could not release (the store was down): released as soon as it
         # answers again, by a thread of their own, so that a restarted Redis (its AOF keeps the lock
         # with its 60 s expiry) does not keep the session busy until then; the token fences as before
@@ -89,6 +86,27 @@ class RedisStore:
         self._unreleased_guard = threading.Lock()
         self._sweeper: threading.Thread | None = None
         self._closing = threading.Event()
+
+    @property
+    def r(self) -> Any:
+        """The client (``redis.Redis`` or ``RedisCluster``); a cluster none of whose nodes answers is
+        :class:`StoreUnavailableError` here, as any other call to a store that is down."""
+        if self._client is None:
+            with self._client_guard:
+                if self._client is None:
+                    try:
+                        self._client = connect(*self._address)
+                    except (redis.exceptions.RedisError, redis.exceptions.RedisClusterException) as exc:
+                        raise StoreUnavailableError(f"Redis at {self.url} is unreachable: {exc}") from exc
+        return self._client
+
+    def _script(self, text: str, keys: list[str], args: list[Any] | tuple[Any, ...] = ()) -> Any:
+        """Run a script by its digest, loading it where the server does not have it (on a cluster: the node
+        of the keys' slot)."""
+        try:
+            return self.r.evalsha(script_sha(text), len(keys), *keys, *args)
+        except redis.exceptions.NoScriptError:
+            return self.r.eval(text, len(keys), *keys, *args)
 
     def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
         try:
@@ -121,7 +139,7 @@ class RedisStore:
         # the index first (another slot on a cluster): it may name a session that never came to be
         self._call(self.r.zadd, INDEX, {session_id: time.time()})
         keys = [_k(session_id, p) for p in ("meta", "state", "traj")]
-        self._call(self._create, keys=keys, args=[json.dumps(meta), ttl_s])
+        self._call(self._script, _CREATE, keys, [json.dumps(meta), ttl_s])
 
     def meta(self, session_id: str) -> dict[str, Any] | None:
         raw = self._call(self.r.get, _k(session_id, "meta"))
@@ -190,7 +208,7 @@ class RedisStore:
     def _release_or_later(self, lock: str, staged: str, token: str) -> None:
         """Release a lock this process holds; while the store cannot be reached, as soon as it can."""
         try:
-            self._release(keys=[lock, staged], args=[token])
+            self._script(_RELEASE, [lock, staged], [token])
         except _DOWN:
             with self._unreleased_guard:
                 self._unreleased[(lock, staged)] = token
@@ -204,7 +222,7 @@ class RedisStore:
                 pending = dict(self._unreleased)
             for (lock, staged), token in pending.items():
                 try:
-                    self._release(keys=[lock, staged], args=[token])
+                    self._script(_RELEASE, [lock, staged], [token])
                 except _DOWN_OR_LOADING:
                     break  # still down (or loading its AOF): the next round
                 with self._unreleased_guard:
@@ -273,7 +291,7 @@ class RedisStore:
     def reset(self, session_id: str) -> None:
         """Drop the trajectory and the checkpoint; the generation counter tells watchers (its TTL: the
         meta key's, renewed by each commit)."""
-        self._call(self._reset, keys=[_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")])
+        self._call(self._script, _RESET, [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")])
 
     def delete(self, session_id: str) -> bool:
         parts = ("meta", "state", "traj", "gt", "gen", "view", "watched")
@@ -288,12 +306,13 @@ class RedisStore:
         """Close the pooled connections (a later call opens new ones); locks still owed a release are left
         to their expiry."""
         self._closing.set()
-        self.r.close()
+        if self._client is not None:
+            self._client.close()
 
     def ping(self) -> bool:
         try:
             return bool(self.r.ping())
-        except (redis.exceptions.RedisError, redis.exceptions.RedisClusterException):
+        except (redis.exceptions.RedisError, redis.exceptions.RedisClusterException, StoreUnavailableError):
             return False
 
 

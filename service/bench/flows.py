@@ -12,6 +12,7 @@ resolution) and Farnebäck (OpenCV's other dense flow in the main module). Per c
 
 from __future__ import annotations
 
+import itertools
 import statistics
 import time
 from pathlib import Path
@@ -74,20 +75,21 @@ def _pair_ms(source: FlowSource, images: list[NDArray[np.uint8]], repeats: int) 
     return float(statistics.median(times))
 
 
-def _vo_ate(data: Path, name: str, depth: DepthKind, flow: FlowSource) -> dict[str, Any]:
+def _vo_ate(data: Path, name: str, depth: DepthKind, flow: FlowSource, frames: int | None) -> dict[str, Any]:
     seq = open_sequence(data / name)
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
     depth_source, _ = build_sources(recipe)
     vo = VisualOdometry(seq.camera, flow, depth_source, config_for(recipe.depth, DfvoConfig()))
-    frames = seq.frames(depth=depth is DepthKind.IMAGE)
-    results = list(measured_results(vo, frames, InThreadMeasurer(vo.depth_source, vo.flow_source)))
+    stream = itertools.islice(seq.frames(depth=depth is DepthKind.IMAGE), frames)
+    results = list(measured_results(vo, stream, InThreadMeasurer(vo.depth_source, vo.flow_source)))
     assert seq.ground_truth is not None
     six = evaluate_against(seq.ground_truth, results, Alignment.SIX_DOF)
     return {"ate_6dof_m": six.ate, "rpe_deg": six.rpe_deg, "lost": sum(str(r.state) == "lost" for r in results)}
 
 
 def bench_flows(data: Path, repeats: int = 30, sequences: tuple[tuple[str, DepthKind], ...] = SEQUENCES,
-                only: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
+                only: list[str] | None = None, frames: int | None = None) -> dict[str, Any]:  # fmt: skip
+    """``only``: those candidates; ``frames``: the first N frames of each sequence (default: all)."""
     seq = open_sequence(data / "kitti/06_f0000-0050")
     images = [np.asarray(cv2.resize(to_gray(seq.frame(s).image), WORK_SIZE, interpolation=cv2.INTER_AREA), np.uint8)
               for s in seq.specs[:8]]  # fmt: skip
@@ -98,7 +100,7 @@ def bench_flows(data: Path, repeats: int = 30, sequences: tuple[tuple[str, Depth
         row: dict[str, Any] = {"flow": name, "pair_ms_640x192": _pair_ms(source, images, repeats), **checks[name]}
         for seq_name, depth in sequences:
             if (data / seq_name).exists():
-                row[seq_name] = _vo_ate(data, seq_name, depth, source)
+                row[seq_name] = _vo_ate(data, seq_name, depth, source, frames)
         rows.append(row)
     base = next((r for r in rows if r["flow"] == "dis-medium"), rows[0])
     for r in rows:

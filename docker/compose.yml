@@ -7,6 +7,9 @@ x-dfvo: &dfvo
     context: ..
     dockerfile: docker/Dockerfile
   restart: unless-stopped
+  # the topology's memory budget: 2 GiB a replica, 512 MiB Redis, 64 MiB nginx (4.6 GiB in all); with 64
+  # sessions streaming KITTI at once (dfvo bench gateway SEQ --sessions 64) the whole of it peaked at 2.5 GB
+  mem_limit: 2g
   environment: &dfvo-env
     DFVO_REDIS_URL: redis://redis:6379/0
     DFVO_WORKERS: auto  # networks in a worker pool on more than two cores (README: Where the networks run)
@@ -23,6 +26,7 @@ services:
     # its replica once Redis answers again)
     command: ["redis-server", "--save", "", "--appendonly", "yes", "--appendfsync", "everysec"]
     restart: unless-stopped
+    mem_limit: 512m
     volumes:
       - redis-data:/data
     healthcheck:
@@ -41,6 +45,7 @@ services:
   gateway:
     image: nginx:1.27-alpine
     restart: unless-stopped
+    mem_limit: 64m
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
     ports:

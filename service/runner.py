@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from dfvo_core import DfvoConfig, Frame, FrameResult, OdometryState, VisualOdometry
 from dfvo_core.evaluation import Alignment, OdometryMetrics, evaluate_odometry
+from dfvo_core.sources.base import FlowSource
 from models.measure import InThreadMeasurer, Lookahead
 from models.recipe import DepthKind, FlowKind, SourceRecipe, build_sources, config_for
 from models.registry import ModelSet
@@ -75,9 +76,12 @@ def recipe_for(
                                 stereo_baseline_m=seq.baseline_m, precision=precision)  # fmt: skip
 
 
-def build_odometry(seq: Sequence, recipe: SourceRecipe, config: DfvoConfig) -> VisualOdometry:
+def build_odometry(seq: Sequence, recipe: SourceRecipe, config: DfvoConfig,
+                   flow: FlowSource | None = None) -> VisualOdometry:  # fmt: skip
+    """The recipe's pipeline for ``seq``; ``flow``: another flow source in place of the recipe's (what
+    ``dfvo bench flows`` compares)."""
     depth_source, flow_source = build_sources(recipe)
-    return VisualOdometry(seq.camera, flow_source, depth_source, config_for(recipe.depth, config))
+    return VisualOdometry(seq.camera, flow or flow_source, depth_source, config_for(recipe.depth, config))
 
 
 def measured_results(vo: VisualOdometry, frames: Iterator[Frame], measurer: Measurer, stream: str = "run",

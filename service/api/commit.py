@@ -92,7 +92,7 @@ class Committer:
                 raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
         return public, record_s
 
-    def publish_view(self, put: Callable[[bytes], None], result: FrameResult, measured: Measurement) -> None:
+    def publish_view(self, put: Callable[[bytes], object], result: FrameResult, measured: Measurement) -> None:
         """Store the frame's view for its watchers (``put``), in a writer thread, off the answer's path; best
         effort: a view that cannot be encoded or stored is skipped (the next frame brings another)."""
 

@@ -218,7 +218,9 @@ class SessionManager:
             t["tracked"] = time.perf_counter()
             public, record_s = self.committer.commit(txn, session_id, state, result, measured, staged)
             if txn.watched:  # a viewer is open: the frame's image and correspondences for it
-                self.committer.publish_view(lambda b: self.store.set_view(session_id, b, VIEW_TTL_S), result, measured)
+                gen = txn.generation
+                put = lambda b: self.store.set_view(session_id, b, result.frame_index, gen, VIEW_TTL_S)  # noqa: E731
+                self.committer.publish_view(put, result, measured)
             self.frames.remember(session_id, state, result)
             return _timed(public, upload.received_at, t, record_s)
 

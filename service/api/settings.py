@@ -26,7 +26,10 @@ class Settings(BaseSettings):
         0, ge=0, le=16, description="a frame is acknowledged once this many replicas of its Redis primary have it "
         "(WAIT after the commit); 1 on a cluster with a replica per primary: a failover loses no acknowledged frame",
     )
-    redis_wait_timeout_ms: int = Field(1000, ge=1, description="how long a commit waits for its replicas (else 503)")
+    redis_wait_timeout_ms: int = Field(
+        1000, ge=1, le=4000, description="how long a commit waits for its replicas (else 503); below the "
+        "store's 5 s socket timeout, so that a slow WAIT is never taken for a connection that went away",
+    )
     session_ttl_s: int = Field(3600, ge=10, description="idle sessions expire after this")
     max_sessions: int = Field(64, ge=1)
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)

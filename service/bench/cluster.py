@@ -31,10 +31,9 @@ import httpx
 import numpy as np
 import redis
 
-from service.api.schemas import CameraIn
 from service.api.store.redis_keys import key
 from service.api.store.redis_store import RedisStore
-from service.bench.gateway import in_process_positions
+from service.bench.gateway import in_process_positions, session_body
 from service.bench.load import marginal_stream_bytes
 from service.bench.local_redis import LocalRedis, LocalRedisCluster, free_port
 from service.bench.service import start_service
@@ -61,11 +60,12 @@ def stream_sessions(url: str, body: dict[str, Any], parts: list[dict[str, Any]],
     ``after_frame = (k, fn)``: ``fn(session ids)`` runs once every session has frame ``k`` acknowledged
     (the others wait), e.g. to kill a store node."""
     out, guard = Streamed(), threading.Lock()
-    barrier = threading.Barrier(sessions, action=None) if after_frame else None
+    barrier = threading.Barrier(sessions, timeout=600) if after_frame else None  # broken when a session fails
     ids: list[str] = []
 
     def call(c: httpx.Client, method: str, path: str, **kw: Any) -> httpx.Response:
         refused_at = None
+        deadline = time.perf_counter() + 300  # refused for longer than this: the run has failed
         while True:
             r = c.request(method, path, **kw)
             with guard:
@@ -76,6 +76,8 @@ def stream_sessions(url: str, body: dict[str, Any], parts: list[dict[str, Any]],
                         out.longest_refusal_s = max(out.longest_refusal_s, time.perf_counter() - refused_at)
                 return r
             refused_at = refused_at or time.perf_counter()
+            if time.perf_counter() > deadline:
+                raise RuntimeError(f"{method} {path} refused for 300 s: {r.status_code} {r.text[:200]}")
             retry = r.headers.get("retry-after")
             if retry is None:
                 with guard:
@@ -83,6 +85,14 @@ def stream_sessions(url: str, body: dict[str, Any], parts: list[dict[str, Any]],
             time.sleep(min(float(retry or 1), 2.0))
 
     def session(_: int) -> None:
+        try:
+            stream_one()
+        except BaseException:
+            if barrier is not None:
+                barrier.abort()  # the others stop waiting for this one
+            raise
+
+    def stream_one() -> None:
         with httpx.Client(base_url=url, timeout=300) as c:
             sid = call(c, "POST", "/sessions", json=body).json()["id"]
             with guard:
@@ -106,11 +116,7 @@ def stream_sessions(url: str, body: dict[str, Any], parts: list[dict[str, Any]],
 
 def _frames(source: str, frames: int) -> tuple[dict[str, Any], list[dict[str, Any]], np.ndarray]:
     seq = open_sequence(source)
-    stereo = bool(seq.has_right and seq.baseline_m)
-    body: dict[str, Any] = {"camera": CameraIn.of(seq.camera).model_dump(), "depth": "stereo" if stereo else "none",
-                            "flow": "dis"}  # fmt: skip
-    if stereo:
-        body["stereo_baseline_m"] = seq.baseline_m
+    stereo, body = session_body(seq)
     parts = [{"image": ("l.png", s.image.read_bytes(), "image/png"),  # type: ignore[union-attr]
               **({"right": ("r.png", s.right_image.read_bytes(), "image/png")} if stereo else {})}  # type: ignore[union-attr]
              for s in seq.specs[:frames]]  # fmt: skip
@@ -132,7 +138,8 @@ def _net(ports: list[int]) -> dict[int, tuple[int, int]]:
     """Per server: (network bytes in, bytes sent to its replicas) so far."""
     out = {}
     for port in ports:
-        stats = redis.Redis(port=port).info("stats")
+        with redis.Redis(port=port) as client:
+            stats = client.info("stats")
         out[port] = (int(stats["total_net_input_bytes"]), int(stats.get("total_net_repl_output_bytes", 0)))
     return out
 
@@ -145,8 +152,12 @@ def _sent(
 
 
 def _primaries(cluster: LocalRedisCluster) -> list[int]:
-    return [n.port for n in cluster.nodes if n.proc is not None
-            and redis.Redis(port=n.port).info("replication")["role"] == "master"]  # fmt: skip
+    out = []
+    for node in (n for n in cluster.nodes if n.proc is not None):
+        with redis.Redis(port=node.port) as client:
+            if client.info("replication")["role"] == "master":
+                out.append(node.port)
+    return out
 
 
 def _figures(name: str, s: Streamed, expected: np.ndarray, frames: int, net: tuple[int, int],
@@ -225,7 +236,8 @@ def _failover(url: str, body: dict[str, Any], parts: list[dict[str, Any]], sessi
         deadline = time.perf_counter() + 60
         while cluster.node_serving(probe).port == node.port and time.perf_counter() < deadline:
             time.sleep(0.1)
-        killed["replica_took_over_s"] = time.perf_counter() - t0
+        if cluster.node_serving(probe).port != node.port:
+            killed["replica_took_over_s"] = time.perf_counter() - t0
         node.start()
         killed["killed_node_back_s"] = time.perf_counter() - t0
 

@@ -22,18 +22,18 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core import DfvoConfig, FlowPair, VisualOdometry
+from dfvo_core import DfvoConfig, FlowPair
 from dfvo_core.evaluation import Alignment
 from dfvo_core.frames import to_gray
 from dfvo_core.sources.base import FlowSource
 from dfvo_core.sources.dis_flow import DisFlow
 from models.measure import InThreadMeasurer
-from models.recipe import DepthKind, FlowKind, build_sources, config_for
+from models.recipe import DepthKind, FlowKind
 from models.registry import resolve_model_set
 from service.bench.models import _flow_checks
 from service.io.datasets import open_sequence
 from service.io.training_data import WORK_SIZE
-from service.runner import evaluate_against, measured_results, recipe_for
+from service.runner import build_odometry, evaluate_against, measured_results, recipe_for
 
 __all__ = ["FarnebackFlow", "bench_flows", "candidates"]
 
@@ -78,8 +78,7 @@ def _pair_ms(source: FlowSource, images: list[NDArray[np.uint8]], repeats: int) 
 def _vo_ate(data: Path, name: str, depth: DepthKind, flow: FlowSource, frames: int | None) -> dict[str, Any]:
     seq = open_sequence(data / name)
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
-    depth_source, _ = build_sources(recipe)
-    vo = VisualOdometry(seq.camera, flow, depth_source, config_for(recipe.depth, DfvoConfig()))
+    vo = build_odometry(seq, recipe, DfvoConfig(), flow=flow)
     stream = itertools.islice(seq.frames(depth=depth is DepthKind.IMAGE), frames)
     results = list(measured_results(vo, stream, InThreadMeasurer(vo.depth_source, vo.flow_source)))
     assert seq.ground_truth is not None
@@ -94,6 +93,8 @@ def bench_flows(data: Path, repeats: int = 30, sequences: tuple[tuple[str, Depth
     images = [np.asarray(cv2.resize(to_gray(seq.frame(s).image), WORK_SIZE, interpolation=cv2.INTER_AREA), np.uint8)
               for s in seq.specs[:8]]  # fmt: skip
     sources = {k: v for k, v in candidates().items() if not only or k in only}
+    if not sources:
+        raise ValueError(f"no flow candidate among {only}; choose from {sorted(candidates())}")
     checks = _flow_checks(sources, data)
     rows = []
     for name, source in sources.items():

@@ -40,7 +40,8 @@ from service.client import DfvoClient
 from service.io.datasets import Sequence, open_sequence
 from service.runner import build_odometry
 
-__all__ = ["bench_gateway", "bench_gateway_load", "gateway_config", "in_process_positions", "nginx_binary", "topology"]
+__all__ = ["bench_gateway", "bench_gateway_load", "gateway_config", "in_process_positions", "nginx_binary",
+           "session_body", "topology"]
 
 NGINX_CONF = Path(__file__).resolve().parents[2] / "docker" / "nginx.conf"
 
@@ -114,11 +115,7 @@ def bench_gateway(source: str, frames: int | None = None) -> dict[str, Any]:
     if binary is None:
         raise RuntimeError("needs redis-server (the replicas share one)")
     seq = open_sequence(source)
-    stereo = bool(seq.has_right and seq.baseline_m)
-    body: dict[str, Any] = {"camera": CameraIn.of(seq.camera).model_dump(), "depth": "stereo" if stereo else "none",
-                            "flow": "dis"}  # fmt: skip
-    if stereo:
-        body["stereo_baseline_m"] = seq.baseline_m
+    stereo, body = session_body(seq)
     specs = seq.specs[:frames] if frames else seq.specs
     messages = [
         StreamMessage(s.index, s.timestamp, _read(s.image) or b"", _read(s.right_image) if stereo else None)
@@ -152,6 +149,17 @@ def bench_gateway(source: str, frames: int | None = None) -> dict[str, Any]:
     }
 
 
+def session_body(seq: Sequence) -> tuple[bool, dict[str, Any]]:
+    """(stereo?, the session's body): stereo depth where the sequence has right images, else none; DIS
+    flow (what :func:`in_process_positions` tracks with)."""
+    stereo = bool(seq.has_right and seq.baseline_m)
+    body: dict[str, Any] = {"camera": CameraIn.of(seq.camera).model_dump(), "depth": "stereo" if stereo else "none",
+                            "flow": "dis"}  # fmt: skip
+    if stereo:
+        body["stereo_baseline_m"] = seq.baseline_m
+    return stereo, body
+
+
 def _read(path: Path | None) -> bytes | None:
     return None if path is None else path.read_bytes()
 
@@ -165,12 +173,8 @@ def bench_gateway_load(source: str, sessions: int = 64, frames: int = 10) -> dic
     if binary is None:
         raise RuntimeError("needs redis-server (the replicas share one)")
     seq = open_sequence(source)
-    stereo = bool(seq.has_right and seq.baseline_m)
+    stereo, body = session_body(seq)
     expected = in_process_positions(seq, frames)
-    body: dict[str, Any] = {"camera": CameraIn.of(seq.camera).model_dump(), "depth": "stereo" if stereo else "none",
-                            "flow": "dis"}  # fmt: skip
-    if stereo:
-        body["stereo_baseline_m"] = seq.baseline_m
     parts = [{"image": ("l.png", _read(s.image) or b"", "image/png"),
               **({"right": ("r.png", _read(s.right_image) or b"", "image/png")} if stereo else {})}
              for s in seq.specs[:frames]]  # fmt: skip

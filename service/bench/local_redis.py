@@ -109,16 +109,21 @@ class LocalRedisCluster:
         return ",".join(f"127.0.0.1:{n.port}" for n in self.nodes if n.proc is not None)
 
     def start(self, timeout_s: float = 30.0) -> None:
-        for node in self.nodes:
-            node.port = _cluster_port()  # its bus listens 10000 above
-            node.start()
-        addresses = [f"127.0.0.1:{n.port}" for n in self.nodes]
-        subprocess.run(
-            [self.cli, "--cluster", "create", *addresses, "--cluster-replicas", str(self.replicas_per_master),
-             "--cluster-yes"],
-            check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=60,
-        )  # fmt: skip
-        self.wait_ok(timeout_s)
+        """Start the nodes and join them; on any failure every node started is stopped again."""
+        try:
+            for node in self.nodes:
+                node.port = _cluster_port()  # its bus listens 10000 above
+                node.start()
+            addresses = [f"127.0.0.1:{n.port}" for n in self.nodes]
+            subprocess.run(
+                [self.cli, "--cluster", "create", *addresses, "--cluster-replicas", str(self.replicas_per_master),
+                 "--cluster-yes"],
+                check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=60,
+            )  # fmt: skip
+            self.wait_ok(timeout_s)
+        except BaseException:
+            self.stop()
+            raise
 
     def wait_ok(self, timeout_s: float = 30.0) -> None:
         """Until every live node says ``cluster_state:ok`` and sees ``masters`` primaries serving slots."""

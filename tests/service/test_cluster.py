@@ -94,16 +94,20 @@ def test_a_primary_killed_mid_stream_loses_no_acknowledged_frame(
 def test_a_commit_short_of_its_replicas_is_refused_and_not_answered_as_replicated(
     redis_url: str, drive: tuple[dict, list[dict], np.ndarray]
 ) -> None:
-    """A lone server has no replica: with ``wait_replicas=1`` the frame is stored but not acknowledged
-    (503), and sending it again is refused the same way, never answered as if it were replicated."""
+    """A lone server has no replica: with ``wait_replicas=1`` a session's creation and a frame are stored
+    but not acknowledged (503), and a frame sent again is refused the same way, never answered as if it
+    were replicated."""
     from fastapi.testclient import TestClient
 
     from service.api.app import create_app
 
     store = RedisStore(redis_url, wait_replicas=1, wait_timeout_ms=20)
     body, parts, _ = drive
+    with TestClient(create_app(Settings(workers=0), RedisStore(redis_url))) as plain:
+        sid = plain.post("/sessions", json=body).json()["id"]  # created where nothing waits for replicas
     with TestClient(create_app(Settings(workers=0), store)) as c:
-        sid = c.post("/sessions", json=body).json()["id"]
+        r = c.post("/sessions", json=body)
+        assert r.status_code == 503 and "0 of 1 replicas" in r.json()["detail"], r.text
         files = parts[0]
         for _ in range(2):
             r = c.post(f"/sessions/{sid}/frames", params={"frame_index": 0}, files=files)
@@ -153,3 +157,66 @@ def test_a_cluster_that_is_not_there_is_503_not_a_service_that_does_not_start() 
         r = c.post("/sessions", json={"camera": {"fx": 100, "fy": 100, "cx": 32, "cy": 24, "width": 64, "height": 48}})
         assert r.status_code == 503 and r.json()["error"] == "store_unavailable" and r.headers["retry-after"]
         assert c.get("/readyz").status_code == 503
+
+
+@pytest.mark.parametrize("kind", ["memory", pytest.param("redis", marks=pytest.mark.redis)])
+def test_a_view_is_kept_only_if_newest_for_a_live_session_not_reset_since(
+    kind: str, request: pytest.FixtureRequest
+) -> None:
+    """Views are written after their frame's lock is released: one of an older frame (two replicas finishing
+    out of order), of before a reset, or of a deleted session must not land."""
+    from service.api.store import MemoryStore
+
+    store = MemoryStore() if kind == "memory" else RedisStore(request.getfixturevalue("redis_url"))
+    sid = "view0123456789abcdef0123456789ab"
+    store.create(sid, {"a": 1}, ttl_s=600)
+    assert store.set_view(sid, b"five", 5, "0", 60) and store.view(sid) == b"five"
+    assert not store.set_view(sid, b"four", 4, "0", 60) and store.view(sid) == b"five"  # older: refused
+    store.reset(sid)
+    assert store.view(sid) is None
+    assert not store.set_view(sid, b"six", 6, "0", 60)  # tracked before the reset
+    assert store.set_view(sid, b"zero", 0, "1", 60) and store.view(sid) == b"zero"
+    assert store.delete(sid)
+    assert not store.set_view(sid, b"one", 1, "1", 60) and store.view(sid) is None
+    if isinstance(store, RedisStore):
+        assert not store.r.exists(key(sid, "view"))  # nothing left behind for the expiry to find
+
+
+def test_an_error_reply_to_a_sent_commit_is_store_unavailable_and_the_connection_goes_back(redis_url: str) -> None:
+    """CLUSTERDOWN, TRYAGAIN, READONLY, OOM to the commit script (or to its WAIT): 503, never a raw error (a
+    500); every reply is read first, so the pooled connection stays in step."""
+    import redis
+
+    from service.api.store.base import StoreUnavailableError
+    from service.api.store.redis_frame import RedisFrame, _PendingCommit
+
+    class Conn:
+        def __init__(self, replies: list[object]) -> None:
+            self.replies = replies
+
+        def read_response(self) -> object:
+            reply = self.replies.pop(0)
+            if isinstance(reply, Exception):
+                raise reply
+            return reply
+
+        def disconnect(self) -> None: ...
+
+    class Pool:
+        def __init__(self) -> None:
+            self.released: list[Conn] = []
+
+        def release(self, conn: Conn) -> None:
+            self.released.append(conn)
+
+    txn = RedisFrame(RedisStore(redis_url), "sid", "token", {}, None, 60_000)
+    errors = [redis.exceptions.ClusterDownError("CLUSTERDOWN"), redis.exceptions.TryAgainError("TRYAGAIN"),
+              redis.exceptions.ReadOnlyError("READONLY"), redis.exceptions.OutOfMemoryError("OOM")]  # fmt: skip
+    for replies in ([e, 0] for e in errors):
+        conn, pool = Conn(replies), Pool()
+        with pytest.raises(StoreUnavailableError, match="refused the commit"):
+            _PendingCommit(txn, conn, pool, (None, b"rest", 60), 2).wait()
+        assert conn.replies == [] and pool.released == [conn]
+    conn = Conn([1, redis.exceptions.ResponseError("ERR WAIT cannot be used with replica instances")])
+    with pytest.raises(StoreUnavailableError):
+        _PendingCommit(txn, conn, Pool(), (None, b"rest", 60), 2).wait()

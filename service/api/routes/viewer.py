@@ -94,13 +94,14 @@ async def _events(
         chunks = []
         if look.restarted and last_index is not None:
             chunks.append(_event("reset", {"session_id": session_id}))  # the store says so
-            last_index = None
+            last_index = view_index = None
         elif not look.records and last_index is not None and look.newest_index is None:
             chunks.append(_event("reset", {"session_id": session_id}))  # reset, no frame since
-            last_index = None
+            last_index = view_index = None
         for record in look.records:
             if last_index is not None and record.frame_index <= last_index:
                 chunks.append(_event("reset", {"session_id": session_id}))  # reset, frames sent again since
+                view_index = None
             chunks.append(_event("pose", pose_event(record)))
             last_index = record.frame_index
         # the view of a frame is stored just after its commit: looked for until it is the newest pose's,

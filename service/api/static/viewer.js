@@ -230,9 +230,18 @@
   // was in the previous frame to where it is now, a dot at the latter.
   const imageCanvas = document.getElementById("image");
   const imageCaption = document.getElementById("image-caption");
+  let imageLoads = 0; // an image that finishes loading after a newer one was asked for is not drawn
+  function clearImage() {
+    imageLoads += 1;
+    imageCanvas.getContext("2d").clearRect(0, 0, imageCanvas.width, imageCanvas.height);
+    view.image = null;
+    imageCaption.textContent = "its image appears while this page is open";
+  }
   function drawImage(f) {
     const img = new Image();
+    const load = ++imageLoads;
     img.onload = () => {
+      if (load !== imageLoads) return;
       imageCanvas.width = f.width; imageCanvas.height = f.height;
       const ctx = imageCanvas.getContext("2d");
       ctx.drawImage(img, 0, 0, f.width, f.height);
@@ -273,6 +282,7 @@
   events.addEventListener("frame", (e) => drawImage(JSON.parse(e.data)));
   events.addEventListener("reset", () => {
     frames.length = 0;
+    clearImage();
     view.resets += 1;
     setStatus("reset");
     schedule();

@@ -176,6 +176,7 @@ class FrameTxn(Protocol):
     meta: dict[str, Any]
     last: PoseRecord | None
     watched: bool  # someone watches the session's viewer: keep this frame's view (SessionStore.set_view)
+    generation: str  # the session's reset generation when the lock was taken
 
     def stage(self, bulk: bytes) -> None: ...
     def replicated(self) -> None:
@@ -237,8 +238,10 @@ class SessionStore(Protocol):
         (``FrameTxn.watched``) and keep their view. Nothing is kept of frames nobody watches."""
         ...
 
-    def set_view(self, session_id: str, data: bytes, ttl_s: int) -> None:
-        """The newest frame's view (its image and selected correspondences, an opaque blob); a reset drops it."""
+    def set_view(self, session_id: str, data: bytes, frame_index: int, generation: str, ttl_s: int) -> bool:
+        """Keep a frame's view (its image and selected correspondences, an opaque blob) as the newest, unless
+        the session is gone, was reset since ``generation`` or has a newer one (False then); a reset drops
+        it."""
         ...
 
     def view(self, session_id: str) -> bytes | None: ...

@@ -24,7 +24,7 @@ class MemoryStore:
         self._generation: dict[str, int] = {}
         self._ground_truth: dict[str, bytes] = {}  # bumped by every reset: a cursor of before it starts again
         self._watched: dict[str, float] = {}  # until when a viewer watches
-        self._views: dict[str, bytes] = {}
+        self._views: dict[str, tuple[int, bytes]] = {}  # (frame index, view)
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
 
@@ -95,13 +95,17 @@ class MemoryStore:
     def is_watched(self, session_id: str) -> bool:
         return self._watched.get(session_id, 0.0) > time.monotonic()
 
-    def set_view(self, session_id: str, data: bytes, ttl_s: int) -> None:
+    def set_view(self, session_id: str, data: bytes, frame_index: int, generation: str, ttl_s: int) -> bool:
         with self._guard:
-            if session_id in self._meta:
-                self._views[session_id] = data
+            newest = self._views.get(session_id, (-1, b""))[0]
+            current = str(self._generation.get(session_id, 0))
+            if session_id not in self._meta or generation != current or frame_index <= newest:
+                return False
+            self._views[session_id] = (frame_index, data)
+            return True
 
     def view(self, session_id: str) -> bytes | None:
-        return self._views.get(session_id)
+        return self._views.get(session_id, (0, None))[1]
 
     def reset(self, session_id: str) -> None:
         with self._guard:
@@ -148,6 +152,7 @@ class _MemoryFrame:
         self.store, self.session_id, self.meta = store, session_id, meta
         self.last = store.last(session_id)
         self.watched = store.is_watched(session_id)
+        self.generation = str(store._generation.get(session_id, 0))
         self._bulk: bytes | None = None
 
     def replicated(self) -> None:

@@ -58,9 +58,10 @@ def script_sha(text: str) -> str:
 
 class RedisFrame:
     def __init__(self, store: RedisStore, session_id: str, token: str, meta: dict[str, Any],
-                 last: PoseRecord | None, expiry_ms: int, watched: bool = False) -> None:  # fmt: skip
+                 last: PoseRecord | None, expiry_ms: int, watched: bool = False,
+                 generation: str = "0") -> None:  # fmt: skip
         self.store, self.session_id, self.token, self.meta, self.last = store, session_id, token, meta, last
-        self.watched = watched
+        self.watched, self.generation = watched, generation
         self.staged_key = staged_key(session_id, token)
         # the commit script's keys
         self.keys = [key(session_id, what) for what in ("lock", "traj", "state", "meta")]
@@ -80,7 +81,11 @@ class RedisFrame:
         pipe = self.store._call(self.store.node, self.session_id).pipeline(transaction=False)
         pipe.set(key(self.session_id, "lock"), self.token, xx=True, keepttl=True)
         pipe.execute_command("WAIT", self.store.wait_replicas, self.store.wait_timeout_ms)
-        _, acked = self.store._call(pipe.execute)
+        try:
+            _, acked = self.store._call(pipe.execute)
+        except redis.exceptions.AskError as exc:  # MOVED: the slot has a new primary; the client sends again
+            self.store.refresh_topology()
+            raise StoreUnavailableError(f"the session's slot moved ({exc}); send the frame again") from exc
         self._check_replicated(acked)
 
     def _script(self, record: PoseRecord, rest: bytes, ttl_s: int) -> list[tuple[Any, ...]]:
@@ -189,8 +194,10 @@ class _PendingCommit:
                 store.refresh_topology()
             self.txn.commit(*self.args, staged=True)  # loads it where needed and commits
             return
-        if isinstance(done, Exception):
-            raise done
+        for reply in replies:  # CLUSTERDOWN, TRYAGAIN, READONLY (a primary demoted), OOM, ...: a store problem
+            if isinstance(reply, Exception):
+                store.refresh_topology()
+                raise StoreUnavailableError(f"Redis at {store.url} refused the commit: {reply}") from reply
         self.txn._check(done)
         if self.replies > 1:
             self.txn._check_replicated(replies[1])

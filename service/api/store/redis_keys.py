@@ -31,11 +31,14 @@ _LEGACY_INDEX = "dfvo:sessions"
 # the parts a session keeps beyond its transient lock and staged checkpoints
 _PARTS = ("meta", "state", "traj", "gt", "gen")
 # what means "the store cannot answer now" (the service answers 503 with Retry-After): a server that is
-# down or timing out, and a cluster failing over (a slot without a primary, CLUSTERDOWN, TRYAGAIN)
+# down, timing out or out of memory, and a cluster failing over (a slot without a primary, CLUSTERDOWN,
+# TRYAGAIN, a write to a demoted primary)
 DOWN: tuple[type[Exception], ...] = (
     redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, redis.exceptions.ClusterError,
     redis.exceptions.TryAgainError, redis.exceptions.SlotNotCoveredError,
     redis.exceptions.RedisClusterUnreachableError,
+    redis.exceptions.ReadOnlyError,  # a primary demoted to a replica under us
+    redis.exceptions.OutOfMemoryError,
 )  # fmt: skip
 
 Client = redis.Redis | RedisCluster

@@ -61,6 +61,18 @@ local ttl = redis.call('pttl', KEYS[4])
 if ttl > 0 then redis.call('pexpire', KEYS[3], ttl) end
 return 1
 """
+# KEYS: meta, view, gen; ARGV: the view, ttl (s), its frame index, the reset generation it was tracked in.
+# Written after its frame's lock is released, so only while the session exists, has not been reset since,
+# and has no newer view (frames of one session may be finished by two replicas out of order)
+_SET_VIEW = """
+if redis.call('exists', KEYS[1]) == 0 then return 0 end
+if (redis.call('get', KEYS[3]) or '0') ~= ARGV[4] then return 0 end
+local newest = redis.call('hget', KEYS[2], 'f')
+if newest and tonumber(newest) >= tonumber(ARGV[3]) then return 0 end
+redis.call('hset', KEYS[2], 'f', ARGV[3], 'd', ARGV[1])
+redis.call('expire', KEYS[2], ARGV[2])
+return 1
+"""
 _CREATING_S = 60.0  # an index entry without metadata younger than this may be a session being created
 _RETRY_S = 0.02  # polling interval while another holder has the lock
 _SWEEP_S = 0.25  # how often locks left behind by a store outage are retried
@@ -108,6 +120,32 @@ class RedisStore:
         except redis.exceptions.NoScriptError:
             return self.r.eval(text, len(keys), *keys, *args)
 
+    def _durable_script(self, session_id: str, text: str, keys: list[str],
+                        args: list[Any] | tuple[Any, ...] = ()) -> Any:  # fmt: skip
+        """A script on the session's node followed, where frames wait for replicas, by WAIT on the same
+        connection (creating and resetting a session: what a failover must not undo once answered)."""
+        if not self.wait_replicas:
+            return self._call(self._script, text, keys, args)
+        node = self._call(self.node, session_id)
+        for attempt in range(2):
+            pipe = node.pipeline(transaction=False)
+            pipe.execute_command("EVALSHA", script_sha(text), len(keys), *keys, *args)
+            pipe.execute_command("WAIT", self.wait_replicas, self.wait_timeout_ms)
+            try:
+                result, acked = self._call(pipe.execute)
+                break
+            except redis.exceptions.NoScriptError:
+                if attempt:
+                    raise
+                self._call(node.script_load, text)
+            except redis.exceptions.AskError as exc:
+                self.refresh_topology()
+                raise StoreUnavailableError(f"the session's slot moved ({exc}); try again") from exc
+        if int(acked) < self.wait_replicas:
+            raise StoreUnavailableError(f"stored, but on {acked} of {self.wait_replicas} replicas within "
+                                        f"{self.wait_timeout_ms} ms; try again")  # fmt: skip
+        return result
+
     def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
@@ -139,7 +177,7 @@ class RedisStore:
         # the index first (another slot on a cluster): it may name a session that never came to be
         self._call(self.r.zadd, INDEX, {session_id: time.time()})
         keys = [_k(session_id, p) for p in ("meta", "state", "traj")]
-        self._call(self._script, _CREATE, keys, [json.dumps(meta), ttl_s])
+        self._durable_script(session_id, _CREATE, keys, [json.dumps(meta), ttl_s])
 
     def meta(self, session_id: str) -> dict[str, Any] | None:
         raw = self._call(self.r.get, _k(session_id, "meta"))
@@ -187,7 +225,8 @@ class RedisStore:
             pipe.get(_k(session_id, "meta"))
             pipe.xrevrange(_k(session_id, "traj"), count=1)
             pipe.exists(_k(session_id, "watched"))
-            taken, raw_meta, entries, watched = self._call(pipe.execute)
+            pipe.get(_k(session_id, "gen"))
+            taken, raw_meta, entries, watched, gen = self._call(pipe.execute)
             if raw_meta is None:
                 if taken:  # a session that does not exist holds nothing
                     self._release_or_later(lock, staged_key(session_id, token), token)
@@ -198,7 +237,8 @@ class RedisStore:
                 raise TimeoutError("the session is busy with another frame (another replica holds it)")
             time.sleep(_RETRY_S)
         meta = dict(json.loads(raw_meta))
-        txn = RedisFrame(self, session_id, token, meta, self._newest(session_id, entries), expiry_ms, bool(watched))
+        txn = RedisFrame(self, session_id, token, meta, self._newest(session_id, entries), expiry_ms, bool(watched),
+                         (gen or b"0").decode())  # fmt: skip
         try:
             yield txn
         finally:
@@ -281,17 +321,18 @@ class RedisStore:
     def mark_watched(self, session_id: str, ttl_s: int) -> None:
         self._call(self.r.set, _k(session_id, "watched"), b"1", ex=ttl_s)
 
-    def set_view(self, session_id: str, data: bytes, ttl_s: int) -> None:
-        self._call(self.r.set, _k(session_id, "view"), data, ex=ttl_s)
+    def set_view(self, session_id: str, data: bytes, frame_index: int, generation: str, ttl_s: int) -> bool:
+        keys = [_k(session_id, p) for p in ("meta", "view", "gen")]
+        return bool(self._call(self._script, _SET_VIEW, keys, [data, ttl_s, frame_index, generation]))
 
     def view(self, session_id: str) -> bytes | None:
-        raw = self._call(self.r.get, _k(session_id, "view"))
+        raw = self._call(self.r.hget, _k(session_id, "view"), "d")
         return None if raw is None else bytes(raw)
 
     def reset(self, session_id: str) -> None:
         """Drop the trajectory and the checkpoint; the generation counter tells watchers (its TTL: the
         meta key's, renewed by each commit)."""
-        self._call(self._script, _RESET, [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")])
+        self._durable_script(session_id, _RESET, [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")])
 
     def delete(self, session_id: str) -> bool:
         parts = ("meta", "state", "traj", "gt", "gen", "view", "watched")
@@ -327,5 +368,5 @@ class _RedisLock:
 
     def __exit__(self, *exc: object) -> None:
         # expired or Redis went away: the next holder proceeds after the timeout
-        with contextlib.suppress(redis.exceptions.LockError, redis.exceptions.ConnectionError):
+        with contextlib.suppress(redis.exceptions.LockError, *_DOWN):
             self.lock.release()

@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -218,8 +219,8 @@ class SessionManager:
             t["tracked"] = time.perf_counter()
             public, record_s = self.committer.commit(txn, session_id, state, result, measured, staged)
             if txn.watched:  # a viewer is open: the frame's image and correspondences for it
-                gen = txn.generation
-                put = lambda b: self.store.set_view(session_id, b, result.frame_index, gen, VIEW_TTL_S)  # noqa: E731
+                put = partial(self.store.set_view, session_id, frame_index=result.frame_index,
+                              generation=txn.generation, ttl_s=VIEW_TTL_S)  # fmt: skip
                 self.committer.publish_view(put, result, measured)
             self.frames.remember(session_id, state, result)
             return _timed(public, upload.received_at, t, record_s)

@@ -74,56 +74,26 @@ class RedisFrame:
         self.store._call(self.store.r.set, self.staged_key, bulk, px=self.expiry_ms)
 
     def replicated(self) -> None:
-        if not self.store.wait_replicas:
-            return
         # a write of its own (the lock rewritten as it is) on the session's node, then WAIT: replication is
         # in order, so replicas that have it have every earlier write of the session, its last commit too
-        pipe = self.store._call(self.store.node, self.session_id).pipeline(transaction=False)
-        pipe.set(key(self.session_id, "lock"), self.token, xx=True, keepttl=True)
-        pipe.execute_command("WAIT", self.store.wait_replicas, self.store.wait_timeout_ms)
-        try:
-            _, acked = self.store._call(pipe.execute)
-        except redis.exceptions.AskError as exc:  # MOVED: the slot has a new primary; the client sends again
-            self.store.refresh_topology()
-            raise StoreUnavailableError(f"the session's slot moved ({exc}); send the frame again") from exc
-        self._check_replicated(acked)
-
-    def _script(self, record: PoseRecord, rest: bytes, ttl_s: int) -> list[tuple[Any, ...]]:
-        """The commit as commands for one connection: the script (EVALSHA directly: a Script object in a
-        pipeline costs a SCRIPT EXISTS round trip per call), then WAIT where replicas must have it."""
-        out: list[tuple[Any, ...]] = [("EVALSHA", COMMIT_SHA, len(self.keys), *self.keys, self.token,
-                                       record.to_compact(), ttl_s, rest)]  # fmt: skip
         if self.store.wait_replicas:
-            out.append(("WAIT", self.store.wait_replicas, self.store.wait_timeout_ms))
-        return out
+            _, acked = self.store.on_node(self.session_id, [("SET", key(self.session_id, "lock"), self.token,
+                                                             "XX", "KEEPTTL")])  # fmt: skip
+            self.store.check_replicated(acked, "the frame")
+
+    def _evalsha(self, record: PoseRecord, rest: bytes, ttl_s: int) -> tuple[Any, ...]:
+        """The commit script (EVALSHA directly: a Script object in a pipeline costs a SCRIPT EXISTS round trip
+        per call)."""
+        return ("EVALSHA", COMMIT_SHA, len(self.keys), *self.keys, self.token, record.to_compact(), ttl_s, rest)
 
     def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
         if staged and not state:
             raise ValueError("a staged commit needs the checkpoint's rest")
-        store = self.store
-        for attempt in range(3):
-            # on the session's own node: WAIT counts the writes of the connection it is sent on
-            pipe = store._call(store.node, self.session_id).pipeline(transaction=False)
-            if not staged:
-                pipe.set(self.staged_key, state, px=self.expiry_ms)
-            for command in self._script(record, state if staged else b"", ttl_s):
-                pipe.execute_command(*command)
-            try:
-                replies = store._call(pipe.execute)
-                break
-            except redis.exceptions.NoScriptError:  # a restarted Redis (or a promoted replica) forgot it
-                store._call(lambda: store.node(self.session_id).script_load(COMMIT_SCRIPT))
-            except redis.exceptions.AskError:  # MOVED or ASK: the slot has a new primary, nothing ran
-                store.refresh_topology()
-            except StoreUnavailableError:
-                store.refresh_topology()  # the next frame goes to the new primary, if one took over
-                raise
-            if attempt == 2:
-                raise StoreUnavailableError(f"the session's slot kept moving while committing to {store.url}")
-        replies = replies[1:] if not staged else replies
-        self._check(replies[0])
-        if store.wait_replicas:
-            self._check_replicated(replies[1])
+        commands = [] if staged else [("SET", self.staged_key, state, "PX", self.expiry_ms)]
+        commands.append(self._evalsha(record, state if staged else b"", ttl_s))
+        replies, acked = self.store.on_node(self.session_id, commands, COMMIT_SCRIPT)
+        self._check(replies[-1])
+        self.store.check_replicated(acked, "the frame")
 
     def _check(self, done: int) -> None:
         if done == -1:
@@ -132,19 +102,11 @@ class RedisFrame:
             raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
         self.committed = True
 
-    def _check_replicated(self, acked: int) -> None:
-        want, ms = self.store.wait_replicas, self.store.wait_timeout_ms
-        if int(acked) < want:
-            raise StoreUnavailableError(
-                f"the frame was stored but reached {acked} of {want} replicas within {ms} ms, so it was not "
-                "acknowledged; send it again (it is answered from the store once the replicas have it)"
-            )
-
     def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _PendingCommit:
         if not rest:
             raise ValueError("a staged commit needs the checkpoint's rest")
         store = self.store
-        commands = self._script(record, rest, ttl_s)
+        commands = [self._evalsha(record, rest, ttl_s), *store.waits()]
         try:
             pool = store.node(self.session_id).connection_pool
             conn = pool.get_connection()  # connects when the pool has none: may fail
@@ -200,4 +162,4 @@ class _PendingCommit:
                 raise StoreUnavailableError(f"Redis at {store.url} refused the commit: {reply}") from reply
         self.txn._check(done)
         if self.replies > 1:
-            self.txn._check_replicated(replies[1])
+            store.check_replicated(int(replies[1]), "the frame")

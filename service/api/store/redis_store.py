@@ -120,30 +120,54 @@ class RedisStore:
         except redis.exceptions.NoScriptError:
             return self.r.eval(text, len(keys), *keys, *args)
 
-    def _durable_script(self, session_id: str, text: str, keys: list[str],
-                        args: list[Any] | tuple[Any, ...] = ()) -> Any:  # fmt: skip
-        """A script on the session's node followed, where frames wait for replicas, by WAIT on the same
-        connection (creating and resetting a session: what a failover must not undo once answered)."""
+    def waits(self) -> list[tuple[Any, ...]]:
+        """The WAIT that follows a write where frames wait for replicas (none otherwise)."""
+        return [("WAIT", self.wait_replicas, self.wait_timeout_ms)] if self.wait_replicas else []
+
+    def on_node(self, session_id: str, commands: list[tuple[Any, ...]],
+                script: str | None = None) -> tuple[list[Any], int | None]:  # fmt: skip
+        """``commands`` pipelined on one connection to the session's node, then :meth:`waits` (WAIT counts
+        the writes before it on its own connection): (their replies, the replicas WAIT counted, or None).
+        NOSCRIPT loads ``script`` and MOVED/ASK (nothing ran) refreshes the topology; both send again, twice
+        at most. A node that went away is :class:`StoreUnavailableError` (the topology refreshed for the next
+        call)."""
+        sent = [*commands, *self.waits()]
+        for _ in range(3):
+            pipe = self._call(self.node, session_id).pipeline(transaction=False)
+            for command in sent:
+                pipe.execute_command(*command)
+            try:
+                replies = self._call(pipe.execute)
+            except redis.exceptions.NoScriptError:  # a restarted Redis (or a promoted replica) forgot it
+                if script is None:
+                    raise
+                self._call(lambda: self.node(session_id).script_load(script))
+                continue
+            except redis.exceptions.AskError:
+                self.refresh_topology()
+                continue
+            except StoreUnavailableError:
+                self.refresh_topology()
+                raise
+            return (replies[:-1], int(replies[-1])) if self.wait_replicas else (replies, None)
+        raise StoreUnavailableError(f"the session's node at {self.url} kept refusing (its slot moving); try again")
+
+    def check_replicated(self, acked: int | None, what: str) -> None:
+        """:class:`StoreUnavailableError` when WAIT counted fewer replicas than frames wait for."""
+        if acked is not None and acked < self.wait_replicas:
+            raise StoreUnavailableError(
+                f"{what} was stored but reached {acked} of {self.wait_replicas} replicas within "
+                f"{self.wait_timeout_ms} ms, so it was not acknowledged; send it again (it is answered from the "
+                "store once the replicas have it)"
+            )
+
+    def _durable_script(self, session_id: str, text: str, keys: list[str], args: list[Any]) -> Any:
+        """A script followed, where frames wait for replicas, by WAIT on the same connection (creating and
+        resetting a session: what a failover must not undo once answered)."""
         if not self.wait_replicas:
             return self._call(self._script, text, keys, args)
-        node = self._call(self.node, session_id)
-        for attempt in range(2):
-            pipe = node.pipeline(transaction=False)
-            pipe.execute_command("EVALSHA", script_sha(text), len(keys), *keys, *args)
-            pipe.execute_command("WAIT", self.wait_replicas, self.wait_timeout_ms)
-            try:
-                result, acked = self._call(pipe.execute)
-                break
-            except redis.exceptions.NoScriptError:
-                if attempt:
-                    raise
-                self._call(node.script_load, text)
-            except redis.exceptions.AskError as exc:
-                self.refresh_topology()
-                raise StoreUnavailableError(f"the session's slot moved ({exc}); try again") from exc
-        if int(acked) < self.wait_replicas:
-            raise StoreUnavailableError(f"stored, but on {acked} of {self.wait_replicas} replicas within "
-                                        f"{self.wait_timeout_ms} ms; try again")  # fmt: skip
+        (result,), acked = self.on_node(session_id, [("EVALSHA", script_sha(text), len(keys), *keys, *args)], text)
+        self.check_replicated(acked, "the session's change")
         return result
 
     def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -332,7 +356,8 @@ class RedisStore:
     def reset(self, session_id: str) -> None:
         """Drop the trajectory and the checkpoint; the generation counter tells watchers (its TTL: the
         meta key's, renewed by each commit)."""
-        self._durable_script(session_id, _RESET, [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")])
+        keys = [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")]
+        self._durable_script(session_id, _RESET, keys, [])
 
     def delete(self, session_id: str) -> bool:
         parts = ("meta", "state", "traj", "gt", "gen", "view", "watched")

@@ -235,6 +235,33 @@ class TrackingConfig(_Frozen):
     )
 
 
+class DepthOrigin(StrEnum):
+    SENSOR = "sensor"  # stereo or a depth camera: metric by construction
+    NETWORK = "network"  # a depth network: metric only as far as the evidence says (dfvo_core.metric_check)
+
+
+class MetricConfig(_Frozen):
+    """Whether the scale is metres (``dfvo_core.metric_check``). ``dfvo run`` and the service set the
+    origin and the heights from the depth source (a network's contract names its cameras' heights)."""
+
+    origin: DepthOrigin = Field(DepthOrigin.SENSOR, description="where the depth comes from")
+    camera_height_m: tuple[float, float] | None = Field(
+        None, description="heights above the ground of the cameras a depth network learnt from"
+    )
+    tolerance: float = Field(1.25, gt=1.0, description="the height range widened by this factor still agrees")
+    window: int = Field(30, ge=1, description="frames with ground whose median height is judged")
+    min_frames: int = Field(5, ge=1, description="frames with ground before a network's metres are judged")
+    ground_rows: float = Field(0.4, gt=0.0, le=1.0, description="the lower share of the image searched for ground")
+    max_tilt_deg: float = Field(20.0, gt=0.0, le=90.0, description="ground normal within this of the down axis")
+    min_ground_points: int = Field(200, ge=10, description="valid depth samples needed to fit the ground")
+
+    @model_validator(mode="after")
+    def _check(self) -> MetricConfig:
+        if self.camera_height_m is not None and not 0 < self.camera_height_m[0] <= self.camera_height_m[1]:
+            raise ValueError("camera_height_m is a range (low, high) of positive heights")
+        return self
+
+
 class DfvoConfig(_Frozen):
     image: ImageConfig = ImageConfig()
     depth: DepthConfig = DepthConfig()
@@ -243,6 +270,7 @@ class DfvoConfig(_Frozen):
     scale: ScaleConfig = ScaleConfig()
     pnp: PnPConfig = PnPConfig()
     tracking: TrackingConfig = TrackingConfig()
+    metric: MetricConfig = MetricConfig()
     seed: int = 4869
 
     @classmethod

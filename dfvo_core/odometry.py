@@ -14,13 +14,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.camera import Intrinsics
-from dfvo_core.config import DfvoConfig
+from dfvo_core.config import DepthOrigin, DfvoConfig
 from dfvo_core.errors import StateError
 from dfvo_core.frames import Frame, FramePreparer, PreparedFrame
+from dfvo_core.metric_check import MetricEvidence, fit_ground, judge
 from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
 from dfvo_core.tracker import FrameObservation, Tracker
-from dfvo_core.types import FlowPair, FrameResult, StageClock
+from dfvo_core.types import FlowPair, FrameResult, MetricVerdict, StageClock
 
 __all__ = ["Measurement", "OdometryState", "VisualOdometry"]
 
@@ -29,12 +30,13 @@ __all__ = ["Measurement", "OdometryState", "VisualOdometry"]
 class OdometryState:
     tracker: TrackerState = field(default_factory=TrackerState)
     image_ref_work: NDArray[np.uint8] | None = None  # working-size image of the last frame
+    metric: MetricEvidence = field(default_factory=MetricEvidence)  # the evidence for the depth's metres
 
     def _parts(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
         meta, arrays = self.tracker.to_parts()
         if self.image_ref_work is not None:
             arrays = {**arrays, "image_ref_work": self.image_ref_work}
-        return {"tracker": meta}, arrays
+        return {"tracker": meta, "ground_heights_m": list(self.metric.heights_m)}, arrays
 
     def to_bytes(self) -> bytes:
         return encode_arrays(*self._parts())
@@ -54,7 +56,8 @@ class OdometryState:
         if "tracker" not in meta:
             raise StateError("odometry state is incomplete: no tracker part")
         image = arrays.pop("image_ref_work", None)
-        return cls(TrackerState.from_parts(meta["tracker"], arrays), image)
+        heights = tuple(float(h) for h in meta.get("ground_heights_m", []))  # absent in older checkpoints
+        return cls(TrackerState.from_parts(meta["tracker"], arrays), image, MetricEvidence(heights))
 
 
 @dataclass(frozen=True)
@@ -139,8 +142,27 @@ class VisualOdometry:
         p = measured.prepared
         obs = FrameObservation(p.index, p.timestamp, measured.flow, measured.depth_work_hw, translation_norm_m, True)
         tracker_state, result = self.tracker.step(state.tracker, obs)
-        result = replace(result, timings_ms={**measured.timings_ms, **result.timings_ms})
-        return OdometryState(tracker_state, p.image_work), result
+        clock = StageClock()
+        with clock.stage("metric"):
+            evidence, result = self._judge_metres(state.metric, measured, result, translation_norm_m is not None)
+        result = replace(result, timings_ms={**measured.timings_ms, **result.timings_ms, **clock.ms})
+        return OdometryState(tracker_state, p.image_work, evidence), result
+
+    def _judge_metres(self, evidence: MetricEvidence, measured: Measurement, result: FrameResult,
+                      given_lengths: bool) -> tuple[MetricEvidence, FrameResult]:  # fmt: skip
+        """The evidence after this frame, and the result with the session's verdict on its metres."""
+        cfg = self.config.metric
+        fit = None
+        depth = measured.depth_work_hw
+        if cfg.origin is DepthOrigin.NETWORK and cfg.camera_height_m is not None and depth is not None:
+            fit = fit_ground(depth, self.camera_work.K, cfg)
+            evidence = evidence.add(fit, cfg.window)
+        if given_lengths:  # the caller's lengths (ground truth): metres whatever the depth
+            verdict, confidence = MetricVerdict.TRUE, 1.0
+        else:
+            verdict, confidence = judge(evidence, cfg, measured.depth_work_hw is not None)
+        return evidence, replace(result, metric_verdict=verdict, scale_confidence=round(confidence, 4),
+                                 ground_height_m=None if fit is None else round(fit.height_m, 4))  # fmt: skip
 
     def run(self, frames: Iterable[Frame], state: OdometryState | None = None) -> Iterator[FrameResult]:
         """Track a sequence; yields one result per frame."""

@@ -62,6 +62,14 @@ class ScaleSource(StrEnum):
         return self not in (ScaleSource.NONE, ScaleSource.PREVIOUS)
 
 
+class MetricVerdict(StrEnum):
+    """Whether a session's translations are metres (``dfvo_core.metric_check``)."""
+
+    TRUE = "true"  # metres: sensor depth, ground-truth lengths, or a network whose metres the evidence confirms
+    UNCERTAIN = "uncertain"  # a network's metres, with no evidence either way (yet)
+    FALSE = "false"  # not metres: relative or unknown scale, or evidence against the network's metres
+
+
 @dataclass(frozen=True)
 class FlowPair:
     """Dense optical flow between ref (frame k−1) and cur (frame k), in working-resolution pixels.
@@ -123,6 +131,11 @@ class FrameResult:
     parallax_px: float | None = None  # median rotation-compensated flow of E's inliers
     evidence_cost: float | None = None  # the chosen motion's cost when the models competed (dfvo_core.evidence)
     reason: str | None = None  # why this model was chosen, or why a fallback was taken
+    # the session's verdict on its metres after this frame, this frame's confidence in it, and the
+    # camera's height above the ground this frame saw (dfvo_core.metric_check); None: not judged
+    metric_verdict: MetricVerdict | None = None
+    scale_confidence: float | None = None
+    ground_height_m: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
     # the selected ref↔cur correspondences in the working image's pixels (None on a first frame)
     correspondences: Correspondences | None = field(default=None, repr=False, compare=False)
@@ -141,13 +154,17 @@ class FrameResult:
             "gric_h": self.gric_h,
             "t_sigma_deg": self.t_sigma_deg,
             "parallax_px": self.parallax_px,
+            "scale_confidence": self.scale_confidence,
+            "ground_height_m": self.ground_height_m,
             "reason": self.reason,
         }
 
     @property
     def metric(self) -> bool:
-        """True when the translation is in metres (depth, PnP or ground-truth scale)."""
-        return self.scale_source in (ScaleSource.DEPTH, ScaleSource.PNP, ScaleSource.GROUND_TRUTH)
+        """True when the translation is in metres: depth, PnP or ground-truth scale, and, where the session
+        was judged, a ``true`` verdict (a depth network's metres off its training cameras are not)."""
+        in_metres = self.scale_source in (ScaleSource.DEPTH, ScaleSource.PNP, ScaleSource.GROUND_TRUTH)
+        return in_metres and self.metric_verdict in (None, MetricVerdict.TRUE)
 
 
 class StageClock:

@@ -1,5 +1,8 @@
-"""``dfvo bench inference``: ms per frame for depth, flow and both, exact and fast paths and PyTorch
-eager side by side in one run, interleaved frame by frame so machine noise hits all alike.
+"""``dfvo bench inference``: ms per frame for depth, flow and both, on the exact path, the fast paths
+(BF16 where the CPU has it; INT8 on every CPU, on the models' INT8 variants, made here with
+``models.quantize`` on the project's renders when the files have none) and PyTorch eager, side by side
+in one run, interleaved frame by frame so machine noise hits all alike; with each path's output
+difference against exact, and (``flow_check``) its flow error on real data.
 
 A "frame" is what the tracker needs per new image: the depth of the current frame and the forward and
 backward flow of the (previous, current) pair. Ours computes the current image's flow features (and its
@@ -11,9 +14,11 @@ frame.
 
 from __future__ import annotations
 
+import shutil
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +27,12 @@ import numpy as np
 from dfvo_core import Intrinsics
 from dfvo_core.frames import FramePreparer, PreparedFrame
 from dfvo_core.synthetic import StreetScene, street_trajectory
+from models.contract import ModelKind
+from models.quantize import int8_variant, quantize, read_contract, synthetic_calibration
 from models.runtime import Engine, Precision, RuntimeOptions, exact_engine, fast_path_support
 from models.sources import OnnxDepth, OnnxFlow
+
+FlowCheck = Callable[[OnnxFlow], dict[str, float]]
 
 __all__ = ["bench_inference"]
 
@@ -65,13 +74,34 @@ def _random_models(folder: Path, width: int, height: int) -> tuple[Path, Path, A
     return depth, flow, flow_net, depth_net
 
 
+def with_int8(path: Path, folder: Path) -> Path:
+    """``path``'s INT8 variant: the one beside it, else one quantised here (into ``folder``, on the
+    project's renders at the model's size)."""
+    if int8_variant(path).is_file():
+        return int8_variant(path)
+    contract = read_contract(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    copy = folder / path.name
+    if copy != path:
+        shutil.copy(path, copy)
+        if contract.kind is ModelKind.FLOW_FEATURES and contract.flow and contract.flow.decoder_file:
+            shutil.copy(path.with_name(contract.flow.decoder_file), folder / contract.flow.decoder_file)
+    spec = contract.input
+    width, height = (spec.width, spec.height) if spec.width and spec.height else (640, 192)
+    quantize(copy, synthetic_calibration(width, height, n=12))
+    return int8_variant(copy)
+
+
 def bench_inference(
     resolutions: list[tuple[int, int]] | None = None,
     frames: int = 6,
     depth_model: Path | None = None,
     flow_model: Path | None = None,
     threads: int | None = None,
+    flow_check: FlowCheck | None = None,
 ) -> dict[str, Any]:
+    """``flow_check``: a flow source's error on real data (``dfvo bench inference`` passes the KITTI
+    flow pair's), reported per path."""
     resolutions = resolutions or [(640, 192)]
     fast_ok, fast_reason = fast_path_support()
     try:
@@ -91,18 +121,25 @@ def bench_inference(
                 d_path, f_path, flow_net, depth_net = _random_models(Path(tmp) / f"{width}x{height}", width, height)
             d_path = depth_model or d_path
             f_path = flow_model or f_path
+            int8_dir = Path(tmp) / f"int8_{width}x{height}"
+            int8 = (with_int8(d_path, int8_dir), with_int8(f_path, int8_dir))
             report["resolutions"][f"{width}x{height}"] = _bench_resolution(
-                width, height, frames, d_path, f_path, threads, fast_ok, flow_net if have_torch else None, depth_net
-            )
+                width, height, frames, (d_path, f_path), int8, threads, fast_ok, flow_net if have_torch else None,
+                depth_net, flow_check,
+            )  # fmt: skip
     main = report["resolutions"].get("640x192") or next(iter(report["resolutions"].values()))
     report |= {k: main[k] for k in ("depth_ms", "flow_ms", "total_ms", "fast_total_ms", "torch_total_ms",
-                                    "exact_engine", "ort_total_ms")}  # fmt: skip
+                                    "exact_engine", "ort_total_ms", "int8_total_ms", "int8_vs_exact_total",
+                                    "int8_engine")}  # fmt: skip
     return report
 
 
-def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_path: Path, threads: int | None,
-                      fast_ok: bool, flow_net: Any, depth_net: Any) -> dict[str, Any]:  # fmt: skip
+def _bench_resolution(width: int, height: int, n: int, exact_files: tuple[Path, Path], int8_files: tuple[Path, Path],
+                      threads: int | None, fast_ok: bool, flow_net: Any, depth_net: Any,
+                      flow_check: FlowCheck | None) -> dict[str, Any]:  # fmt: skip
     frames = _frames(width, height, n + 1)
+    depth_path, flow_path = exact_files
+    int8_options = RuntimeOptions(Precision.INT8, threads)
     paths: dict[str, tuple[OnnxDepth, OnnxFlow]] = {
         "exact": (OnnxDepth(depth_path, RuntimeOptions(Precision.EXACT, threads)),
                   OnnxFlow(flow_path, RuntimeOptions(Precision.EXACT, threads))),
@@ -115,8 +152,10 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
             OnnxDepth(depth_path, RuntimeOptions(Precision.FAST, threads)),
             OnnxFlow(flow_path, RuntimeOptions(Precision.FAST, threads)),
         )
+    paths["int8"] = (OnnxDepth(int8_files[0], int8_options), OnnxFlow(int8_files[1], int8_options))
     times: dict[str, dict[str, list[float]]] = {p: {"depth": [], "flow": []} for p in [*paths, "torch"]}
     flows: dict[str, list[np.ndarray]] = {p: [] for p in paths}
+    depths: dict[str, list[np.ndarray]] = {p: [] for p in paths}
     for depth, flow in paths.values():  # warm-up: first runs allocate and, for OpenVINO, compile
         depth.depth(frames[0])
         flow.flow_pair(frames[0].image_work, frames[1].image_work)
@@ -124,8 +163,9 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
     for k in range(1, n + 1):
         prev, cur = frames[k - 1], frames[k]
         for name, (depth, flow) in paths.items():
-            times[name]["depth"].append(_time(lambda: depth.depth(cur)))  # noqa: B023
             result: list[Any] = []
+            times[name]["depth"].append(_time(lambda: result.append(depth.depth(cur))))  # noqa: B023
+            depths[name].append(result.pop())
             times[name]["flow"].append(_time(lambda: result.append(flow.flow_pair(prev.image_work, cur.image_work))))  # noqa: B023
             flows[name].append(result[0].forward_hw2)
         if torch_inputs is not None:
@@ -152,13 +192,23 @@ def _bench_resolution(width: int, height: int, n: int, depth_path: Path, flow_pa
         "ort_total_ms": total("ort") if "ort" in paths else None,
         "torch_depth_ms": med("torch", "depth"), "torch_flow_ms": med("torch", "flow"),
         "torch_total_ms": total("torch"),
+        "int8_depth_ms": med("int8", "depth"), "int8_flow_ms": med("int8", "flow"), "int8_total_ms": total("int8"),
+        "int8_engine": paths["int8"][1].runner.backend,
+        "int8_files": [p.name for p in int8_files],
         "frames": n,
     }  # fmt: skip
-    for other in ("fast", "ort"):
+    out["exact_flow_mean_px"] = float(np.mean([np.linalg.norm(f, axis=2).mean() for f in flows["exact"]]))
+    exact_total = out["total_ms"]
+    out["int8_vs_exact_total"] = out["int8_total_ms"] / exact_total if exact_total else None
+    for other in ("fast", "ort", "int8"):
         if other in paths:
             diffs = [np.linalg.norm(a - b, axis=2).mean() for a, b in zip(flows["exact"], flows[other], strict=True)]
             out[f"{other}_vs_exact_flow_epe_px"] = float(np.mean(diffs))
-    for key in ("total_ms", "fast_total_ms", "ort_total_ms"):
+            rel = [np.abs(a - b).mean() / np.abs(b).mean() for a, b in zip(depths[other], depths["exact"], strict=True)]
+            out[f"{other}_vs_exact_depth_rel"] = float(np.mean(rel))
+    if flow_check is not None:  # the flow's error on real data, per path
+        out["flow_check"] = {name: flow_check(flow) for name, (_, flow) in paths.items()}
+    for key in ("total_ms", "fast_total_ms", "ort_total_ms", "int8_total_ms"):
         if out[key] and out["torch_total_ms"]:
             out[key.replace("total_ms", "speedup_vs_torch").lstrip("_")] = out["torch_total_ms"] / out[key]
     return out

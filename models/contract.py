@@ -95,11 +95,22 @@ class DepthSpec(_Frozen):
     min_depth_m: float = Field(0.1, gt=0.0)
     max_depth_m: float = Field(100.0, gt=0.0)
     multiplier: float = Field(1.0, gt=0.0, description="e.g. 5.4 for monodepth2's stereo-trained models (0.1 baseline)")
+    focal_ratio: float | None = Field(
+        None, gt=0.0, description="camera-aware depth: the focal length (fx / image width) its metres refer to; "
+        "depth is rescaled by the session camera's fx/width over this (a wider lens sees things smaller, so "
+        "nearer than they look); unset: used as it is"
+    )
+    camera_height_m: tuple[float, float] | None = Field(
+        None, description="heights above the ground of the cameras it learnt from: the evidence for its metres "
+        "(dfvo_core.metric_check); unset: its metres are never confirmed"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> DepthSpec:
         if self.min_depth_m >= self.max_depth_m:
             raise ValueError("min_depth_m must be below max_depth_m")
+        if self.camera_height_m is not None and not 0 < self.camera_height_m[0] <= self.camera_height_m[1]:
+            raise ValueError("camera_height_m is a range (low, high) of positive heights")
         return self
 
 
@@ -139,6 +150,7 @@ class ModelContract(_Frozen):
     input: InputSpec = InputSpec()
     depth: DepthSpec | None = None
     flow: FlowSpec | None = None
+    precision: str = Field("fp32", pattern="^(fp32|int8)$", description="int8: quantised (models.quantize)")
     licence: str = Field(min_length=1, description="licence of the weights")
     provenance: dict[str, str] = Field(default_factory=dict, description="source checkpoint, sha256, converter")
 

@@ -5,7 +5,7 @@ service track whatever a measurer gives them (``VisualOdometry.measurement`` →
 
 from __future__ import annotations
 
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -16,7 +16,7 @@ from dfvo_core.frames import PreparedFrame
 from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.types import FlowPair, StageClock
 
-__all__ = ["InThreadMeasurer", "InferenceResult", "Measurer"]
+__all__ = ["AheadMeasurer", "InThreadMeasurer", "InferenceResult", "Measurer"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,24 @@ class InThreadMeasurer:
 
     def close(self) -> None:
         pass
+
+
+class AheadMeasurer:
+    """An in-thread measurer's calls, made in order on one thread of their own: depth and flow of the
+    next frames run while the caller tracks this one (``dfvo run`` in one process). Same calls, same
+    order, so the same results as :class:`InThreadMeasurer`."""
+
+    def __init__(self, inner: InThreadMeasurer) -> None:
+        self.inner = inner
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="dfvo-measure")
+
+    def submit(
+        self, stream: str, frame: PreparedFrame, image_ref_work: NDArray[np.uint8] | None, want_depth: bool = True
+    ) -> Future[InferenceResult]:
+        return self._thread.submit(lambda: self.inner.submit(stream, frame, image_ref_work, want_depth).result())
+
+    def close(self) -> None:
+        self._thread.shutdown(wait=True, cancel_futures=True)
 
 
 class Lookahead:

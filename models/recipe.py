@@ -157,9 +157,18 @@ def build_sources(recipe: SourceRecipe, networks: NetworkCache | None = None) ->
     return depth, flow
 
 
-def config_for(depth: DepthKind, config: DfvoConfig) -> DfvoConfig:
-    """Sensor depth (stereo, a depth camera) is used over the whole image; the reference's default crop
-    of the top 30 % is meant for CNN depth, whose top rows are mostly sky."""
+def config_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
+    """The configuration for the recipe's depth: sensor depth (stereo, a depth camera) is used over the
+    whole image (the reference's default crop of the top 30 % is meant for CNN depth, whose top rows are
+    mostly sky) and is metric; a network's metres are judged against the camera heights its contract
+    names (``dfvo_core.metric_check``)."""
+    depth = recipe.depth
     if depth in (DepthKind.IMAGE, DepthKind.STEREO) and config.depth.crop == DfvoConfig().depth.crop:
-        return config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
+        config = config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
+    if recipe.depth_model is not None:
+        from models.quantize import read_contract
+
+        spec = read_contract(recipe.depth_model).depth
+        heights = config.metric.camera_height_m or (spec.camera_height_m if spec is not None else None)
+        config = config.merged({"metric": {"origin": "network", "camera_height_m": heights}})
     return config

@@ -43,7 +43,8 @@ def _builtin() -> dict[str, ModelSet]:
 
 
 def _pick(folder: Path, prefix: str) -> Path | None:
-    files = sorted(p for p in folder.glob(f"{prefix}*.onnx") if "decoder" not in p.name)
+    # a decoder follows its features graph; an INT8 variant (x.int8.onnx) its FP32 model (models.quantize)
+    files = sorted(p for p in folder.glob(f"{prefix}*.onnx") if "decoder" not in p.name and ".int8." not in p.name)
     return files[0] if files else None
 
 

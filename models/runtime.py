@@ -1,11 +1,14 @@
-"""Model runners: ONNX Runtime and OpenVINO, for the exact (FP32) and the fast (BF16) path.
+"""Model runners: ONNX Runtime and OpenVINO, for the exact (FP32) and the fast (BF16 or INT8) paths.
 
 ``open_model`` loads a file, reads and checks its contract against the graph, and returns a runner.
 The exact path runs FP32 with parity to PyTorch: on OpenVINO's CPU plugin when it is installed and no
 ONNX Runtime GPU provider is (its JIT convolutions run the DF-VO decoders ~1.3x faster than ONNX Runtime's
 on these CPUs: ``dfvo bench inference`` prints both), else on ONNX Runtime. The fast path is OpenVINO
-with BF16, only where the CPU has native BF16 (AVX-512 BF16 or AMX); ``fast_path_support`` says whether
-it is available and why not. ``exact_engine`` says which engine the exact path uses here.
+with BF16 where the CPU has native BF16 (AVX-512 BF16 or AMX), else INT8: the model's quantised variant
+(``x.int8.onnx`` beside ``x.onnx``, ``models.quantize``) on OpenVINO when installed, else on ONNX Runtime,
+where the CPU has integer dot products worth using (AVX2, AVX-VNNI/AVX-512 VNNI, or ARM's dot product).
+``resolve_precision`` says which path a request takes here and why; ``fast_path_support`` whether the
+BF16 path is available. ``exact_engine`` says which engine the exact path uses here.
 """
 
 from __future__ import annotations
@@ -31,15 +34,20 @@ __all__ = [
     "default_providers",
     "exact_engine",
     "fast_path_support",
+    "int8_path_support",
     "machine",
     "open_model",
+    "resolve_precision",
+    "runs_on",
 ]
 
 
 class Precision(StrEnum):
     EXACT = "exact"  # FP32, parity with PyTorch
-    FAST = "fast"  # BF16 where the hardware has it
-    AUTO = "auto"  # fast when supported, else exact
+    FAST = "fast"  # BF16 where the hardware has it, else INT8 where it pays, else exact (said so)
+    AUTO = "auto"  # the same as fast (kept for configurations that name it)
+    BF16 = "bf16"  # BF16 or an error
+    INT8 = "int8"  # the model's INT8 variant or an error
 
 
 def default_providers() -> tuple[str, ...]:
@@ -131,6 +139,47 @@ def fast_path_support() -> tuple[bool, str]:
     if not _has_openvino():
         return False, "the openvino package is not installed (pip install 'dfvo[fast]')"
     return True, "BF16 via OpenVINO (" + ("AMX" if "amx_bf16" in flags else "AVX-512 BF16") + ")"
+
+
+def int8_path_support() -> tuple[bool, str]:
+    """(worth it, reason): INT8 convolutions beat FP32 where the CPU has integer dot products or AVX2."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:
+        flags = set()
+    for flag, name in (("amx_int8", "AMX"), ("avx512_vnni", "AVX-512 VNNI"), ("avx_vnni", "AVX-VNNI"),
+                       ("avx2", "AVX2"), ("asimddp", "ARM dot product")):  # fmt: skip
+        if flag in flags:
+            engine = "OpenVINO" if _has_openvino() else "ONNX Runtime"
+            return True, f"INT8 via {engine} ({name})"
+    return False, "this CPU has neither native BF16 nor fast INT8 (AVX2, VNNI or ARM dot product)"
+
+
+def resolve_precision(precision: Precision | str) -> tuple[Precision, str]:
+    """(EXACT, BF16 or INT8, why): the path a request for ``precision`` takes on this CPU. ``fast`` and
+    ``auto`` take BF16 where the CPU has it, else INT8 where that pays, else exact; ``bf16`` and ``int8``
+    raise ``ContractError`` where they are unavailable."""
+    precision = Precision(precision)
+    if precision is Precision.EXACT:
+        return Precision.EXACT, "FP32"
+    bf16, bf16_reason = fast_path_support()
+    int8, int8_reason = int8_path_support()
+    if precision is Precision.BF16 or (precision in (Precision.FAST, Precision.AUTO) and bf16):
+        if not bf16:
+            raise ContractError(f"BF16 path requested but unavailable: {bf16_reason}")
+        return Precision.BF16, bf16_reason
+    if precision is Precision.INT8 or int8:
+        if not int8:
+            raise ContractError(f"INT8 path requested but unavailable: {int8_reason}")
+        return Precision.INT8, f"{int8_reason}; no BF16 here ({bf16_reason})" if not bf16 else int8_reason
+    return Precision.EXACT, f"exact: {int8_reason}"
+
+
+def runs_on(resolved: Precision) -> str:
+    """The engine a resolved path (EXACT, BF16, INT8) runs on here."""
+    if resolved is Precision.BF16 or (resolved is Precision.INT8 and _has_openvino()):
+        return Engine.OPENVINO.value
+    return Engine.ONNXRUNTIME.value if resolved is Precision.INT8 else exact_engine().value
 
 
 def _check_graph(contract: ModelContract, path: Path, inputs: list[tuple[str, list[Any]]], n_outputs: int) -> None:
@@ -298,22 +347,46 @@ class _Compiled:
 
 
 def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runner:
-    """Load and check a model file; ``precision`` picks the exact (FP32) or the fast (BF16) path."""
+    """Load and check a model file on the path ``options.precision`` resolves to here
+    (``resolve_precision``): FP32, BF16, or the file's INT8 variant. A fast request for a model without
+    an INT8 variant, or on a CPU with no fast path, runs exact (``Runner.backend`` says so); an ``int8``
+    request fails. A file named as an INT8 variant (its contract must say so) runs as what it is."""
+    from models.quantize import INT8_SUFFIX, int8_variant
+
     options = options or RuntimeOptions()
     path = Path(path)
     if not path.is_file():
         raise ContractError(f"{path}: no such model file")
-    wants_fast = options.precision is Precision.FAST or (options.precision is Precision.AUTO and fast_path_support()[0])
-    engine = Engine.OPENVINO if wants_fast else exact_engine(options)
+    resolved, _ = resolve_precision(options.precision)
+    wants_fast = options.precision in (Precision.FAST, Precision.AUTO)
+    note = " (exact: no fast path on this CPU)" if wants_fast and resolved is Precision.EXACT else ""
+    if resolved is Precision.INT8 and not path.name.endswith(INT8_SUFFIX):
+        variant = int8_variant(path)
+        if variant.is_file():
+            path = variant
+        elif options.precision is Precision.INT8:
+            raise ContractError(f"{path.name}: no INT8 variant ({variant.name}); `dfvo models quantize {path}` "
+                                "makes one")  # fmt: skip
+        else:
+            resolved, note = Precision.EXACT, " (exact: no INT8 variant)"
+    elif resolved is not Precision.INT8 and path.name.endswith(INT8_SUFFIX):
+        resolved = Precision.INT8  # asked for by name: it runs as what it is
+    engine = (Engine.OPENVINO if resolved is Precision.BF16 or (resolved is Precision.INT8 and _has_openvino())
+              else exact_engine(options) if resolved is Precision.EXACT else Engine.ONNXRUNTIME)  # fmt: skip
     # always: ONNX Runtime validates the contract against the graph (unoptimised when it will not run it)
     ort_runner = _OrtRunner(path, options, optimise=engine is Engine.ONNXRUNTIME)
-    if wants_fast:
-        ok, reason = fast_path_support()
-        if not ok:
-            raise ContractError(f"fast path requested but unavailable: {reason}")
-        return _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, "bf16")
+    is_int8 = ort_runner.contract.precision == "int8"
+    if (resolved is Precision.INT8) != is_int8:
+        raise ContractError(f"{path.name}: contract field 'precision' is wrong: the file is named as "
+                            f"{'an INT8' if resolved is Precision.INT8 else 'an FP32'} model, its contract says "
+                            f"{ort_runner.contract.precision}")  # fmt: skip
+    runner: _OrtRunner | _OpenVinoRunner = ort_runner
     if engine is Engine.OPENVINO:
         if not _has_openvino():
             raise ContractError("exact engine 'openvino' requested but the openvino package is not installed")
-        return _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, "f32")
-    return ort_runner
+        hint = "bf16" if resolved is Precision.BF16 else "f32"
+        runner = _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, hint)
+    kind = "int8" if is_int8 else "bf16" if resolved is Precision.BF16 else "f32"
+    runner.backend = "onnxruntime" if (engine, kind) == (Engine.ONNXRUNTIME, "f32") else f"{engine.value}-{kind}"
+    runner.backend += note
+    return runner

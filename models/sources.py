@@ -25,7 +25,7 @@ from dfvo_core.types import FlowPair
 from models.contract import ContractError, DepthOutput, DepthSpec, InputSpec, ModelKind, ResizeMode
 from models.runtime import Runner, RuntimeOptions, open_model
 
-__all__ = ["OnnxDepth", "OnnxFlow", "network_size", "resize_align_corners"]
+__all__ = ["OnnxDepth", "OnnxFlow", "camera_scale", "network_size", "resize_align_corners"]
 
 F32 = NDArray[np.float32]
 
@@ -98,7 +98,20 @@ class OnnxDepth:
         width, height = (spec.width, spec.height) if spec.width and spec.height else network_size(h, w)[::-1]
         out = self.runner.run({self.runner.input_names[0]: _to_tensor(frame.image_work, spec, width, height)})[0]
         assert self.contract.depth is not None
-        return disparity_to_depth(out[0, 0], self.contract.depth)
+        depth = disparity_to_depth(out[0, 0], self.contract.depth)
+        if self.contract.depth.focal_ratio is not None:  # camera-aware: metres of the canonical camera → this one's
+            factor = np.float32(camera_scale(frame, self.contract.depth.focal_ratio))
+            if factor != 1.0:
+                depth *= factor
+        return depth
+
+
+def camera_scale(frame: PreparedFrame, focal_ratio: float) -> float:
+    """What a camera-aware network's metres are multiplied by for this frame's camera: a lens longer than
+    the canonical one (a larger fx / width) magnifies, so the network, which judges distance by apparent
+    size, sees things nearer than they are, by the ratio of the two."""
+    cam = frame.camera_work
+    return (cam.fx / cam.width) / focal_ratio
 
 
 def disparity_to_depth(raw: F32, spec: DepthSpec) -> F32:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -16,7 +18,7 @@ from numpy.typing import NDArray
 from dfvo_core import DfvoConfig, Frame, FrameResult, OdometryState, VisualOdometry
 from dfvo_core.evaluation import Alignment, OdometryMetrics, evaluate_odometry
 from dfvo_core.sources.base import FlowSource
-from models.measure import InThreadMeasurer, Lookahead
+from models.measure import AheadMeasurer, InThreadMeasurer, Lookahead
 from models.recipe import DepthKind, FlowKind, SourceRecipe, build_sources, config_for
 from models.registry import ModelSet
 from service.io.datasets import DatasetError, Sequence
@@ -81,7 +83,7 @@ def build_odometry(seq: Sequence, recipe: SourceRecipe, config: DfvoConfig,
     """The recipe's pipeline for ``seq``; ``flow``: another flow source in place of the recipe's (what
     ``dfvo bench flows`` compares)."""
     depth_source, flow_source = build_sources(recipe)
-    return VisualOdometry(seq.camera, flow or flow_source, depth_source, config_for(recipe.depth, config))
+    return VisualOdometry(seq.camera, flow or flow_source, depth_source, config_for(recipe, config))
 
 
 def measured_results(vo: VisualOdometry, frames: Iterator[Frame], measurer: Measurer, stream: str = "run",
@@ -117,6 +119,41 @@ def measured_results(vo: VisualOdometry, frames: Iterator[Frame], measurer: Meas
         yield result
 
 
+def read_ahead(items: Iterator[Frame], depth: int) -> Iterator[Frame]:
+    """``items`` produced on a thread of their own, at most ``depth`` ahead of the consumer; an error
+    there is raised here, in order."""
+    out: queue.Queue[tuple[Frame | None, BaseException | None]] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        out.put((item, None), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            out.put((None, None))
+        except BaseException as exc:  # handed to the consumer
+            out.put((None, exc))
+
+    thread = threading.Thread(target=produce, name="dfvo-read", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, error = out.get()
+            if error is not None:
+                raise error
+            if item is None:
+                return
+            yield item
+    finally:
+        stop.set()
+
+
 def translation_norms_from_gt(seq: Sequence, gt_file: Path) -> dict[int, float]:
     """Per frame index, ‖translation‖ between the previous frame's and this frame's ground truth."""
     entries = read_trajectory(gt_file)
@@ -142,6 +179,7 @@ def result_to_json(r: FrameResult) -> dict[str, Any]:
         "scale": r.scale,
         "scale_source": str(r.scale_source),
         "metric": r.metric,
+        "metric_verdict": None if r.metric_verdict is None else str(r.metric_verdict),
         **r.diagnostics(),
         "T_w_cur": r.T_w_cur[:3].round(9).tolist(),
         "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
@@ -172,17 +210,23 @@ def run_sequence(
     frames: Iterator[Frame] = seq.frames(right=depth is DepthKind.STEREO, depth=depth is DepthKind.IMAGE)
     if gt_norms is not None:
         frames = (replace(f, translation_norm_m=gt_norms.get(f.index)) for f in frames)
+    frames = read_ahead(frames, 2)  # decoding the next images overlaps the tracking too
     results: list[FrameResult] = []
     with out.open("w") as traj, diag.open("w") as dj:
-        measurer = pool or InThreadMeasurer(vo.depth_source, vo.flow_source)
-        for result in measured_results(vo, frames, measurer):
-            stamp = result.timestamp if result.timestamp is not None else float(result.frame_index)
-            traj.write(format_pose_line(result.T_w_cur, fmt, stamp) + "\n")
-            traj.flush()
-            dj.write(json.dumps(result_to_json(result)) + "\n")
-            results.append(result)
-            if on_frame is not None:
-                on_frame(result)
+        # in one process, depth and flow of the next frames run on a thread of their own (AheadMeasurer)
+        measurer = pool or AheadMeasurer(InThreadMeasurer(vo.depth_source, vo.flow_source))
+        try:
+            for result in measured_results(vo, frames, measurer):
+                stamp = result.timestamp if result.timestamp is not None else float(result.frame_index)
+                traj.write(format_pose_line(result.T_w_cur, fmt, stamp) + "\n")
+                traj.flush()
+                dj.write(json.dumps(result_to_json(result)) + "\n")
+                results.append(result)
+                if on_frame is not None:
+                    on_frame(result)
+        finally:
+            if pool is None:
+                measurer.close()
     return RunSummary(results, out, diag, depth)
 
 

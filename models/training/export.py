@@ -26,12 +26,21 @@ class _Pair(nn.Module):
         return self.net(first, second)
 
 
+# the recipe's cameras: KITTI's at 1.65 m above the road, the renders' at 1.5–1.8 m (the evidence for the
+# network's metres, dfvo_core.metric_check; its TUM frames teach shape only)
+TRAINING_CAMERA_HEIGHT_M = (1.5, 1.8)
+# camera-aware depth: the metres refer to KITTI odometry's rectified camera (fx 707.0912 px at 1226 px wide,
+# sequences 06 and 07; the renders jitter around it) — other lenses are rescaled (models.sources)
+TRAINING_FOCAL_RATIO = 707.0912 / 1226
+
+
 def export_trained_depth(state: Path, out: Path, name: str, provenance: dict[str, str]) -> Path:
     net = DepthNet()
     net.load_state_dict(torch.load(state, map_location="cpu", weights_only=True))
     contract = ModelContract(
         kind=ModelKind.DEPTH, name=name, input=InputSpec(resize=ResizeMode.AREA),
-        depth=DepthSpec(output=DepthOutput.SIGMOID_DISPARITY, min_depth_m=MIN_DEPTH_M, max_depth_m=MAX_DEPTH_M),
+        depth=DepthSpec(output=DepthOutput.SIGMOID_DISPARITY, min_depth_m=MIN_DEPTH_M, max_depth_m=MAX_DEPTH_M,
+                        camera_height_m=TRAINING_CAMERA_HEIGHT_M, focal_ratio=TRAINING_FOCAL_RATIO),
         licence=LICENCE, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
     )  # fmt: skip
     dynamic = {"image": {2: "height", 3: "width"}, "disparity": {2: "height", 3: "width"}}

@@ -57,7 +57,7 @@ class FramePipeline:
         try:
             camera = Intrinsics.from_values([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion], cam.width, cam.height)
             config = DfvoConfig().merged({"image": {"width": request.working_width, "height": request.working_height}})
-            config = config_for(options.recipe.depth, config).merged(request.tracker)
+            config = config_for(options.recipe, config).merged(request.tracker)
             workers = self.settings.pool_workers(bool(options.recipe.networks))
             if workers:  # the workers measure: check the networks once, keep only the geometry here
                 for path, kind in options.recipe.networks:

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
 from dfvo_core import FrameResult, Intrinsics, ScaleSource, TrackingMethod, TrackingState
+from dfvo_core.types import MetricVerdict
 from models.recipe import DepthKind, FlowKind
 
 __all__ = [
@@ -130,7 +131,12 @@ class FramePublic(BaseModel):
     method: TrackingMethod = Field(description="the model that gave the pose (diagnostics.reason says why)")
     scale: float | None
     scale_source: ScaleSource
-    metric: bool
+    metric: bool = Field(description="the translation is metres: metric depth and, for a depth network, a true verdict")
+    metric_verdict: MetricVerdict | None = Field(
+        None, description="the session's verdict on its metres after this frame: true, uncertain (a network's "
+        "metres with no evidence either way) or false; diagnostics.scale_confidence and ground_height_m are the "
+        "evidence"
+    )
     diagnostics: dict[str, Any]
     timings_ms: dict[str, float]
     replayed: bool = Field(False, description="true when this frame index was answered before (idempotent)")
@@ -180,6 +186,7 @@ def result_to_public(session_id: str, r: FrameResult) -> FramePublic:
         scale=r.scale,
         scale_source=r.scale_source,
         metric=r.metric,
+        metric_verdict=r.metric_verdict,
         diagnostics=r.diagnostics(),
         timings_ms={k: round(v, 3) for k, v in r.timings_ms.items()},
     )

@@ -44,7 +44,7 @@ class Settings(BaseSettings):
     worker_queue: int = Field(16, ge=1, description="inference requests in flight across sessions (backpressure)")
     max_fps: float | None = Field(None, gt=0, description="frames per second per session (burst of 2 s); unset = any")
     model_dir: str | None = Field(None, description="folder of extra model sets, one sub-folder per set")
-    precision: str = Field("exact", pattern="^(exact|fast|auto)$", description="CNN inference path")
+    precision: str = Field("exact", pattern="^(exact|fast|auto|bf16|int8)$", description="CNN inference path")
     replica_id: str = Field(
         default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}",
         description="sent as X-Dfvo-Replica on every answer (which replica behind a gateway answered)",

@@ -5,12 +5,16 @@
   consistent points it selects at the working size (640×192 for KITTI);
 * depth abs-rel against TUM fr1 sensor depth after median scaling, and against stereo block matching
   on ``kitti/06`` (median-scaled and metric), on all frames and on the frames training never saw;
-* ms per frame at 640×192: depth, both flow directions, exact and fast paths, and DIS.
+* ms per frame at 640×192: depth, both flow directions, exact and fast paths (BF16 where the CPU has
+  it, INT8 on the models' INT8 variants), and DIS;
+* the accuracy cost of the fast paths where it shows, in the trajectory: VO ATE (6- and 7-DoF) on
+  ``kitti/06`` and ``kitti/07`` for each set, each path, as ``dfvo run`` tracks them.
 """
 
 from __future__ import annotations
 
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,14 +30,15 @@ from dfvo_core.frames import FramePreparer, PreparedFrame
 from dfvo_core.sources.base import FlowSource
 from dfvo_core.sources.dis_flow import DisFlow
 from dfvo_core.sources.stereo_depth import StereoDepth
+from models.quantize import int8_variant
 from models.registry import ModelSet
-from models.runtime import Precision, RuntimeOptions, fast_path_support
+from models.runtime import Precision, RuntimeOptions, fast_path_support, int8_path_support
 from models.sources import OnnxDepth, OnnxFlow
 from service.io.datasets import open_sequence
 from service.io.datasets.base import read_image
 from service.io.training_data import KITTI_HELD_OUT_FROM, WORK_SIZE
 
-__all__ = ["bench_models", "read_flo", "read_kitti_flow"]
+__all__ = ["bench_models", "kitti_flow_check", "read_flo", "read_kitti_flow"]
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
@@ -84,6 +89,21 @@ def _selected_epe(source: FlowSource, a: U8, b: U8, gt: F32, valid: NDArray[np.b
                             (corr.kp_cur_n2[:, 1] - corr.kp_ref_n2[:, 1]) * sy], 1)  # fmt: skip
     err = np.linalg.norm(flow_native[ok] - gt[yi[ok], xi[ok]], axis=1)
     return float(err.mean()) if err.size else float("nan"), int(ok.sum())
+
+
+def kitti_flow_check(data: Path) -> Callable[[FlowSource], dict[str, float]]:
+    """A flow source's EPE on the shared KITTI flow pair: all pixels with ground truth, and the points the
+    tracker selects (what ``dfvo bench inference`` reports per path)."""
+    kitti = data / "flow" / "kitti_pair"
+    a, b = _grey(read_image(kitti / "frame1.png")), _grey(read_image(kitti / "frame2.png"))
+    gt, valid = read_kitti_flow(kitti / "flow_gt.png")
+
+    def check(source: FlowSource) -> dict[str, float]:
+        selected, n = _selected_epe(source, a, b, gt, valid)
+        return {"kitti_epe_px": _epe(source.flow_pair(a, b).forward_hw2, gt, valid),
+                "kitti_selected_epe_px": selected, "kitti_selected_points_with_gt": n}  # fmt: skip
+
+    return check
 
 
 def _flow_checks(sources: dict[str, FlowSource], data: Path) -> dict[str, Any]:
@@ -155,6 +175,36 @@ def _depth_checks(depth: OnnxDepth, data: Path) -> dict[str, Any]:
     }
 
 
+FOCAL_RATIOS = (0.45, 0.58, 0.75, 0.9)  # fx / width: wide lenses to long ones (KITTI: 0.58)
+
+
+def _camera_aware_check(depth: OnnxDepth) -> dict[str, dict[str, float]]:
+    """Rendered streets (camera 1.65 m up) through lenses of several focal lengths: the median ratio of the
+    network's depth to the true depth, as the network gives it and after the contract's camera-aware
+    rescaling (``models.sources.camera_scale``); 1 is right."""
+    from dfvo_core import Frame, Intrinsics
+    from dfvo_core.synthetic import StreetScene, street_trajectory
+    from models.sources import camera_scale
+
+    w, h = WORK_SIZE
+    scene, out = StreetScene(seed=77, ground_y=1.65), {}
+    focal = depth.contract.depth.focal_ratio if depth.contract.depth else None
+    for ratio in FOCAL_RATIOS:
+        cam = Intrinsics(ratio * w, ratio * w, w / 2 - 0.5, h / 2 - 0.5, w, h)
+        prep = FramePreparer(cam, WORK_SIZE)
+        aware, raw = [], []
+        for T in street_trajectory(8, seed=77)[::2]:
+            grey, truth = scene.render(cam, T)
+            frame = prep.prepare(Frame(0, grey))
+            pred = _predict(depth, frame)
+            ok = (truth > 0) & (truth < 40)
+            ok[: int(0.3 * h)] = False
+            aware.append(float(np.median(pred[ok] / truth[ok])))
+            raw.append(aware[-1] / (camera_scale(frame, focal) if focal else 1.0))
+        out[f"{ratio:.2f}"] = {"raw": float(np.median(raw)), "camera_aware": float(np.median(aware))}
+    return out
+
+
 def _predict(depth: OnnxDepth, frame: PreparedFrame) -> F32:
     """Depth at the working size (the network runs at its feed size)."""
     pred = depth.depth(frame)
@@ -175,51 +225,117 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
     return statistics.median(times)
 
 
+def _paths(model_set: ModelSet | None = None) -> list[tuple[Precision | None, str]]:
+    """The inference paths to measure here, by report key: exact, BF16 (``fast``, where the CPU has it)
+    and INT8 (where the set's files have INT8 variants); None: not available here."""
+    files = [p for p in ((model_set.depth, model_set.flow) if model_set else ()) if p is not None]
+    # a set's files without an INT8 variant run exact on the INT8 path, as --precision fast runs them
+    has_int8 = int8_path_support()[0] and (not files or any(int8_variant(p).is_file() for p in files))
+    return [(Precision.EXACT, "exact"), (Precision.BF16 if fast_path_support()[0] else None, "fast"),
+            (Precision.INT8 if has_int8 else None, "int8")]  # fmt: skip
+
+
+def _files(model_set: ModelSet, precision: Precision) -> tuple[Path | None, Path | None, str]:
+    """(depth file, flow file, the precision to ask for): on the INT8 path, each file's INT8 variant where
+    it has one and the file itself, exact, where not (what ``--precision fast`` runs without BF16)."""
+    if precision is not Precision.INT8:
+        return model_set.depth, model_set.flow, precision.value
+
+    def pick(p: Path | None) -> Path | None:
+        return int8_variant(p) if p is not None and int8_variant(p).is_file() else p
+
+    return pick(model_set.depth), pick(model_set.flow), Precision.EXACT.value
+
+
+def _vo(data: Path, model_set: ModelSet) -> dict[str, Any]:
+    """ATE 6- and 7-DoF of ``dfvo run`` on kitti/06 and kitti/07 with ``model_set``, per path."""
+    from dfvo_core.evaluation import Alignment
+    from models.recipe import DepthKind, FlowKind
+    from service.runner import build_odometry, evaluate_against, recipe_for, run_sequence
+
+    out: dict[str, Any] = {}
+    for precision, key in _paths(model_set):
+        if precision is None:
+            continue
+        for name in ("06_f0000-0050", "07_f0000-0159"):
+            seq = open_sequence(data / "kitti" / name)
+            depth_file, flow_file, asked = _files(model_set, precision)
+            recipe = recipe_for(seq, DepthKind.MODEL, FlowKind.MODEL, model_set, depth_file, flow_file, asked)
+            vo = build_odometry(seq, recipe, DfvoConfig())
+            with tempfile.TemporaryDirectory() as tmp:
+                start = time.perf_counter()
+                summary = run_sequence(seq, vo, DepthKind.MODEL, Path(tmp) / "t.txt")
+                wall = time.perf_counter() - start
+            gt = seq.ground_truth
+            assert gt is not None, f"{name}: ground truth"
+            out.setdefault(key, {})[f"kitti/{name[:2]}"] = {
+                "ate_6dof_m": evaluate_against(gt, summary.results, Alignment.SIX_DOF).ate,
+                "ate_7dof_m": evaluate_against(gt, summary.results, Alignment.SEVEN_DOF).ate,
+                "frames_per_s": len(summary.results) / wall,
+            }
+    return out
+
+
 def _speed(model_set: ModelSet, frames: list[PreparedFrame], repeats: int) -> dict[str, Any]:
     """ms per frame at 640×192: depth of the current frame + both flow directions."""
     out: dict[str, Any] = {}
     dis = DisFlow("medium")
     out["dis_flow_ms"] = _median_ms(lambda: dis.flow_pair(frames[0].image_work, frames[1].image_work), repeats)
-    fast_ok, _ = fast_path_support()
-    for precision in (Precision.EXACT, Precision.FAST):
-        key = precision.value
-        if precision is Precision.FAST and not fast_ok:
+    nets: dict[str, tuple[OnnxDepth | None, OnnxFlow | None]] = {}
+    for precision, key in _paths(model_set):
+        if precision is None:
             out[f"{key}_depth_ms"] = out[f"{key}_flow_ms"] = out[f"{key}_total_ms"] = None
             continue
-        options = RuntimeOptions(precision=precision)
-        depth_ms = flow_ms = None
-        if model_set.depth is not None:
-            net = OnnxDepth(model_set.depth, options)
-            depth_ms = _median_ms(lambda net=net: net.depth(frames[1]), repeats)  # type: ignore[misc]
-        if model_set.flow is not None:
-            flow_net = OnnxFlow(model_set.flow, options)
-            flow_ms = _median_ms(
-                lambda f=flow_net: f.flow_pair(frames[0].image_work, frames[1].image_work), repeats  # type: ignore[misc]
-            )
+        depth_file, flow_file, asked = _files(model_set, precision)
+        options = RuntimeOptions(precision=Precision(asked))
+        nets[key] = (OnnxDepth(depth_file, options) if depth_file is not None else None,
+                     OnnxFlow(flow_file, options) if flow_file is not None else None)  # fmt: skip
+    times: dict[str, tuple[list[float], list[float]]] = {key: ([], []) for key in nets}
+    for k in range(repeats + 1):  # the paths interleaved, so that machine noise hits all alike; 0: warm-up
+        for key, (depth, flow) in nets.items():
+            for i, source in enumerate((depth, flow)):
+                if source is None:
+                    continue
+                t0 = time.perf_counter()
+                if isinstance(source, OnnxDepth):
+                    source.depth(frames[1])
+                else:
+                    source.flow_pair(frames[0].image_work, frames[1].image_work)
+                if k:
+                    times[key][i].append(1000.0 * (time.perf_counter() - t0))
+    for key, (depth_times, flow_times) in times.items():
+        depth_ms = statistics.median(depth_times) if depth_times else None
+        flow_ms = statistics.median(flow_times) if flow_times else None
         flow_default = flow_ms if flow_ms is not None else out["dis_flow_ms"]
         out[f"{key}_depth_ms"], out[f"{key}_flow_ms"] = depth_ms, flow_ms
         out[f"{key}_total_ms"] = (depth_ms or 0.0) + flow_default
     return out
 
 
-def bench_models(data: Path, default: ModelSet, flow_model_set: ModelSet | None, repeats: int = 10) -> dict[str, Any]:
+def bench_models(data: Path, default: ModelSet, flow_model_set: ModelSet | None, repeats: int = 10,
+                 vo: bool = True) -> dict[str, Any]:  # fmt: skip
     """Accuracy and speed of ``default`` (its depth network; its flow, or DIS) with DIS and the flow
-    network of ``flow_model_set`` beside it."""
+    network of ``flow_model_set`` beside it, on every inference path this CPU has; ``vo``: with the
+    trajectories' ATE per path."""
     if not (data / "flow" / "kitti_pair").is_dir():
         raise FileNotFoundError(f"{data}: the shared data (flow/, tum/, kitti/) is needed")
     # the exact path, and the fast path beside it where the CPU has one (its accuracy cost)
     paths = {"": RuntimeOptions(precision=Precision.EXACT)}
-    if fast_path_support()[0]:
-        paths[" (fast)"] = RuntimeOptions(precision=Precision.FAST)
+    for precision, key in _paths(default):
+        if precision not in (None, Precision.EXACT):
+            paths[f" ({key})"] = RuntimeOptions(precision=precision)
     flow_sources: dict[str, FlowSource] = {"dis": DisFlow("medium"), "dis-fine": DisFlow("fine")}
     result: dict[str, Any] = {"default_set": default.name, "default_flow": default.flow.stem if default.flow else "dis",
                               "depth": {}}  # fmt: skip
     for suffix, options in paths.items():
         for ms in (default, flow_model_set):
-            if ms is not None and ms.flow is not None:
+            if ms is not None and ms.flow is not None and (options.precision is not Precision.INT8
+                                                           or int8_variant(ms.flow).is_file()):  # fmt: skip
                 flow_sources[ms.flow.stem + suffix] = OnnxFlow(ms.flow, options)
         if default.depth is not None:
             result["depth"][default.depth.stem + suffix] = _depth_checks(OnnxDepth(default.depth, options), data)
+    if default.depth is not None:
+        result["camera_aware"] = _camera_aware_check(OnnxDepth(default.depth))
     result["flow"] = _flow_checks(flow_sources, data)
     kitti = open_sequence(data / "kitti" / "06_f0000-0050")
     prep = FramePreparer(kitti.camera, WORK_SIZE)
@@ -227,4 +343,7 @@ def bench_models(data: Path, default: ModelSet, flow_model_set: ModelSet | None,
     result["speed_640x192"] = {default.name: _speed(default, frames, repeats)}
     if flow_model_set is not None and flow_model_set.name != default.name:
         result["speed_640x192"][flow_model_set.name] = _speed(flow_model_set, frames, repeats)
+    if vo:
+        sets = [default] + ([flow_model_set] if flow_model_set and flow_model_set.name != default.name else [])
+        result["vo"] = {ms.name: _vo(data, ms) for ms in sets}
     return result

@@ -128,6 +128,41 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
         "ms_per_frame_p50": statistics.median(sum(r.timings_ms.values()) for r in results[1:]),
         "seeds": list(seeds), "ate_6dof_m_per_seed": [r[1].ate for r in runs],
         "ate_7dof_m_per_seed": [r[2].ate for r in runs],
+        **_scale_honesty(results, seq.ground_truth),
+    }  # fmt: skip
+
+
+SCALE_WINDOW = 10  # frames over which a frame's scale error is measured (one frame's motion is noise)
+
+
+def _scale_honesty(results: list[FrameResult], gt: dict[int, Any]) -> dict[str, Any]:
+    """Whether the frames that say they are metric are: a frame's scale error is the length of the
+    estimated path over the last ``SCALE_WINDOW`` frames against ground truth's; of the frames marked
+    metric, the share whose error is over 25 % (should be 0), and of those not marked metric, the share
+    within 10 % (metres it did not claim). Frames whose window moved under 1 cm are not counted."""
+    by_index = {r.frame_index: r for r in results}
+    metric_off = metric_n = other_ok = other_n = 0
+    for r in results:
+        window = [by_index.get(r.frame_index - k) for k in range(SCALE_WINDOW)]
+        idx = [w.frame_index for w in window if w is not None]
+        if len(idx) < SCALE_WINDOW or any(i not in gt or i - 1 not in gt for i in idx):
+            continue
+        true_len = sum(float(np.linalg.norm(gt[i][:3, 3] - gt[i - 1][:3, 3])) for i in idx)
+        est_len = sum(float(np.linalg.norm(w.T_ref_cur[:3, 3])) for w in window if w is not None)
+        if true_len < 0.01:
+            continue
+        err = abs(est_len / true_len - 1.0)
+        if r.metric:
+            metric_n += 1
+            metric_off += err > 0.25
+        else:
+            other_n += 1
+            other_ok += err <= 0.10
+    verdicts = [str(r.metric_verdict) for r in results if r.metric_verdict is not None]
+    return {
+        "frames_metric": metric_n, "metric_scale_off_25pct_share": metric_off / metric_n if metric_n else None,
+        "frames_not_metric": other_n, "not_metric_scale_within_10pct_share": other_ok / other_n if other_n else None,
+        "final_metric_verdict": verdicts[-1] if verdicts else None,
     }  # fmt: skip
 
 

@@ -154,11 +154,16 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
         def pct(v: float | None) -> str:
             return "" if v is None else f" ({v:.2f} %)"
 
+        def share(v: float | None) -> str:
+            return "–" if v is None else f"{100 * v:.0f} %"
+
         methods = ", ".join(f"{k} {v}" for k, v in r["methods"].items())
         print(f"  {r['sequence']:<38} {r['depth']:<6} {r['mode']:<9} ATE 6-DoF {r['ate_6dof_m']:.4f} m"
               f"{pct(r['ate_6dof_pct'])}, 7-DoF {r['ate_7dof_m']:.4f} m{pct(r['ate_7dof_pct'])}, RPE "
-              f"{r['rpe_m']:.4f} m / {r['rpe_deg']:.3f} deg, {r['ms_per_frame_p50']:.0f} ms/frame; {methods}",
-              flush=True)  # fmt: skip
+              f"{r['rpe_m']:.4f} m / {r['rpe_deg']:.3f} deg, {r['ms_per_frame_p50']:.0f} ms/frame; {methods}; "
+              f"metric verdict {r['final_metric_verdict']}: {r['frames_metric']} frames marked metric, "
+              f"{share(r['metric_scale_off_25pct_share'])} of them > 25 % off; {r['frames_not_metric']} not, "
+              f"{share(r['not_metric_scale_within_10pct_share'])} of them within 10 %", flush=True)  # fmt: skip
 
     only = [o for o in (args.only or "").split(",") if o]
     if args.from_json:
@@ -210,28 +215,41 @@ def cmd_bench_limits(args: argparse.Namespace) -> int:
 
 def cmd_bench_inference(args: argparse.Namespace) -> int:
     from models.bench import bench_inference
+    from service.bench.models import kitti_flow_check
 
+    data = Path(args.data)
+    check = kitti_flow_check(data) if (data / "flow" / "kitti_pair").is_dir() else None
+    if check is None:
+        print(f"  ({data / 'flow' / 'kitti_pair'} not found: no flow error on real data)", file=sys.stderr)
     report = bench_inference(
         sizes_arg(args.resolutions), args.frames,
         Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
-        args.threads,
+        args.threads, check,
     )  # fmt: skip
     if args.json:
         print(json.dumps(report | {"machine": machine()}))
         return 0
 
     def ms(v: float | None) -> str:
-        return "n/a" if v is None else f"{v:7.1f}"
+        return f"{'n/a':>7}" if v is None else f"{v:7.1f}"
 
     print(f"dfvo bench inference: {args.frames} frames per path, medians; fast path: {report['fast_path']}")
     for res, r in report["resolutions"].items():
         print(f"  {res}        depth ms  flow ms  total ms  vs eager")
-        for label, key in (("exact FP32 ", ""), ("fast BF16  ", "fast_"), ("torch eager", "torch_")):
+        for label, key in (("exact FP32 ", ""), ("fast BF16  ", "fast_"), ("fast INT8  ", "int8_"),
+                           ("torch eager", "torch_")):  # fmt: skip
             speed = r.get(f"{key}speedup_vs_torch") if key != "torch_" else 1.0
             print(f"    {label}  {ms(r[f'{key}depth_ms'])}  {ms(r[f'{key}flow_ms'])}  {ms(r[f'{key}total_ms'])}"
                   f"  {'' if speed is None else f'{speed:.2f}x'}")  # fmt: skip
-        if r.get("fast_vs_exact_flow_epe_px") is not None:
-            print(f"    fast vs exact flow: mean end-point difference {r['fast_vs_exact_flow_epe_px']:.4f} px")
+        print(f"    INT8 ({r['int8_engine']}) / exact ({r['exact_engine']}): {r['int8_vs_exact_total']:.2f}x the time")
+        for other in ("fast", "int8"):
+            if r.get(f"{other}_vs_exact_flow_epe_px") is not None:
+                print(f"    {other} vs exact: flow mean end-point difference "
+                      f"{r[f'{other}_vs_exact_flow_epe_px']:.4f} px (exact's mean flow {r['exact_flow_mean_px']:.3f} "
+                      f"px), depth mean relative difference {r[f'{other}_vs_exact_depth_rel']:.4f}")  # fmt: skip
+        for name, c in r.get("flow_check", {}).items():
+            print(f"    {name:<5} KITTI flow pair EPE {c['kitti_epe_px']:.3f} px, on the "
+                  f"{c['kitti_selected_points_with_gt']} selected points {c['kitti_selected_epe_px']:.3f} px")
     return 0
 
 
@@ -244,7 +262,7 @@ def cmd_bench_models(args: argparse.Namespace) -> int:
     with_flow = None
     if args.flow_set and args.flow_set in model_sets(model_dir):
         with_flow = resolve_model_set(args.flow_set, model_dir)
-    result = bench_models(Path(args.data), default, with_flow, args.repeats)
+    result = bench_models(Path(args.data), default, with_flow, args.repeats, vo=not args.no_vo)
     if args.json:
         print(json.dumps(result | {"machine": machine()}))
         return 0
@@ -259,15 +277,27 @@ def cmd_bench_models(args: argparse.Namespace) -> int:
               f"{r['kitti06_abs_rel_median_scaled']:.3f} median-scaled "
               f"(held-out {r['kitti06_abs_rel_median_scaled_held_out']:.3f}), metric "
               f"{r['kitti06_abs_rel_metric']:.3f} (held-out {r['kitti06_abs_rel_metric_held_out']:.3f})")  # fmt: skip
+    if result.get("camera_aware"):
+        ratios = result["camera_aware"].items()
+        print("  depth / true depth on rendered streets by focal length (fx/width): " + ", ".join(
+            f"{k}: {v['raw']:.3f} raw, {v['camera_aware']:.3f} camera-aware" for k, v in ratios))
     for name, r in result["speed_640x192"].items():
         def ms(v: float | None) -> str:
             return "n/a" if v is None else f"{v:.1f}"
 
-        print(f"  speed '{name}' 640x192: exact depth {ms(r['exact_depth_ms'])} + flow "
-              f"{ms(r['exact_flow_ms'] if r['exact_flow_ms'] is not None else r['dis_flow_ms'])} = "
-              f"{ms(r['exact_total_ms'])} ms; fast {ms(r['fast_depth_ms'])} + "
-              f"{ms(r['fast_flow_ms'] if r['fast_flow_ms'] is not None else r['dis_flow_ms'])} = "
-              f"{ms(r['fast_total_ms'])} ms; DIS both directions {ms(r['dis_flow_ms'])} ms")  # fmt: skip
+        parts = []
+        for key in ("exact", "fast", "int8"):
+            flow = r[f"{key}_flow_ms"] if r[f"{key}_flow_ms"] is not None else r["dis_flow_ms"]
+            label = {"exact": "exact", "fast": "BF16", "int8": "INT8"}[key]
+            parts.append(f"{label} {ms(r[f'{key}_depth_ms'])} + {ms(flow if r[f'{key}_total_ms'] else None)} = "
+                         f"{ms(r[f'{key}_total_ms'])} ms")  # fmt: skip
+        print(f"  speed '{name}' 640x192 (depth + flow): {'; '.join(parts)}; DIS both directions "
+              f"{ms(r['dis_flow_ms'])} ms")  # fmt: skip
+    for name, paths in result.get("vo", {}).items():
+        for key, seqs in paths.items():
+            print(f"  VO '{name}' {key}: " + "; ".join(
+                f"{seq} ATE 6-DoF {v['ate_6dof_m']:.4f} m, 7-DoF {v['ate_7dof_m']:.4f} m, {v['frames_per_s']:.1f} fps"
+                for seq, v in seqs.items()))  # fmt: skip
     return 0
 
 
@@ -349,6 +379,7 @@ def add_commands(sub: Any) -> None:
     bm.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
                     help="folder of extra model sets (default: $DFVO_MODEL_DIR)")
     bm.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (the median is reported)")
+    bm.add_argument("--no-vo", action="store_true", help="skip the trajectories (kitti/06, 07 per set and path)")
     bm.add_argument("--json", action="store_true", help="print the report as JSON")
     bm.set_defaults(func=_on_this_machine(cmd_bench_models))
 
@@ -358,5 +389,6 @@ def add_commands(sub: Any) -> None:
     bi.add_argument("--depth-model", help="ONNX depth model (default: DF-VO architecture, random weights)")
     bi.add_argument("--flow-model", help="ONNX flow model (default: DF-VO architecture, random weights)")
     bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
+    bi.add_argument("--data", default="../shared/data", help="the shared datasets (the KITTI flow pair's EPE)")
     bi.add_argument("--json", action="store_true", help="print the report as JSON")
     bi.set_defaults(func=_on_this_machine(cmd_bench_inference))

@@ -33,6 +33,65 @@ def cmd_export_models(args: argparse.Namespace) -> int:
         print(f"  wrote {path}")
     for name, err in report.parity.items():
         print(f"  parity ONNX vs PyTorch {name}: relative error {err:.2e}")
+    if args.int8_calib is not None:
+        calib = [Path(d) for d in args.int8_calib if d]
+        for path in report.files:
+            if "decoder" not in path.name:
+                _quantize_and_report(path, calib, args.int8_tolerance, 40, 1)
+    return 0
+
+
+def calibration_images(folders: list[Path], width: int, height: int, frames: int = 40,
+                       step: int = 1) -> tuple[list[Any], str]:  # fmt: skip
+    """(BGR frames at width×height, what they are): of each folder, its first ``frames`` images in name
+    order, every ``step``-th, cropped to the aspect ratio about the centre and resized; no folder: the
+    project's renders."""
+    import cv2
+    import numpy as np
+
+    from models.quantize import synthetic_calibration
+
+    if not folders:
+        return synthetic_calibration(width, height), "synthetic renders (dfvo_core.synthetic, street + room)"
+    images, parts = [], []
+    for folder in folders:
+        if not folder.is_dir():
+            raise DfvoError(f"{folder}: no such calibration folder")
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
+        picked = files[:frames:step]
+        for f in picked:
+            im = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if im is None:
+                raise DfvoError(f"calibration image {f} cannot be read")
+            h, w = im.shape[:2]
+            ch, cw = (h, round(h * width / height)) if w * height > h * width else (round(w * height / width), w)
+            y0, x0 = (h - ch) // 2, (w - cw) // 2
+            crop = im[y0 : y0 + ch, x0 : x0 + cw]
+            images.append(np.asarray(cv2.resize(crop, (width, height), interpolation=cv2.INTER_AREA), np.uint8))
+        parts.append(f"{folder}: {len(picked)} images (the first {frames}, every {step})")
+    if len(images) < 8:
+        raise DfvoError(f"INT8 calibration needs at least 8 images (PNG/JPEG), found {len(images)}")
+    return images, "; ".join(parts)
+
+
+def _quantize_and_report(path: Path, calib: list[Path], tolerance: float, frames: int, step: int) -> None:
+    from models.quantize import describe, quantize, read_contract
+
+    spec = read_contract(path).input
+    width, height = (spec.width, spec.height) if spec.width and spec.height else (640, 192)
+    images, what = calibration_images(calib, width, height, frames, step)
+    report = quantize(path, images, what, tolerance)
+    for line in describe(report):
+        print(f"  INT8 {line}")
+
+
+def cmd_models_quantize(args: argparse.Namespace) -> int:
+    for name in args.models:
+        path = Path(name)
+        if not path.is_file():
+            raise DfvoError(f"{path}: no such model file")
+        _quantize_and_report(path, [Path(d) for d in args.calib or []], args.tolerance, args.calib_frames,
+                             args.calib_step)  # fmt: skip
     return 0
 
 
@@ -102,6 +161,10 @@ def cmd_models_list(args: argparse.Namespace) -> int:
     return 0
 
 
+TOLERANCE_HELP = ("relative mean output error against FP32 on held-back images; convolutions nearest the output "
+                  "stay FP32 until it is met (default 0.02)")
+
+
 def add_commands(sub: Any) -> None:
     """Register this family's subcommands on the top-level subparsers."""
     x = sub.add_parser("export-models", help="convert DF-VO checkpoints to ONNX files with the model contract")
@@ -110,6 +173,10 @@ def add_commands(sub: Any) -> None:
     x.add_argument("--out", required=True, help="folder for the ONNX files")
     x.add_argument("--resolutions", default="640x192,1248x384", help="flow network sizes, WxH,…")
     x.add_argument("--depth-multiplier", type=float, default=5.4, help="DF-VO: 5.4 for stereo-trained KITTI models")
+    x.add_argument("--int8-calib", nargs="*", metavar="DIR",
+                   help="also write INT8 variants, calibrated on the first 40 images of each DIR (none: the "
+                        "project's renders)")  # fmt: skip
+    x.add_argument("--int8-tolerance", type=float, default=0.02, help=TOLERANCE_HELP)
     x.set_defaults(func=cmd_export_models)
 
     m = sub.add_parser("models", help="model utilities")
@@ -122,6 +189,15 @@ def add_commands(sub: Any) -> None:
     ml.add_argument("--model-dir", default=os.environ.get("DFVO_MODEL_DIR"),
                     help="folder of extra model sets (default: $DFVO_MODEL_DIR)")  # fmt: skip
     ml.set_defaults(func=cmd_models_list)
+
+    mq = msub.add_parser("quantize", help="write INT8 variants (x.int8.onnx) of models, for --precision fast")
+    mq.add_argument("models", nargs="+", help="ONNX depth, flow_pair or flow_features files (a decoder follows)")
+    mq.add_argument("--calib", metavar="DIR", action="append",
+                    help="a folder of calibration images in sequence order, repeatable (default: the renders)")
+    mq.add_argument("--calib-frames", type=int, default=40, help="of each folder, its first N images (default 40)")
+    mq.add_argument("--calib-step", type=int, default=1, help="every K-th of them (default 1)")
+    mq.add_argument("--tolerance", type=float, default=0.02, help=TOLERANCE_HELP)
+    mq.set_defaults(func=cmd_models_quantize)
 
     mc = msub.add_parser("reference-checkpoints", help="write the reference random states as DF-VO checkpoints")
     mc.add_argument("folder", help="the reference vectors (../shared/models/reference-vectors)")

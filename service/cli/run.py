@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -80,7 +81,10 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     runners = [getattr(src, "runner", None) for src in (vo.depth_source, vo.flow_source)]
     engines = sorted({r.backend for r in runners if r is not None})
     if engines:  # which inference path runs here (what the machine supports decides for auto)
-        print(f"  networks: {args.precision} path on {', '.join(engines)}", file=sys.stderr)
+        from models.runtime import resolve_precision
+
+        path, why = resolve_precision(args.precision)
+        print(f"  networks: {args.precision} → {path} path on {', '.join(engines)} ({why})", file=sys.stderr)
     out = Path(args.out)
     pool = None
     if args.workers:
@@ -89,6 +93,7 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         pool = InferencePool(recipe, workers=args.workers, max_pending=4 * args.workers)
         print(f"  inference in {args.workers} worker process(es), {pool.threads} thread(s) each", file=sys.stderr)
     bar = progress_bar(len(seq), args.quiet)
+    start = time.perf_counter()
     try:
         summary = run_sequence(
             seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update(), pool
@@ -98,12 +103,19 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         if pool is not None:
             pool.close()
     results = summary.results
+    wall_s = time.perf_counter() - start
     ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
     metric = any(r.metric for r in results)
     relative = any(r.scale_source is ScaleSource.RELATIVE for r in results)
     print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
     scale = "metric" if metric else ("relative (monocular, one unknown factor)" if relative else "unknown (no depth)")
-    print(f"  methods: {method_counts(results)}; median {ms:.1f} ms/frame; scale {scale}")
+    verdict = results[-1].metric_verdict if results else None
+    if verdict is not None and not relative:  # the session's verdict on its metres (dfvo_core.metric_check)
+        marked = sum(r.metric for r in results)
+        scale += f"; metres {verdict} at the end ({marked} of {len(results)} frames marked metric)"
+    print(f"  methods: {method_counts(results)}; median {ms:.1f} ms/frame of work; scale {scale}")
+    print(f"  {len(results)} frames in {wall_s:.2f} s: {len(results) / wall_s:.2f} frames/s end to end (reading, "
+          "depth and flow on a thread of their own, tracking, writing)")
     gt = seq.ground_truth
     if args.gt:
         gt = {int(e.key): e.T_w_c for e in read_trajectory(args.gt)}
@@ -182,10 +194,11 @@ def add_commands(sub: Any) -> None:
     )  # fmt: skip
     r.add_argument(
         "--precision",
-        choices=["exact", "fast", "auto"],
-        default="exact",
+        choices=["exact", "fast", "auto", "bf16", "int8"],
+        default=os.environ.get("DFVO_PRECISION", "exact"),
         help="exact: FP32 (OpenVINO on CPU when installed, else ONNX Runtime; DFVO_EXACT_ENGINE picks); "
-        "fast: BF16 OpenVINO where the CPU has it; auto: fast if possible",
+        "fast (= auto): BF16 via OpenVINO where the CPU has it, else the models' INT8 variants, else exact; "
+        "bf16, int8: that path or an error (default: $DFVO_PRECISION or exact)",
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)

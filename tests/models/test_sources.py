@@ -30,6 +30,22 @@ def test_depth_from_sigmoid_disparity(tiny_models: dict[str, Path]) -> None:
     assert np.allclose(depth, 1.0 / (0.01 + 9.99 * 0.5), rtol=1e-5)
 
 
+def test_camera_aware_depth_rescales_by_the_focal_length(tiny_models: dict[str, Path], tmp_path: Path) -> None:
+    """A contract with ``focal_ratio`` (fx / width of the camera its metres refer to): the same picture
+    through a lens twice as long is twice as far; through the canonical lens, unchanged."""
+    from dfvo_core import Frame
+    from tests.models.conftest import contract_json, depth_model, save
+
+    depth = {"output": "sigmoid_disparity", "min_depth_m": 0.1, "max_depth_m": 100.0, "focal_ratio": 0.5}
+    aware = OnnxDepth(save(depth_model(), tmp_path / "aware.onnx", contract_json(depth=depth)))
+    plain = OnnxDepth(tiny_models["depth"])
+    image = np.full((32, 64), 0, np.uint8)
+    for fx, expected in ((32.0, 1.0), (64.0, 2.0), (16.0, 0.5)):  # fx / width: 0.5 (canonical), 1.0, 0.25
+        frame = FramePreparer(Intrinsics(fx, fx, 31.5, 15.5, 64, 32), (64, 32)).prepare(Frame(0, image))
+        a, b = aware.depth(frame), plain.depth(frame)
+        assert a is not None and b is not None and np.allclose(a, expected * b, rtol=1e-6)
+
+
 def test_flow_pair_scales_to_working_pixels(tiny_models: dict[str, Path]) -> None:
     flow = OnnxFlow(tiny_models["flow_pair"])
     img = np.zeros((64, 96, 3), np.uint8)

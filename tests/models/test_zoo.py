@@ -24,6 +24,11 @@ def test_shipped_models_meet_the_contract_have_cards_and_fit_the_budget() -> Non
         assert runner.contract.kind in (ModelKind.DEPTH, ModelKind.FLOW_PAIR)
         assert "CC-BY-NC-SA-3.0" in runner.contract.licence
         assert {"recipe", "seed", "state_dict_sha256"} <= set(runner.contract.provenance)
+        if runner.contract.precision == "int8":  # an INT8 variant: described in its FP32 model's card
+            source = runner.contract.provenance["quantised_from"]
+            assert (ZOO_DIR / source).is_file() and f.name == source.replace(".onnx", ".int8.onnx")
+            assert "## INT8 variant" in (ZOO_DIR / source).with_suffix(".md").read_text()
+            continue
         card = f.with_suffix(".md")
         assert card.is_file() and "## Measured" in card.read_text(), f"{card.name}: the model card"
     default = model_sets()[DEFAULT_SET]

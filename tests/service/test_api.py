@@ -87,8 +87,10 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         assert all(a["diagnostics"]["t_sigma_deg"] > 0 and a["diagnostics"]["parallax_px"] > 0 for a in results[1:])
         t = results[1]["timings_ms"]  # the service's own share beside the pipeline's wall time
         assert t["service_pipeline"] > 0 and 0 <= t["service_commit"] <= t["service_overhead"]
-        # the default model set: metric scale from the shipped depth network
-        assert results[2]["scale_source"] == "depth" and results[2]["metric"]
+        # the default model set: scale from the shipped depth network, whose metres are not confirmed yet
+        # (too few frames have seen the ground: dfvo_core.metric_check)
+        assert results[2]["scale_source"] == "depth" and results[2]["metric_verdict"] == "uncertain"
+        assert not results[2]["metric"] and 0 < results[2]["diagnostics"]["scale_confidence"] < 1
         again = post_png(c, sid, 2, stereo_frames[2][0])
         assert again["replayed"] and again["pose"] == results[2]["pose"]
         same = {k: v for k, v in again.items() if k not in ("timings_ms", "replayed")}

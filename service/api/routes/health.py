@@ -29,6 +29,18 @@ async def metrics(manager: ManagerDep) -> PlainTextResponse:
     return PlainTextResponse(generate_latest(manager.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
+def describe_precision(precision: str) -> str:
+    """Which path and engine the networks run on here, e.g. ``fast → int8 on openvino (…why…)``."""
+    from models.contract import ContractError
+    from models.runtime import resolve_precision, runs_on
+
+    try:
+        resolved, why = resolve_precision(precision)
+    except ContractError as exc:
+        return f"{precision}: {exc}"
+    return f"{precision} → {resolved} on {runs_on(resolved)} ({why})"
+
+
 _NOT_READY: dict[int | str, dict[str, Any]] = {503: {"description": "the store or the models are not ready"}}
 
 
@@ -41,4 +53,4 @@ async def readyz(manager: ManagerDep, response: Response) -> dict[str, str]:
         response.status_code = 503
         response.headers["Retry-After"] = str(StoreUnavailable.retry_after_s)
     return {"status": "ready" if ok else "unavailable", "store": manager.store.backend if store_ok else "down",
-            "models": models}  # fmt: skip
+            "models": models, "inference": describe_precision(manager.settings.precision)}  # fmt: skip

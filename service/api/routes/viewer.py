@@ -60,7 +60,8 @@ def pose_event(record: PoseRecord) -> dict[str, Any]:
         "frame_index": r["frame_index"], "timestamp": r["timestamp"],
         "position": [row[3] for row in r["pose"]["T_w_c"][:3]], "T_w_c": r["pose"]["T_w_c"],
         "tracking_state": r["tracking_state"], "method": r["method"], "scale": r["scale"],
-        "scale_source": r["scale_source"], "metric": r["metric"],
+        "scale_source": r["scale_source"], "metric": r["metric"], "metric_verdict": r.get("metric_verdict"),
+        "scale_confidence": d.get("scale_confidence"), "ground_height_m": d.get("ground_height_m"),
         "inliers": {k: d.get(k) for k in ("correspondences", "essential_inliers", "pnp_inliers", "scale_inliers")},
         "pipeline_ms": r["timings_ms"].get("pipeline"), "reason": d.get("reason"),
     }  # fmt: skip

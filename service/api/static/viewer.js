@@ -216,6 +216,9 @@
       ["state", f.tracking_state], ["method", f.method],
       ["position (m)", f.position.map((v) => fmt(v)).join(", ")],
       ["scale", `${fmt(f.scale, 4)} from ${f.scale_source}${f.metric ? " (metric)" : ""}`],
+      ["metres?", f.metric_verdict
+        ? `${f.metric_verdict} (confidence ${fmt(f.scale_confidence, 2)}; ground ${f.ground_height_m === null || f.ground_height_m === undefined ? "not seen" : `${fmt(f.ground_height_m, 2)} m below`})`
+        : "–"],
       ["inliers", `E ${f.inliers.essential_inliers ?? "–"}, PnP ${f.inliers.pnp_inliers ?? "–"} of ${f.inliers.correspondences ?? "–"}`],
       ["latency", `${fmt(f.pipeline_ms, 1)} ms`], ["why", f.reason || "–"],
     ];

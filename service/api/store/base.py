@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dfvo_core.types import FrameResult, ScaleSource, TrackingMethod, TrackingState
+from dfvo_core.types import FrameResult, MetricVerdict, ScaleSource, TrackingMethod, TrackingState
 
 __all__ = [
     "FrameTxn",
@@ -64,7 +64,9 @@ class PoseRecord:
         built from the compact form when asked for, as for a record read back from a store)."""
         pose, rel = r.T_w_cur[:3].ravel().tolist(), r.T_ref_cur[:3].ravel().tolist()
         fields = {"scale": r.scale, "method": str(r.method), "tracking_state": str(r.state),
-                  "scale_source": str(r.scale_source), "metric": r.metric, "diagnostics": r.diagnostics(),
+                  "scale_source": str(r.scale_source), "metric": r.metric,
+                  "metric_verdict": None if r.metric_verdict is None else str(r.metric_verdict),
+                  "diagnostics": r.diagnostics(),
                   "timings_ms": {"pipeline": float(sum(r.timings_ms.values()))}}  # fmt: skip
         data = cls(r.frame_index, r.timestamp, pose, fields, rel).to_compact()
         return cls(r.frame_index, r.timestamp, pose, None, rel, (session_id, data))
@@ -82,11 +84,11 @@ class PoseRecord:
             _COMPACT_VERSION, self.frame_index, nan if self.timestamp is None else self.timestamp,
             *self.pose_3x4, *rel,
             nan if r["scale"] is None else float(r["scale"]),
-            *(nan if d.get(k) is None else float(d[k]) for k in _FLOATS),
+            *(nan if d.get(k) is None else float(d[k]) for k in _FLOATS_NOW),
             float((r.get("timings_ms") or {}).get("pipeline", nan)),
             *(int(d.get(k) or 0) for k in _COUNTS),
             _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
-            int(bool(r["metric"])),
+            int(bool(r["metric"])) | (_VERDICTS.index(r.get("metric_verdict")) << 1),
         )  # fmt: skip
         return head + (d["reason"] or "").encode()
 
@@ -124,22 +126,24 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
         "session_id": session_id, "frame_index": int(frame_index), "timestamp": _opt(stamp),
         "pose": pose, "relative_pose": relative,
         "tracking_state": _STATES[state], "method": _METHODS[method], "scale": _opt(scale),
-        "scale_source": _SOURCES[source], "metric": bool(metric),
+        "scale_source": _SOURCES[source], "metric": bool(metric & 1), "metric_verdict": _VERDICTS[metric >> 1],
         "diagnostics": {**{k: int(counts.get(k, 0)) for k in _COUNTS},
-                        **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS}, "reason": reason},
+                        **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS_NOW}, "reason": reason},
         "timings_ms": {} if math.isnan(pipeline_ms) else {"pipeline": pipeline_ms},
     }  # fmt: skip
 
 
-_COMPACT_VERSION = 4
+_COMPACT_VERSION = 5
 # version, frame index, timestamp, 24 pose values, scale, the float diagnostics (and the pipeline's ms),
-# 5 counts, 4 enum bytes
+# 5 counts, 4 enum bytes (the last: bit 0 metric, bits 1–2 the session's metric verdict)
 _FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
+_FLOATS_NOW = (*_FLOATS, "scale_confidence", "ground_height_m")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
 _FLOAT_NAMES = {
     2: _FLOATS[:3],  # records written before the direction evidence
     3: _FLOATS,  # before the pipeline's time
-    _COMPACT_VERSION: (*_FLOATS, "pipeline_ms"),
+    4: (*_FLOATS, "pipeline_ms"),  # before the evidence for the metres
+    _COMPACT_VERSION: (*_FLOATS_NOW, "pipeline_ms"),
 }
 _LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B") for v, names in _FLOAT_NAMES.items()}
 _COMPACT = _LAYOUTS[_COMPACT_VERSION]
@@ -156,6 +160,7 @@ def _layout(data: bytes) -> struct.Struct:
 _METHODS = [str(m) for m in TrackingMethod]
 _STATES = [str(s) for s in TrackingState]
 _SOURCES = [str(s) for s in ScaleSource]
+_VERDICTS: list[str | None] = [None, *(str(v) for v in MetricVerdict)]  # None: not judged (older records)
 
 
 class FrameTxn(Protocol):

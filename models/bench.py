@@ -28,7 +28,7 @@ from dfvo_core import Intrinsics
 from dfvo_core.frames import FramePreparer, PreparedFrame
 from dfvo_core.synthetic import StreetScene, street_trajectory
 from models.contract import ModelKind
-from models.quantize import int8_variant, quantize, read_contract, synthetic_calibration
+from models.quantize import decoder_feeds, image_feeds, int8_variant, quantize, read_contract, synthetic_calibration
 from models.runtime import Engine, Precision, RuntimeOptions, exact_engine, fast_path_support
 from models.sources import OnnxDepth, OnnxFlow
 
@@ -92,6 +92,40 @@ def with_int8(path: Path, folder: Path) -> Path:
     return int8_variant(copy)
 
 
+def op_profile(exact: tuple[Path, Path], int8: tuple[Path, Path], width: int, height: int) -> dict[str, Any]:
+    """Where the time goes (OpenVINO's per-layer counters, one inference after warm-up): per graph (depth,
+    flow features, flow decoder) and path, the ms in convolutions and in everything else."""
+    import openvino as ov
+
+    images = synthetic_calibration(width, height, n=3, seed=9)
+    core = ov.Core()
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for label, (depth, features) in (("exact", exact), ("int8", int8)):
+        flow = read_contract(features).flow
+        assert flow is not None and flow.decoder_file is not None
+        decoder = features.with_name(flow.decoder_file)
+        f_feeds = image_feeds(features, read_contract(features), images)
+        graphs = {
+            "depth": (depth, image_feeds(depth, read_contract(depth), images)[0]),
+            "flow_features": (features, f_feeds[0]),
+            "flow_decoder": (decoder, decoder_feeds(features, decoder, read_contract(decoder), f_feeds[:2])[0]),
+        }
+        for graph, (path, feeds) in graphs.items():
+            model = core.read_model(str(path))
+            model.reshape({k: list(v.shape) for k, v in feeds.items()})
+            compiled = core.compile_model(model, "CPU", {"PERF_COUNT": "YES", "PERFORMANCE_HINT": "LATENCY",
+                                                         "INFERENCE_PRECISION_HINT": "f32"})  # fmt: skip
+            request = compiled.create_infer_request()
+            for _ in range(3):
+                request.infer(feeds)
+            conv = other = 0.0
+            for layer in request.profiling_info:
+                ms = layer.real_time.total_seconds() * 1e3
+                conv, other = (conv + ms, other) if layer.node_type == "Convolution" else (conv, other + ms)
+            out.setdefault(graph, {})[label] = {"convolution_ms": conv, "other_ms": other}
+    return out
+
+
 def bench_inference(
     resolutions: list[tuple[int, int]] | None = None,
     frames: int = 6,
@@ -99,9 +133,10 @@ def bench_inference(
     flow_model: Path | None = None,
     threads: int | None = None,
     flow_check: FlowCheck | None = None,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """``flow_check``: a flow source's error on real data (``dfvo bench inference`` passes the KITTI
-    flow pair's), reported per path."""
+    flow pair's), reported per path; ``profile``: with :func:`op_profile` (OpenVINO only)."""
     resolutions = resolutions or [(640, 192)]
     fast_ok, fast_reason = fast_path_support()
     try:
@@ -127,6 +162,9 @@ def bench_inference(
                 width, height, frames, (d_path, f_path), int8, threads, fast_ok, flow_net if have_torch else None,
                 depth_net, flow_check,
             )  # fmt: skip
+            if profile and read_contract(f_path).kind is ModelKind.FLOW_FEATURES:
+                report["resolutions"][f"{width}x{height}"]["profile"] = op_profile((d_path, f_path), int8, width,
+                                                                                   height)  # fmt: skip
     main = report["resolutions"].get("640x192") or next(iter(report["resolutions"].values()))
     report |= {k: main[k] for k in ("depth_ms", "flow_ms", "total_ms", "fast_total_ms", "torch_total_ms",
                                     "exact_engine", "ort_total_ms", "int8_total_ms", "int8_vs_exact_total",

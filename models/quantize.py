@@ -28,7 +28,17 @@ from numpy.typing import NDArray
 
 from models.contract import METADATA_KEY, ModelContract, ModelKind
 
-__all__ = ["INT8_SUFFIX", "QuantReport", "int8_variant", "quantize", "read_contract", "synthetic_calibration"]
+__all__ = [
+    "INT8_SUFFIX",
+    "QuantReport",
+    "decoder_feeds",
+    "image_feeds",
+    "int8_variant",
+    "quantize",
+    "read_contract",
+    "relative_error_on",
+    "synthetic_calibration",
+]
 
 INT8_SUFFIX = ".int8.onnx"
 EXCLUDE_STEPS = (0, 1, 2, 4, 8, 16)  # the most sensitive convolutions kept FP32, tried in this order
@@ -78,7 +88,7 @@ class QuantReport:
     images: int
 
 
-def _image_feeds(path: Path, contract: ModelContract, images: Sequence[NDArray[np.uint8]]) -> list[Feeds]:
+def image_feeds(path: Path, contract: ModelContract, images: Sequence[NDArray[np.uint8]]) -> list[Feeds]:
     """Network inputs for each image (depth, flow features) or consecutive pair (flow_pair)."""
     import onnxruntime as ort
 
@@ -95,7 +105,7 @@ def _image_feeds(path: Path, contract: ModelContract, images: Sequence[NDArray[n
     return [{names[0]: t} for t in tensors]
 
 
-def _decoder_feeds(features: Path, decoder: Path, contract: ModelContract, image_feeds: list[Feeds]) -> list[Feeds]:
+def decoder_feeds(features: Path, decoder: Path, contract: ModelContract, image_feeds: list[Feeds]) -> list[Feeds]:
     """Decoder inputs for consecutive pairs, both directions, from the FP32 features graph
     (``contract``: the decoder's, which names the feature tensors it takes)."""
     import onnxruntime as ort
@@ -223,7 +233,7 @@ def quantize(path: Path, images: Sequence[NDArray[np.uint8]], calibration: str =
         raise ValueError(f"{path.name} is already INT8")
     if contract.kind is ModelKind.FLOW_DECODER:
         raise ValueError(f"{path.name} is a flow decoder: quantise its features graph, which names it")
-    feeds = _image_feeds(path, contract, images)
+    feeds = image_feeds(path, contract, images)
     tag = f"{calibration} ({len(images) - held_back} images, {images[0].shape[1]}x{images[0].shape[0]})"
     dst = int8_variant(path)
     files, errors, kept = [dst], [], []
@@ -232,7 +242,7 @@ def quantize(path: Path, images: Sequence[NDArray[np.uint8]], calibration: str =
         dec_src = path.with_name(contract.flow.decoder_file)
         dec_dst = int8_variant(dec_src)
         dec_contract = read_contract(dec_src)
-        dec_feeds = _decoder_feeds(path, dec_src, dec_contract, feeds)
+        dec_feeds = decoder_feeds(path, dec_src, dec_contract, feeds)
         err, keep = _quantize_one(dec_src, dec_dst, *_split(dec_feeds, 2 * held_back), tolerance, dec_contract, tag)
         files.append(dec_dst)
         errors.append(err)
@@ -242,6 +252,15 @@ def quantize(path: Path, images: Sequence[NDArray[np.uint8]], calibration: str =
     errors.insert(0, err)
     kept.insert(0, keep)
     return QuantReport(tuple(files), tuple(errors), tuple(kept), tag, len(images) - held_back)
+
+
+def relative_error_on(path: Path, images: Sequence[NDArray[np.uint8]]) -> float:
+    """The INT8 variant of ``path`` against ``path`` itself on other frames (BGR, sequence order): the
+    relative mean output error, as the search measured it on its held-back frames."""
+    contract = read_contract(path)
+    if contract.kind is ModelKind.FLOW_FEATURES:
+        raise ValueError(f"{path.name}: checking a features + decoder pair on other frames is not supported")
+    return _relative_error(path, int8_variant(path), image_feeds(path, contract, images))
 
 
 def describe(report: QuantReport) -> list[str]:

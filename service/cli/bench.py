@@ -224,7 +224,7 @@ def cmd_bench_inference(args: argparse.Namespace) -> int:
     report = bench_inference(
         sizes_arg(args.resolutions), args.frames,
         Path(args.depth_model) if args.depth_model else None, Path(args.flow_model) if args.flow_model else None,
-        args.threads, check,
+        args.threads, check, args.profile,
     )  # fmt: skip
     if args.json:
         print(json.dumps(report | {"machine": machine()}))
@@ -247,6 +247,10 @@ def cmd_bench_inference(args: argparse.Namespace) -> int:
                 print(f"    {other} vs exact: flow mean end-point difference "
                       f"{r[f'{other}_vs_exact_flow_epe_px']:.4f} px (exact's mean flow {r['exact_flow_mean_px']:.3f} "
                       f"px), depth mean relative difference {r[f'{other}_vs_exact_depth_rel']:.4f}")  # fmt: skip
+        for graph, paths in r.get("profile", {}).items():
+            print(f"    {graph:<13} (OpenVINO per-layer counters) " + "; ".join(
+                f"{p}: convolutions {v['convolution_ms']:.1f} ms, the rest {v['other_ms']:.1f} ms"
+                for p, v in paths.items()))  # fmt: skip
         for name, c in r.get("flow_check", {}).items():
             print(f"    {name:<5} KITTI flow pair EPE {c['kitti_epe_px']:.3f} px, on the "
                   f"{c['kitti_selected_points_with_gt']} selected points {c['kitti_selected_epe_px']:.3f} px")
@@ -390,5 +394,6 @@ def add_commands(sub: Any) -> None:
     bi.add_argument("--flow-model", help="ONNX flow model (default: DF-VO architecture, random weights)")
     bi.add_argument("--threads", type=int, help="intra-op threads (default: all cores)")
     bi.add_argument("--data", default="../shared/data", help="the shared datasets (the KITTI flow pair's EPE)")
+    bi.add_argument("--profile", action="store_true", help="where the time goes: convolutions and the rest, per graph")
     bi.add_argument("--json", action="store_true", help="print the report as JSON")
     bi.set_defaults(func=_on_this_machine(cmd_bench_inference))

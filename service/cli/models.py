@@ -74,8 +74,9 @@ def calibration_images(folders: list[Path], width: int, height: int, frames: int
     return images, "; ".join(parts)
 
 
-def _quantize_and_report(path: Path, calib: list[Path], tolerance: float, frames: int, step: int) -> None:
-    from models.quantize import describe, quantize, read_contract
+def _quantize_and_report(path: Path, calib: list[Path], tolerance: float, frames: int, step: int,
+                         check: list[Path] | None = None) -> None:  # fmt: skip
+    from models.quantize import describe, quantize, read_contract, relative_error_on
 
     spec = read_contract(path).input
     width, height = (spec.width, spec.height) if spec.width and spec.height else (640, 192)
@@ -83,6 +84,10 @@ def _quantize_and_report(path: Path, calib: list[Path], tolerance: float, frames
     report = quantize(path, images, what, tolerance)
     for line in describe(report):
         print(f"  INT8 {line}")
+    for folder in check or []:  # frames it was not calibrated on
+        others, _ = calibration_images([folder], width, height, frames, step)
+        print(f"  INT8 {report.files[0].name}: relative error {relative_error_on(path, others):.4f} on {folder} "
+              f"({len(others)} images)")  # fmt: skip
 
 
 def cmd_models_quantize(args: argparse.Namespace) -> int:
@@ -91,7 +96,7 @@ def cmd_models_quantize(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise DfvoError(f"{path}: no such model file")
         _quantize_and_report(path, [Path(d) for d in args.calib or []], args.tolerance, args.calib_frames,
-                             args.calib_step)  # fmt: skip
+                             args.calib_step, [Path(d) for d in args.check or []])  # fmt: skip
     return 0
 
 
@@ -196,6 +201,8 @@ def add_commands(sub: Any) -> None:
                     help="a folder of calibration images in sequence order, repeatable (default: the renders)")
     mq.add_argument("--calib-frames", type=int, default=40, help="of each folder, its first N images (default 40)")
     mq.add_argument("--calib-step", type=int, default=1, help="every K-th of them (default 1)")
+    mq.add_argument("--check", metavar="DIR", action="append",
+                    help="also measure the INT8 error on a folder of other frames (same selection), repeatable")
     mq.add_argument("--tolerance", type=float, default=0.02, help=TOLERANCE_HELP)
     mq.set_defaults(func=cmd_models_quantize)
 

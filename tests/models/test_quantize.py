@@ -205,3 +205,21 @@ def test_shipped_int8_depth_is_described_and_close(int8_everywhere: None) -> Non
     d_int8 = OnnxDepth(exact_path, RuntimeOptions(Precision.FAST)).depth(frame)
     assert d_exact is not None and d_int8 is not None
     assert float(np.median(np.abs(d_int8 / d_exact - 1.0))) <= 0.1
+
+
+def test_the_error_on_other_frames_and_where_the_time_goes(dfvo_networks: dict[str, Path]) -> None:
+    from models.bench import op_profile
+    from models.quantize import relative_error_on
+
+    others = synthetic_calibration(128, 64, n=6, seed=21)
+    err = relative_error_on(dfvo_networks["depth"], others)
+    assert 0.0 < err < 0.05  # another computation, close to FP32
+    with pytest.raises(ValueError, match="features"):
+        relative_error_on(dfvo_networks["features"], others)
+    pytest.importorskip("openvino", reason="the per-layer counters are OpenVINO's")
+    exact = (dfvo_networks["depth"], dfvo_networks["features"])
+    profile = op_profile(exact, (int8_variant(exact[0]), int8_variant(exact[1])), 128, 64)
+    assert set(profile) == {"depth", "flow_features", "flow_decoder"}
+    for paths in profile.values():
+        assert set(paths) == {"exact", "int8"}
+        assert all(v["convolution_ms"] > 0 and v["other_ms"] >= 0 for v in paths.values())

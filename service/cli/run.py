@@ -108,7 +108,9 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     metric = any(r.metric for r in results)
     relative = any(r.scale_source is ScaleSource.RELATIVE for r in results)
     print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
-    scale = "metric" if metric else ("relative (monocular, one unknown factor)" if relative else "unknown (no depth)")
+    depth_scaled = any(r.scale_source in (ScaleSource.DEPTH, ScaleSource.PNP) for r in results)
+    scale = ("metric" if metric else "relative (monocular, one unknown factor)" if relative
+             else "the depth's metres, not confirmed" if depth_scaled else "unknown (no depth)")  # fmt: skip
     verdict = results[-1].metric_verdict if results else None
     if verdict is not None and not relative:  # the session's verdict on its metres (dfvo_core.metric_check)
         marked = sum(r.metric for r in results)

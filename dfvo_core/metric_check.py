@@ -45,7 +45,7 @@ def fit_ground(depth_hw: NDArray[np.floating], K: F64, config: MetricConfig) -> 
     top = int(h * (1.0 - config.ground_rows))
     stride = max(1, round(float(np.sqrt((h - top) * w / 1200.0))))  # ~1200 samples of the lower image
     v, u = np.mgrid[top:h:stride, 0:w:stride]
-    z = np.asarray(depth_hw, np.float64)[v, u].ravel()
+    z = np.asarray(depth_hw[v, u], np.float64).ravel()
     ok = (z > 0) & np.isfinite(z)
     if ok.sum() < config.min_ground_points:
         return None

@@ -160,7 +160,7 @@ class VisualOdometry:
         if given_lengths:  # the caller's lengths (ground truth): metres whatever the depth
             verdict, confidence = MetricVerdict.TRUE, 1.0
         else:
-            verdict, confidence = judge(evidence, cfg, measured.depth_work_hw is not None)
+            verdict, confidence = judge(evidence, cfg, depth is not None)
         return evidence, replace(result, metric_verdict=verdict, scale_confidence=round(confidence, 4),
                                  ground_height_m=None if fit is None else round(fit.height_m, 4))  # fmt: skip
 

@@ -8,6 +8,7 @@ from it, in-process or in a worker (a recipe is picklable).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -157,6 +158,21 @@ def build_sources(recipe: SourceRecipe, networks: NetworkCache | None = None) ->
     return depth, flow
 
 
+def _camera_heights(path: Path) -> tuple[float, float] | None:
+    """The training cameras' heights a depth model's contract names (read once per file version: every
+    session that uses the model asks)."""
+    stat = path.stat()
+    return _camera_heights_of(str(path), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=32)
+def _camera_heights_of(path: str, mtime_ns: int, size: int) -> tuple[float, float] | None:
+    from models.quantize import read_contract
+
+    spec = read_contract(Path(path)).depth
+    return spec.camera_height_m if spec is not None else None
+
+
 def config_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
     """The configuration for the recipe's depth: sensor depth (stereo, a depth camera) is used over the
     whole image (the reference's default crop of the top 30 % is meant for CNN depth, whose top rows are
@@ -166,9 +182,6 @@ def config_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
     if depth in (DepthKind.IMAGE, DepthKind.STEREO) and config.depth.crop == DfvoConfig().depth.crop:
         config = config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
     if recipe.depth_model is not None:
-        from models.quantize import read_contract
-
-        spec = read_contract(recipe.depth_model).depth
-        heights = config.metric.camera_height_m or (spec.camera_height_m if spec is not None else None)
+        heights = config.metric.camera_height_m or _camera_heights(recipe.depth_model)
         config = config.merged({"metric": {"origin": "network", "camera_height_m": heights}})
     return config

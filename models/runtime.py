@@ -13,6 +13,7 @@ BF16 path is available. ``exact_engine`` says which engine the exact path uses h
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 from collections.abc import Mapping
@@ -115,25 +116,30 @@ class Runner(Protocol):
         ...
 
 
-def machine() -> dict[str, Any]:
-    """The CPU the figures were measured on: ``cpu`` (model name), ``cores`` and ``features`` (the vector
-    extensions that change the inference paths); benchmarks print it beside every figure."""
+@functools.cache
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    """(model name, feature flags) of this machine's CPU (x86 ``flags``, ARM ``Features``), read once."""
     try:
         info = Path("/proc/cpuinfo").read_text()
     except OSError:
         info = ""
-    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "")
-    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), []))
-    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_bf16", "amx_int8")
+    lines = info.splitlines()
+    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in lines if line.startswith(("flags", "Features"))), [])
+    return model, frozenset(flags)
+
+
+def machine() -> dict[str, Any]:
+    """The CPU the figures were measured on: ``cpu`` (model name), ``cores`` and ``features`` (the vector
+    extensions that change the inference paths); benchmarks print it beside every figure."""
+    model, flags = _cpuinfo()
+    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_bf16", "amx_int8", "asimddp")
     return {"cpu": model or "unknown", "cores": os.cpu_count() or 1, "features": [f for f in wanted if f in flags]}
 
 
 def fast_path_support() -> tuple[bool, str]:
     """(available, reason): BF16 through OpenVINO needs the package and avx512_bf16 or amx_bf16."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        flags = ""
+    flags = _cpuinfo()[1]
     if "avx512_bf16" not in flags and "amx_bf16" not in flags:
         return False, "this CPU has no native BF16 (avx512_bf16 / amx_bf16)"
     if not _has_openvino():
@@ -143,10 +149,7 @@ def fast_path_support() -> tuple[bool, str]:
 
 def int8_path_support() -> tuple[bool, str]:
     """(worth it, reason): INT8 convolutions beat FP32 where the CPU has integer dot products or AVX2."""
-    try:
-        flags = set(Path("/proc/cpuinfo").read_text().split())
-    except OSError:
-        flags = set()
+    flags = _cpuinfo()[1]
     for flag, name in (("amx_int8", "AMX"), ("avx512_vnni", "AVX-512 VNNI"), ("avx_vnni", "AVX-VNNI"),
                        ("avx2", "AVX2"), ("asimddp", "ARM dot product")):  # fmt: skip
         if flag in flags:
@@ -175,11 +178,12 @@ def resolve_precision(precision: Precision | str) -> tuple[Precision, str]:
     return Precision.EXACT, f"exact: {int8_reason}"
 
 
-def runs_on(resolved: Precision) -> str:
-    """The engine a resolved path (EXACT, BF16, INT8) runs on here."""
+def runs_on(resolved: Precision, options: RuntimeOptions | None = None) -> Engine:
+    """The engine a resolved path (EXACT, BF16, INT8) runs on here: BF16 on OpenVINO, INT8 on OpenVINO when
+    installed (else ONNX Runtime), exact on ``exact_engine``."""
     if resolved is Precision.BF16 or (resolved is Precision.INT8 and _has_openvino()):
-        return Engine.OPENVINO.value
-    return Engine.ONNXRUNTIME.value if resolved is Precision.INT8 else exact_engine().value
+        return Engine.OPENVINO
+    return Engine.ONNXRUNTIME if resolved is Precision.INT8 else exact_engine(options)
 
 
 def _check_graph(contract: ModelContract, path: Path, inputs: list[tuple[str, list[Any]]], n_outputs: int) -> None:
@@ -371,8 +375,7 @@ def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runne
             resolved, note = Precision.EXACT, " (exact: no INT8 variant)"
     elif resolved is not Precision.INT8 and path.name.endswith(INT8_SUFFIX):
         resolved = Precision.INT8  # asked for by name: it runs as what it is
-    engine = (Engine.OPENVINO if resolved is Precision.BF16 or (resolved is Precision.INT8 and _has_openvino())
-              else exact_engine(options) if resolved is Precision.EXACT else Engine.ONNXRUNTIME)  # fmt: skip
+    engine = runs_on(resolved, options)
     # always: ONNX Runtime validates the contract against the graph (unoptimised when it will not run it)
     ort_runner = _OrtRunner(path, options, optimise=engine is Engine.ONNXRUNTIME)
     is_int8 = ort_runner.contract.precision == "int8"

@@ -38,7 +38,7 @@ def describe_precision(precision: str) -> str:
         resolved, why = resolve_precision(precision)
     except ContractError as exc:
         return f"{precision}: {exc}"
-    return f"{precision} → {resolved} on {runs_on(resolved)} ({why})"
+    return f"{precision} → {resolved} on {runs_on(resolved).value} ({why})"
 
 
 _NOT_READY: dict[int | str, dict[str, Any]] = {503: {"description": "the store or the models are not ready"}}

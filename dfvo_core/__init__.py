@@ -1,4 +1,4 @@
-"""dfvo_core: the DF-VO tracker as a pure library (NumPy, OpenCV and pydantic only).
+"""dfvo_core: the DF-VO tracker as a pure library (NumPy, OpenCV, SciPy and pydantic only).
 
 Imports point inward: nothing here imports the service, the model runtime, a web framework,
 Redis or ONNX Runtime.

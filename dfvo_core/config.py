@@ -29,6 +29,7 @@ __all__ = [
     "HomographyMethod",
     "ImageConfig",
     "KeypointConfig",
+    "MapConfig",
     "ModelChoice",
     "PnPConfig",
     "PnPSolver",
@@ -262,6 +263,43 @@ class MetricConfig(_Frozen):
         return self
 
 
+class MapConfig(_Frozen):
+    """The local map and its windowed bundle adjustment (``dfvo_core.local_map``); it needs depth (a
+    sensor's or a network's) to start its points from."""
+
+    enabled: bool = Field(False, description="keep a local map and adjust its window at each keyframe")
+    bundle_adjustment: bool = Field(True, description="adjust the window at each keyframe (off: tracks only)")
+    window: int = Field(6, ge=2, le=30, description="keyframes in the adjusted window (the oldest is fixed)")
+    keyframe_parallax_px: float = Field(12.0, gt=0.0, description="median track motion since the last keyframe")
+    keyframe_min_tracked_ratio: float = Field(0.6, ge=0.0, le=1.0, description="of the last keyframe's points")
+    keyframe_max_gap: int = Field(10, ge=1, description="frames after which a keyframe is taken anyway")
+    grid: tuple[int, int] = Field((8, 16), description="(rows, cols) of the cells new points are seeded in")
+    points_per_cell: int = Field(3, ge=1)
+    max_points: int = Field(250, ge=20, description="map points at most (bounds the checkpoint)")
+    fb_threshold_px: float = Field(0.5, gt=0.0, description="forward-backward inconsistency that ends a track")
+    refine_tracks: bool = Field(True, description="refine each hop of a track by Lucas–Kanade on the images")
+    seed_fb_threshold_px: float | None = Field(
+        None, gt=0.0, description="new points only where the flow into the keyframe was this consistent"
+    )
+    pixel_sigma_px: float = Field(0.7, gt=0.0, description="σ of a tracked point's position")
+    depth_sigma_sensor: float = Field(0.03, gt=0.0, description="relative σ of a sensor's depth (RGB-D, stereo)")
+    sensor_flat_depth_m: float = Field(
+        5.0, gt=0.0, description="beyond this a sensor's relative σ grows with depth (stereo, RGB-D: σ ∝ z²)"
+    )
+    depth_at_every_keyframe: bool = Field(
+        True, description="a point's depth prior in every keyframe that sees it (else only where it was seeded)"
+    )
+    depth_sigma_network: float = Field(0.15, gt=0.0, description="relative σ of a depth network's depth")
+    odometry_prior: bool = Field(False, description="the tracker's motion between keyframes as a prior")
+    odometry_sigma_rel: float = Field(0.05, gt=0.0, description="its translation's σ, relative to its length")
+    odometry_sigma_deg: float = Field(0.5, gt=0.0, description="its rotation's σ")
+    huber_sigma: float = Field(2.0, gt=0.0, description="residuals beyond this many σ count linearly")
+    max_evaluations: int = Field(6, ge=1, description="of the residuals, per adjustment")
+    track_on_map: bool = Field(True, description="refine each frame's pose on the map points it sees")
+    map_gate_px: float = Field(4.0, gt=0.0, description="reprojection within which a map point counts at first")
+    min_points: int = Field(30, ge=6, description="map points a frame must see to be refined on them")
+
+
 class DfvoConfig(_Frozen):
     image: ImageConfig = ImageConfig()
     depth: DepthConfig = DepthConfig()
@@ -271,6 +309,7 @@ class DfvoConfig(_Frozen):
     pnp: PnPConfig = PnPConfig()
     tracking: TrackingConfig = TrackingConfig()
     metric: MetricConfig = MetricConfig()
+    map: MapConfig = MapConfig()
     seed: int = 4869
 
     @classmethod

@@ -17,11 +17,13 @@ from dfvo_core.camera import Intrinsics
 from dfvo_core.config import DepthOrigin, DfvoConfig
 from dfvo_core.errors import StateError
 from dfvo_core.frames import Frame, FramePreparer, PreparedFrame
+from dfvo_core.local_map import LocalMap, MapState
 from dfvo_core.metric_check import MetricEvidence, fit_ground, judge
+from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
 from dfvo_core.tracker import FrameObservation, Tracker
-from dfvo_core.types import FlowPair, FrameResult, MetricVerdict, StageClock
+from dfvo_core.types import FlowPair, FrameResult, MetricVerdict, StageClock, TrackingState
 
 __all__ = ["Measurement", "OdometryState", "VisualOdometry"]
 
@@ -31,11 +33,13 @@ class OdometryState:
     tracker: TrackerState = field(default_factory=TrackerState)
     image_ref_work: NDArray[np.uint8] | None = None  # working-size image of the last frame
     metric: MetricEvidence = field(default_factory=MetricEvidence)  # the evidence for the depth's metres
+    map: MapState = field(default_factory=MapState)  # the local map (empty unless the map is enabled)
 
     def _parts(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
         meta, arrays = self.tracker.to_parts()
         if self.image_ref_work is not None:
             arrays = {**arrays, "image_ref_work": self.image_ref_work}
+        arrays = {**arrays, **self.map.to_arrays()}
         return {"tracker": meta, "ground_heights_m": list(self.metric.heights_m)}, arrays
 
     def to_bytes(self) -> bytes:
@@ -57,7 +61,9 @@ class OdometryState:
             raise StateError("odometry state is incomplete: no tracker part")
         image = arrays.pop("image_ref_work", None)
         heights = tuple(float(h) for h in meta.get("ground_heights_m", []))  # absent in older checkpoints
-        return cls(TrackerState.from_parts(meta["tracker"], arrays), image, MetricEvidence(heights))
+        local_map = MapState.from_arrays(arrays)
+        tracker = TrackerState.from_parts(meta["tracker"], arrays)
+        return cls(tracker, image, MetricEvidence(heights), local_map)
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,10 @@ class VisualOdometry:
         self.tracker = Tracker(self.preparer.camera_work, self.config)
         self.flow_source = flow_source
         self.depth_source = depth_source
+        m = self.config.map
+        network = self.config.metric.origin is DepthOrigin.NETWORK
+        sigma, flat = (m.depth_sigma_network, None) if network else (m.depth_sigma_sensor, m.sensor_flat_depth_m)
+        self.local_map = LocalMap(self.tracker.K, m, sigma, flat) if m.enabled else None
 
     @property
     def camera_work(self) -> Intrinsics:
@@ -143,10 +153,29 @@ class VisualOdometry:
         obs = FrameObservation(p.index, p.timestamp, measured.flow, measured.depth_work_hw, translation_norm_m, True)
         tracker_state, result = self.tracker.step(state.tracker, obs)
         clock = StageClock()
+        local_map = state.map
+        if self.local_map is not None:
+            with clock.stage("map"):
+                local_map, tracker_state, result = self._map(state, tracker_state, measured, result)
         with clock.stage("metric"):
             evidence, result = self._judge_metres(state.metric, measured, result, translation_norm_m is not None)
         result = replace(result, timings_ms={**measured.timings_ms, **result.timings_ms, **clock.ms})
-        return OdometryState(tracker_state, p.image_work, evidence), result
+        return OdometryState(tracker_state, p.image_work, evidence, local_map), result
+
+    def _map(self, state: OdometryState, tracker_state: TrackerState, measured: Measurement,
+             result: FrameResult) -> tuple[MapState, TrackerState, FrameResult]:  # fmt: skip
+        """The local map after this frame; the tracker chains from the pose it gives."""
+        assert self.local_map is not None
+        p = measured.prepared
+        local_map, update = self.local_map.step(state.map, p.index, result.T_w_cur, measured.flow,
+                                                measured.depth_work_hw, p.image_work,
+                                                result.state is TrackingState.TRACKING,
+                                                state.image_ref_work)  # fmt: skip
+        T_ref_cur = se3_inverse(state.tracker.T_w_ref) @ update.T_w_cur if state.tracker.started else result.T_ref_cur
+        tracker_state = replace(tracker_state, T_w_ref=update.T_w_cur)
+        result = replace(result, T_w_cur=update.T_w_cur, T_ref_cur=T_ref_cur, keyframe=update.keyframe,
+                         map_points=update.tracked_points, revisions=update.revisions)  # fmt: skip
+        return local_map, tracker_state, result
 
     def _judge_metres(self, evidence: MetricEvidence, measured: Measurement, result: FrameResult,
                       given_lengths: bool) -> tuple[MetricEvidence, FrameResult]:  # fmt: skip

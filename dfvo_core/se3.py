@@ -42,11 +42,11 @@ def se3_from_rt(R: NDArray[np.floating], t: NDArray[np.floating]) -> F64:
 
 
 def se3_inverse(T: NDArray[np.floating]) -> F64:
-    """Inverse of a rigid transform: ``T_b_a`` from ``T_a_b``."""
-    R = T[:3, :3]
-    inv = np.eye(4)
-    inv[:3, :3] = R.T
-    inv[:3, 3] = -R.T @ T[:3, 3]
+    """Inverse of a rigid transform: ``T_b_a`` from ``T_a_b`` ((4,4), or a stack (...,4,4))."""
+    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
+    inv = np.broadcast_to(np.eye(4), T.shape).copy()
+    inv[..., :3, :3] = R_t
+    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", R_t, T[..., :3, 3])
     return inv
 
 

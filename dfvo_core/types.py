@@ -136,6 +136,11 @@ class FrameResult:
     metric_verdict: MetricVerdict | None = None
     scale_confidence: float | None = None
     ground_height_m: float | None = None
+    # the local map (dfvo_core.local_map): this frame became a keyframe; map points it sees; the
+    # keyframes its adjustment moved, as (frame index, T_w_kf (4,4)), oldest first
+    keyframe: bool = False
+    map_points: int = 0
+    revisions: tuple[tuple[int, F64], ...] = field(default=(), repr=False, compare=False)
     timings_ms: dict[str, float] = field(default_factory=dict)
     # the selected ref↔cur correspondences in the working image's pixels (None on a first frame)
     correspondences: Correspondences | None = field(default=None, repr=False, compare=False)

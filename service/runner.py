@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from dfvo_core import DfvoConfig, Frame, FrameResult, OdometryState, VisualOdometry
 from dfvo_core.evaluation import Alignment, OdometryMetrics, evaluate_odometry
+from dfvo_core.local_map import refined_trajectory
 from dfvo_core.sources.base import FlowSource
 from models.measure import AheadMeasurer, InThreadMeasurer, Lookahead
 from models.recipe import DepthKind, FlowKind, SourceRecipe, build_sources, config_for
@@ -36,6 +37,7 @@ __all__ = [
     "evaluate_against",
     "measured_results",
     "recipe_for",
+    "refined_results",
     "resolve_depth",
     "result_to_json",
     "run_sequence",
@@ -181,6 +183,8 @@ def result_to_json(r: FrameResult) -> dict[str, Any]:
         "metric": r.metric,
         "metric_verdict": None if r.metric_verdict is None else str(r.metric_verdict),
         **r.diagnostics(),
+        "keyframe": r.keyframe,
+        "map_points": r.map_points,
         "T_w_cur": r.T_w_cur[:3].round(9).tolist(),
         "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
     }
@@ -192,6 +196,14 @@ class RunSummary:
     trajectory_path: Path
     diagnostics_path: Path
     depth: DepthKind
+    refined_path: Path | None = None  # with the local map: every pose after the later adjustments
+
+
+def refined_results(results: list[FrameResult]) -> list[FrameResult]:
+    """The results with each pose as the local map's later adjustments left it (the same list without
+    a map)."""
+    poses = refined_trajectory([(r.frame_index, r.T_w_cur, r.keyframe, r.revisions) for r in results])
+    return [replace(r, T_w_cur=poses[r.frame_index]) for r in results]
 
 
 def run_sequence(
@@ -227,7 +239,14 @@ def run_sequence(
         finally:
             if pool is None:
                 measurer.close()
-    return RunSummary(results, out, diag, depth)
+    refined_path = None
+    if any(r.keyframe for r in results):  # the local map ran: its adjusted trajectory beside the online one
+        refined_path = out.with_name(out.stem + ".refined" + out.suffix)
+        with refined_path.open("w") as f:
+            for r in refined_results(results):
+                stamp = r.timestamp if r.timestamp is not None else float(r.frame_index)
+                f.write(format_pose_line(r.T_w_cur, fmt, stamp) + "\n")
+    return RunSummary(results, out, diag, depth, refined_path)
 
 
 def evaluate_against(

@@ -121,6 +121,11 @@ class RelativePosePublic(BaseModel):
     quaternion_xyzw: list[float]
 
 
+class RevisionPublic(BaseModel):
+    frame_index: int
+    T_w_c: list[list[float]] = Field(description="4x4 camera-to-world after the adjustment, row-major")
+
+
 class FramePublic(BaseModel):
     session_id: str
     frame_index: int
@@ -139,6 +144,11 @@ class FramePublic(BaseModel):
     )
     diagnostics: dict[str, Any]
     timings_ms: dict[str, float]
+    keyframe: bool = Field(False, description="the local map (tracker option map.enabled) made this frame a keyframe")
+    revisions: list[RevisionPublic] = Field(
+        default_factory=list, description="earlier keyframes whose poses this frame's windowed bundle adjustment moved "
+        "(oldest first); GET trajectory?kind=refined applies them all"
+    )
     replayed: bool = Field(False, description="true when this frame index was answered before (idempotent)")
 
 
@@ -189,4 +199,6 @@ def result_to_public(session_id: str, r: FrameResult) -> FramePublic:
         metric_verdict=r.metric_verdict,
         diagnostics=r.diagnostics(),
         timings_ms={k: round(v, 3) for k, v in r.timings_ms.items()},
+        keyframe=r.keyframe,
+        revisions=[RevisionPublic(frame_index=f, T_w_c=T.tolist()) for f, T in r.revisions],
     )

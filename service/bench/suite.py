@@ -25,7 +25,7 @@ from models.registry import resolve_model_set
 from service.io.datasets import Sequence, open_sequence
 from service.io.handheld import render_handheld_sequence
 from service.io.trajectory import read_trajectory
-from service.runner import build_odometry, evaluate_against, recipe_for, run_sequence
+from service.runner import build_odometry, evaluate_against, recipe_for, refined_results, run_sequence
 
 __all__ = ["SUITE", "SuiteSequence", "bench_suite"]
 
@@ -94,7 +94,8 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
     figures are medians over the runs, and the per-seed ATEs are kept (methods and timing: first seed).
     ``config``: the configuration the mode and seed are set on (default: the defaults)."""
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
-    label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}"
+    windowed = (config or DfvoConfig()).map.enabled
+    label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}{'-map' * windowed}"
     assert seq.ground_truth is not None
     runs: list[tuple[list[FrameResult], OdometryMetrics, OdometryMetrics]] = []
     for seed in seeds:
@@ -105,6 +106,13 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
         runs.append((results, evaluate_against(gt, results, Alignment.SIX_DOF),
                      evaluate_against(gt, results, Alignment.SEVEN_DOF)))  # fmt: skip
     results, six, seven = runs[0]
+    refined = {}
+    if windowed:  # the local map's figures: its adjusted trajectory, its keyframes, its cost a frame
+        later = refined_results(results)
+        refined = {"ate_6dof_refined_m": evaluate_against(seq.ground_truth, later, Alignment.SIX_DOF).ate,
+                   "ate_7dof_refined_m": evaluate_against(seq.ground_truth, later, Alignment.SEVEN_DOF).ate,
+                   "keyframes": sum(r.keyframe for r in results),
+                   "map_ms_p50": statistics.median(r.timings_ms.get("map", 0.0) for r in results[1:])}  # fmt: skip
     methods = {str(m): sum(r.method is m for r in results) for m in TrackingMethod}
     path = six.path_length_m
     if plot is not None:
@@ -120,6 +128,7 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
     ate6, ate7 = float(statistics.median(r[1].ate for r in runs)), float(statistics.median(r[2].ate for r in runs))
     return {
         "sequence": name, "depth": str(depth), "mode": "auto" if mode is TrackingMode.HYBRID else str(mode),
+        "map": windowed,
         "frames": len(results), "path_m": path,
         "ate_6dof_m": ate6, "ate_6dof_pct": pct(ate6), "ate_7dof_m": ate7, "ate_7dof_pct": pct(ate7),
         "scale_7dof": seven.scale, "rpe_m": median([r[1].rpe_m for r in runs]),
@@ -128,7 +137,7 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
         "ms_per_frame_p50": statistics.median(sum(r.timings_ms.values()) for r in results[1:]),
         "seeds": list(seeds), "ate_6dof_m_per_seed": [r[1].ate for r in runs],
         "ate_7dof_m_per_seed": [r[2].ate for r in runs],
-        **_scale_honesty(results, seq.ground_truth),
+        **_scale_honesty(results, seq.ground_truth), **refined,
     }  # fmt: skip
 
 
@@ -179,14 +188,16 @@ def _plot(path: Path, seq: Sequence, results: list[FrameResult], depth: DepthKin
 def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dict[str, Any]], None] | None = None,
                 cache: Path = Path("runs/cache"), plot: Path | None = None, seeds: int = 1,
                 depths: list[str] | None = None, config: DfvoConfig | None = None,
-                modes: tuple[TrackingMode, ...] = MODES) -> dict[str, Any]:  # fmt: skip
+                modes: tuple[TrackingMode, ...] = MODES, windowed: bool = False) -> dict[str, Any]:  # fmt: skip
     """Every suite sequence under ``data`` (``only``: names containing one of these); sequences that are
     absent are listed as skipped. Synthetic sequences are rendered once into ``cache``; ``plot``: a
     folder for one trajectory plot per row; ``seeds``: runs per row (medians reported, RANSAC seeds
     4869, 4870, …); ``depths``: only these depth kinds. Per (sequence, depth): whether auto is within 5 % of the
     better fixed mode (:func:`_auto_vs_fixed`); per synthetic sequence with its exact depth: whether
     auto's ATE 6-DoF is within 2 % of the path or 1 cm (:func:`_synthetic_bound`). ``config``: the
-    configuration every row starts from (an A/B of a tracker change); ``modes``: only these modes."""
+    configuration every row starts from (an A/B of a tracker change); ``modes``: only these modes;
+    ``windowed``: each row also with the local map and its windowed adjustment (``map: true`` rows;
+    only the front end's rows are checked against the bounds)."""
     rows, skipped = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for item in SUITE:
@@ -204,14 +215,39 @@ def bench_suite(data: Path, only: list[str] | None = None, on_row: Callable[[dic
                 if depths and str(depth) not in depths:
                     continue
                 for mode in modes:
-                    seed_list = tuple((config or DfvoConfig()).seed + k for k in range(seeds))
-                    row = {"motion": item.kind,
-                           **_row(seq, item.name, depth, mode, Path(tmp), plot, seed_list, config)}  # fmt: skip
-                    rows.append(row)
-                    if on_row is not None:
-                        on_row(row)
-    return {"rows": rows, "skipped": skipped, "auto_vs_fixed": _auto_vs_fixed(rows),
-            "synthetic_bound": _synthetic_bound(rows)}  # fmt: skip
+                    base = config or DfvoConfig()
+                    seed_list = tuple(base.seed + k for k in range(seeds))
+                    variants = [base.merged({"map": {"enabled": False}})]
+                    if windowed and depth is not DepthKind.NONE:  # the map starts its points from depth
+                        variants.append(base.merged({"map": {"enabled": True}}))
+                    for variant in variants:
+                        row = {"motion": item.kind,
+                               **_row(seq, item.name, depth, mode, Path(tmp), plot, seed_list, variant)}  # fmt: skip
+                        rows.append(row)
+                        if on_row is not None:
+                            on_row(row)
+    front = [r for r in rows if not r.get("map")]
+    return {"rows": rows, "skipped": skipped, "auto_vs_fixed": _auto_vs_fixed(front),
+            "synthetic_bound": _synthetic_bound(front), "windowed": _windowed(rows)}  # fmt: skip
+
+
+def _windowed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (sequence, depth, mode) with a map row: the front end's ATE against the map's, online and
+    adjusted (6-DoF with metric depth), the keyframes and the map's median ms a frame."""
+    out = []
+    for r in rows:
+        if not r.get("map"):
+            continue
+        front = next((f for f in rows if not f.get("map") and (f["sequence"], f["depth"], f["mode"]) ==
+                      (r["sequence"], r["depth"], r["mode"])), None)  # fmt: skip
+        out.append({"sequence": r["sequence"], "depth": r["depth"], "mode": r["mode"],
+                    "front_end_ate_6dof_m": None if front is None else front["ate_6dof_m"],
+                    "front_end_ate_7dof_m": None if front is None else front["ate_7dof_m"],
+                    "map_ate_6dof_m": r["ate_6dof_m"], "map_ate_7dof_m": r["ate_7dof_m"],
+                    "refined_ate_6dof_m": r["ate_6dof_refined_m"], "refined_ate_7dof_m": r["ate_7dof_refined_m"],
+                    "keyframes": r["keyframes"], "map_ms_p50": r["map_ms_p50"],
+                    "ms_per_frame_p50": r["ms_per_frame_p50"]})  # fmt: skip
+    return out
 
 
 def _auto_vs_fixed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -249,7 +285,7 @@ def markdown_table(report: dict[str, Any]) -> str:
         "| auto ms/frame | auto's models |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    rows = report["rows"]
+    rows = [r for r in report["rows"] if not r.get("map")]
     for seq, depth in dict.fromkeys((r["sequence"], r["depth"]) for r in rows):
         by_mode = {r["mode"]: r for r in rows if (r["sequence"], r["depth"]) == (seq, depth)}
         if "auto" not in by_mode:

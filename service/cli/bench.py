@@ -1,4 +1,5 @@
-"""``dfvo bench …``: geometry, inference, models, service, load."""
+"""``dfvo bench …``: inference, models, service, load, gateway, cluster, flows; the tracker's own
+(geometry, bundle, suite, limits) are in :mod:`service.cli.bench_tracking`."""
 
 from __future__ import annotations
 
@@ -10,8 +11,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dfvo_core.config import TrackingMode
 from models.runtime import machine
+from service.cli.bench_tracking import (
+    cmd_bench_bundle,
+    cmd_bench_geometry,
+    cmd_bench_limits,
+    cmd_bench_suite,
+    suite_modes,
+)
 from service.cli.common import sizes_arg
 
 
@@ -24,25 +31,6 @@ def _on_this_machine(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argp
         return cmd(args)
 
     return run
-
-
-def cmd_bench_geometry(args: argparse.Namespace) -> int:
-    from service.bench.geometry import bench_geometry
-
-    report = bench_geometry(frames=args.frames, noise_px=args.noise_px)
-    if args.json:
-        print(json.dumps(report | {"machine": machine()}))
-    else:
-        print(
-            f"dfvo bench geometry: 640x192, {report['num_points']} correspondences, "
-            f"flow noise {report['noise_px']} px, "
-            f"{report['frames']} frames\n"
-            f"  ours      median {report['median_ms']:.2f} ms/frame  {report['stages_ms']}\n"
-            f"  reference median {report['reference_median_ms']:.2f} ms/frame  {report['reference_stages_ms']}\n"
-            f"  speed-up {report['speedup']:.2f}x; rotation error ours {report['rot_err_deg']:.4f} deg, "
-            f"reference {report['reference_rot_err_deg']:.4f} deg"
-        )
-    return 0
 
 
 def cmd_bench_service(args: argparse.Namespace) -> int:
@@ -132,84 +120,6 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
               f"(in-thread peak {alone['rss_peak_mb_service_and_workers']:.0f} MB)")  # fmt: skip
     if r["errors"]:
         print(f"  errors: {r['errors']}")
-    return 0
-
-
-def _suite_modes(text: str) -> tuple[TrackingMode, ...]:
-    names = {"auto": TrackingMode.HYBRID, "essential": TrackingMode.ESSENTIAL, "pnp": TrackingMode.PNP}
-    wrong = [m for m in text.split(",") if m and m not in names]
-    if wrong:
-        raise argparse.ArgumentTypeError(f"unknown mode {', '.join(wrong)}; choose from {', '.join(names)}")
-    return tuple(names[m] for m in text.split(",") if m)
-
-
-def cmd_bench_suite(args: argparse.Namespace) -> int:
-    from dfvo_core import DfvoConfig
-    from service.bench.suite import MODES, bench_suite, markdown_table
-
-    def row_line(r: dict[str, Any]) -> None:
-        if args.json:
-            return
-
-        def pct(v: float | None) -> str:
-            return "" if v is None else f" ({v:.2f} %)"
-
-        def share(v: float | None) -> str:
-            return "–" if v is None else f"{100 * v:.0f} %"
-
-        methods = ", ".join(f"{k} {v}" for k, v in r["methods"].items())
-        print(f"  {r['sequence']:<38} {r['depth']:<6} {r['mode']:<9} ATE 6-DoF {r['ate_6dof_m']:.4f} m"
-              f"{pct(r['ate_6dof_pct'])}, 7-DoF {r['ate_7dof_m']:.4f} m{pct(r['ate_7dof_pct'])}, RPE "
-              f"{r['rpe_m']:.4f} m / {r['rpe_deg']:.3f} deg, {r['ms_per_frame_p50']:.0f} ms/frame; {methods}; "
-              f"metric verdict {r['final_metric_verdict']}: {r['frames_metric']} frames marked metric, "
-              f"{share(r['metric_scale_off_25pct_share'])} of them > 25 % off; {r['frames_not_metric']} not, "
-              f"{share(r['not_metric_scale_within_10pct_share'])} of them within 10 %", flush=True)  # fmt: skip
-
-    only = [o for o in (args.only or "").split(",") if o]
-    if args.from_json:
-        report = json.loads(Path(args.from_json).read_text())
-    else:
-        depths = [d for d in (args.depth or "").split(",") if d] or None
-        config = DfvoConfig.from_file(args.config) if args.config else None
-        modes = args.modes or ()
-        report = bench_suite(Path(args.data), only or None, row_line, Path(args.cache),
-                             Path(args.plot) if args.plot else None, args.seeds, depths, config,
-                             modes or MODES)  # fmt: skip
-    if args.markdown:
-        Path(args.markdown).write_text(markdown_table(report))
-        print(f"  table → {args.markdown}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(report | {"machine": machine()}))
-        return 0
-    for c in report["auto_vs_fixed"]:
-        verdict = "within 5 %" if c["auto_within_5pct"] else "NOT within 5 %"
-        print(f"  auto vs the better fixed mode, {c['sequence']} ({c['depth']}, {c['metric']}): {c['auto_m']:.4f} m "
-              f"against {c['best_fixed_m']:.4f} m, {verdict}")  # fmt: skip
-    for c in report["synthetic_bound"]:
-        verdict = "within" if c["within"] else "NOT within"
-        print(f"  {c['sequence']} (exact depth, auto): ATE 6-DoF {c['ate_6dof_m']:.4f} m, {verdict} the bound "
-              f"{c['bound_m']:.4f} m (2 % of the path or 1 cm)")  # fmt: skip
-    for name in report["skipped"]:
-        print(f"  skipped: {name}")
-    return 0
-
-
-def cmd_bench_limits(args: argparse.Namespace) -> int:
-    from service.bench.limits import bench_limits
-
-    r = bench_limits(Path(args.source))
-    if args.json:
-        print(json.dumps(r | {"machine": machine()}))
-        return 0
-    print(f"dfvo bench limits: {r['sequence']}, {r['frames']} frames, auto with its depth files; angular speed "
-          f"median {r['angular_speed_deg_per_frame']['median']:.2f}°/frame")  # fmt: skip
-    print("  ground truth shifted by: " + ", ".join(
-        f"{s['shift_ms']:+d} ms {s['rpe_deg']:.3f}° {s['rpe_mm']:.2f} mm" for s in r["gt_shift"]))  # fmt: skip
-    print(f"  depth image to colour image: median {r['depth_offset_ms']['median']:.1f} ms, "
-          f"max {r['depth_offset_ms']['max']:.1f} ms")  # fmt: skip
-    for key in ("by_sharpness", "by_angular_speed", "by_depth_misregistration_deg"):
-        thirds = (f"{t['third']} ({t['key_median']:.2f}) {t['rpe_deg']:.3f}° {t['rpe_mm']:.2f} mm" for t in r[key])
-        print(f"  {key.replace('_', ' ')}: " + ", ".join(thirds))
     return 0
 
 
@@ -309,6 +219,13 @@ def add_commands(sub: Any) -> None:
     """Register this family's subcommands on the top-level subparsers."""
     b = sub.add_parser("bench", help="benchmarks")
     bsub = b.add_subparsers(dest="bench", required=True)
+    bb = bsub.add_parser("bundle", help="the local map's windowed bundle adjustment: SciPy (and GTSAM if installed)")
+    bb.add_argument("--windows", type=int, default=8, help="synthetic windows timed")
+    bb.add_argument("--keyframes", type=int, default=6, help="keyframes a window")
+    bb.add_argument("--points", type=int, default=250, help="points a window")
+    bb.add_argument("--iterations", type=int, default=6, help="solver iterations (evaluations for SciPy)")
+    bb.add_argument("--json", action="store_true", help="print the report as JSON")
+    bb.set_defaults(func=_on_this_machine(cmd_bench_bundle))
     bg = bsub.add_parser("geometry", help="per-frame geometry time, ours vs. reference-style, same run")
     bg.add_argument("--frames", type=int, default=60, help="synthetic frames to track")
     bg.add_argument("--noise-px", type=float, default=0.1, help="Gaussian noise added to the exact flow, pixels")
@@ -369,8 +286,10 @@ def add_commands(sub: Any) -> None:
     su.add_argument("--depth", help="comma-separated depth kinds to run (model, stereo, image, none; default: all)")
     su.add_argument("--from-json", help="report a saved `--json` run instead of running the suite")
     su.add_argument("--config", help="TOML or JSON file every row's configuration starts from (A/B a change)")
-    su.add_argument("--modes", type=_suite_modes,
+    su.add_argument("--modes", type=suite_modes,
                     help="comma-separated modes to run (auto, essential, pnp; default: all three)")  # fmt: skip
+    su.add_argument("--map", action="store_true",
+                    help="each row with depth also with the local map and its windowed bundle adjustment")
     su.set_defaults(func=_on_this_machine(cmd_bench_suite))
     bli = bsub.add_parser("limits", help="what limits a TUM RGB-D sequence: GT timing, depth timing, blur")
     bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")

@@ -67,7 +67,10 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     )
 
     recipe = recipe_from_args(seq, args)
-    vo = build_odometry(seq, recipe, load_config(args.config))
+    config = load_config(args.config)
+    if args.map:
+        config = config.merged({"map": {"enabled": True}})
+    vo = build_odometry(seq, recipe, config)
     depth, flow_name = recipe.depth, recipe.flow_source_name
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
     cam = vo.camera_work
@@ -108,6 +111,11 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     metric = any(r.metric for r in results)
     relative = any(r.scale_source is ScaleSource.RELATIVE for r in results)
     print(f"  {len(results)} poses → {out} ({args.format}); diagnostics → {summary.diagnostics_path}")
+    if summary.refined_path is not None:
+        keyframes = sum(r.keyframe for r in results)
+        map_ms = np.median([r.timings_ms.get("map", 0.0) for r in results])
+        print(f"  local map: {keyframes} keyframes, median {map_ms:.1f} ms/frame for the map and its adjustment; "
+              f"the adjusted trajectory → {summary.refined_path}")
     depth_scaled = any(r.scale_source in (ScaleSource.DEPTH, ScaleSource.PNP) for r in results)
     scale = ("metric" if metric else "relative (monocular, one unknown factor)" if relative
              else "the depth's metres, not confirmed" if depth_scaled else "unknown (no depth)")  # fmt: skip
@@ -202,6 +210,8 @@ def add_commands(sub: Any) -> None:
         "fast (= auto): BF16 via OpenVINO where the CPU has it, else the models' INT8 variants, else exact; "
         "bf16, int8: that path or an error (default: $DFVO_PRECISION or exact)",
     )
+    r.add_argument("--map", action="store_true",
+                   help="keep a local map with windowed bundle adjustment (needs depth; the [map] configuration)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 

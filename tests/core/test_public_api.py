@@ -15,9 +15,8 @@ FORBIDDEN_IN_CORE = {
     "uvicorn",
     "service",
     "models",
-    "scipy",
     "av",
-}
+}  # SciPy is allowed: the local map's solver (least_squares) and its rotations
 
 
 def test_exported_members() -> None:
@@ -36,7 +35,7 @@ def imported_roots(path: Path) -> set[str]:
     return roots
 
 
-def test_core_imports_only_numpy_opencv_pydantic() -> None:
+def test_core_imports_only_numpy_opencv_scipy_pydantic() -> None:
     for path in (ROOT / "dfvo_core").rglob("*.py"):
         bad = imported_roots(path) & FORBIDDEN_IN_CORE
         assert not bad, f"{path.relative_to(ROOT)} imports {bad}"

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
+import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -67,7 +68,8 @@ def post_png(c: TestClient, sid: str, k: int, png: bytes) -> dict:
     return r.json()
 
 
-def post_stereo(c: TestClient, sid: str, k: int, pair: tuple[bytes, bytes]) -> dict:
+def post_stereo(c: httpx.Client, sid: str, k: int, pair: tuple[bytes, bytes]) -> dict:
+    """A stereo frame, to a TestClient or to a served app (a TestClient is an httpx.Client)."""
     files = {"image": ("l.png", pair[0], "image/png"), "right": ("r.png", pair[1], "image/png")}
     r = c.post(f"/sessions/{sid}/frames", params={"frame_index": k, "timestamp": 0.1 * k}, files=files)
     assert r.status_code == 200, r.text
@@ -339,13 +341,16 @@ def test_session_limit(store: SessionStore) -> None:
         assert r.status_code == 429 and r.headers["retry-after"]
 
 
+@pytest.mark.parametrize("tracker", [{}, {"map": {"enabled": True}}], ids=["front-end", "local-map"])
 def test_restart_and_replicas_continue_the_same_trajectory(
-    redis_url: str, stereo_frames: list[tuple[bytes, bytes]]
+    redis_url: str, stereo_frames: list[tuple[bytes, bytes]], tracker: dict[str, Any]
 ) -> None:
+    """A new process and a second replica go on with the session from its Redis checkpoint (with the
+    local map, the map is part of it): the same poses as one process straight through."""
     from service.api.store.redis_store import RedisStore
 
     store = RedisStore(redis_url)
-    body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M}
+    body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M, "tracker": tracker}
     with client_for(store) as c:
         sid = c.post("/sessions", json=body).json()["id"]
         straight = [post_stereo(c, sid, k, p) for k, p in enumerate(stereo_frames)]
@@ -360,6 +365,12 @@ def test_restart_and_replicas_continue_the_same_trajectory(
     for s, r in zip(straight[4:], resumed, strict=True):
         assert np.allclose(s["pose"]["T_w_c"], r["pose"]["T_w_c"], atol=1e-9)
     assert len(traj) == 8
+    if tracker:  # the map did run in the service: its poses are not the front end's
+        with client_for(RedisStore(redis_url)) as c:
+            sid3 = c.post("/sessions", json=body | {"tracker": {}}).json()["id"]
+            front = [post_stereo(c, sid3, k, p) for k, p in enumerate(stereo_frames)]
+        assert any(not np.allclose(f["pose"]["T_w_c"], s["pose"]["T_w_c"], atol=1e-6)
+                   for f, s in zip(front, straight, strict=True))  # fmt: skip
 
 
 def test_dead_redis_is_a_503_and_readyz_says_so(stereo_frames: list[tuple[bytes, bytes]]) -> None:

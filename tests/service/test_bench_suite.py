@@ -92,3 +92,18 @@ def test_suite_from_a_config_file_in_some_modes(tmp_path: Path, capsys: pytest.C
     with pytest.raises(SystemExit) as exc:
         main(["bench", "suite", "--data", str(SHARED_DATA), "--modes", "auto,sideways"])
     assert exc.value.code == 2 and "sideways" in capsys.readouterr().err
+
+
+@pytest.mark.shared_data
+def test_suite_reports_front_end_and_windowed_rows(capsys: pytest.CaptureFixture[str]) -> None:
+    """--map: each row with depth twice, without and with the local map, and the comparison per row."""
+    shared("euroc/v1_01_easy_static_f00-29")
+    args = ["bench", "suite", "--data", str(SHARED_DATA), "--only", "euroc", "--depth", "model,none", "--modes",
+            "auto", "--map", "--json"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [(r["depth"], r["map"]) for r in report["rows"]] == [("model", False), ("model", True), ("none", False)]
+    (w,) = report["windowed"]
+    assert w["depth"] == "model" and w["keyframes"] >= 1
+    assert w["front_end_ate_6dof_m"] == report["rows"][0]["ate_6dof_m"]
+    assert w["map_ate_6dof_m"] == report["rows"][1]["ate_6dof_m"] and w["refined_ate_6dof_m"] >= 0

@@ -31,6 +31,20 @@ def test_run_writes_every_pose_diagnostics_and_plot(
     assert metrics["none"]["ate"] < 0.05  # a 10 m synthetic drive with stereo depth
 
 
+def test_run_with_the_local_map_writes_the_adjusted_trajectory_too(
+    demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "traj.txt"
+    assert main(["run", str(demo_root), "--out", str(out), "--depth", "stereo", "--map", "--quiet", "--json"]) == 0
+    online, refined = read_trajectory(out), read_trajectory(tmp_path / "traj.refined.txt")
+    assert len(online) == len(refined) == 12
+    diag = [json.loads(line) for line in out.with_name("traj.frames.jsonl").read_text().splitlines()]
+    assert diag[0]["keyframe"] and sum(d["keyframe"] for d in diag) >= 3 and all(d["map_points"] for d in diag[1:])
+    captured = capsys.readouterr()
+    assert "local map:" in captured.out and "keyframes" in captured.out
+    assert json.loads(captured.out.strip().splitlines()[-1])["none"]["ate"] < 0.05
+
+
 def test_run_defaults_to_the_shipped_depth_network(
     demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -49,3 +49,21 @@ def test_a_record_of_the_previous_layout_still_reads() -> None:
     assert body["frame_index"] == 3 and body["scale"] == 0.8 and d["gric_h"] == 12.0 and d["scale_inliers"] == 600
     assert body["method"] == "rotation_only"  # the method enum only grows at its end
     assert d["t_sigma_deg"] is None and d["evidence_cost"] is None and d["reason"] == "GRIC prefers a homography"
+
+
+def test_the_local_maps_keyframe_and_revisions_round_trip_and_version_5_still_reads() -> None:
+    from dataclasses import replace
+
+    T_kf = np.eye(4)
+    T_kf[:3, 3] = [1.0, 2.0, 3.0]
+    r = replace(_result(), keyframe=True, revisions=((3, T_kf), (5, np.eye(4))))
+    record = PoseRecord.of_result("s1", r)
+    back = PoseRecord.from_compact("s1", record.to_compact()).result
+    assert back["keyframe"] and [v["frame_index"] for v in back["revisions"]] == [3, 5]
+    assert np.array_equal(np.array(back["revisions"][0]["T_w_c"]), T_kf)
+    assert back["diagnostics"]["reason"].startswith("essential_rotation: cost")  # the text after the revisions
+    T = np.eye(4)[:3].ravel().tolist()
+    v5 = _LAYOUTS[5].pack(5, 4, 0.5, *T, *T, 0.8, 1.0, 10.0, 12.0, 0.5, 2.0, 1.1, 0.9, 1.6, 42.0, 2000, 900, 880,
+                          0, 600, 1, 1, 0, 1) + b"essential: GRIC E 10 < H 12"  # fmt: skip
+    body = PoseRecord.from_compact("s1", v5).result
+    assert not body["keyframe"] and body["revisions"] == [] and body["diagnostics"]["reason"].startswith("essential")

@@ -28,8 +28,13 @@ BODY = {
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory: pytest.TempPathFactory) -> list[StreamMessage]:
-    root = render_demo_sequence(tmp_path_factory.mktemp("stream") / "seq", frames=10)
+def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return render_demo_sequence(tmp_path_factory.mktemp("stream") / "seq", frames=10)
+
+
+@pytest.fixture(scope="module")
+def demo(demo_root: Path) -> list[StreamMessage]:
+    root = demo_root
     return [
         StreamMessage(k, 0.1 * k, (root / "image_0" / f"{k:06d}.png").read_bytes(),
                       (root / "image_1" / f"{k:06d}.png").read_bytes())
@@ -210,3 +215,33 @@ def test_redis_restarted_mid_stream_loses_nothing_acknowledged(
                     for k in range(7)]  # fmt: skip
     for a, b in zip(expected, acked + rest, strict=True):
         assert np.allclose(a["pose"]["T_w_c"], b["pose"]["T_w_c"], atol=1e-12)
+
+
+def test_the_local_map_over_the_websocket_is_dfvo_run_bit_for_bit(
+    demo: list[StreamMessage], demo_root: Path, tmp_path: Path
+) -> None:
+    """With the local map, the streamed answers are ``dfvo run --map``'s poses, each keyframe's answer
+    carries the adjustment's revisions, and the refined trajectory is the one ``dfvo run`` writes."""
+    from service.cli import main
+
+    out = tmp_path / "run.txt"
+    assert main(["run", str(demo_root), "--out", str(out), "--depth", "stereo", "--map", "--quiet",
+                 "--format", "kitti"]) == 0  # fmt: skip
+    offline, offline_refined = read_trajectory(out), read_trajectory(tmp_path / "run.refined.txt")
+    body = BODY | {"tracker": {"map": {"enabled": True}}}
+    with TestClient(create_app(Settings(), MemoryStore())) as c:
+        sid = c.post("/sessions", json=body).json()["id"]
+        with c.websocket_connect(f"/sessions/{sid}/stream") as ws:
+            for msg in demo:
+                ws.send_bytes(encode_message(msg))
+            answers = [json.loads(ws.receive_text()) for _ in demo]
+        refined = read_trajectory(c.get(f"/sessions/{sid}/trajectory", params={"format": "kitti",
+                                                                             "kind": "refined"}).text)  # fmt: skip
+        online = read_trajectory(c.get(f"/sessions/{sid}/trajectory", params={"format": "kitti"}).text)
+        assert c.get(f"/sessions/{sid}/trajectory", params={"kind": "sideways"}).status_code == 422
+    assert answers[0]["keyframe"] and any(a["revisions"] for a in answers)
+    for a, e in zip(answers, offline, strict=True):
+        assert np.allclose(np.array(a["pose"]["T_w_c"]), e.T_w_c, atol=1e-9)
+    for x, y in zip(refined, offline_refined, strict=True):
+        assert np.allclose(x.T_w_c, y.T_w_c, atol=1e-9)
+    assert any(not np.allclose(x.T_w_c, y.T_w_c, atol=1e-9) for x, y in zip(refined, online, strict=True))

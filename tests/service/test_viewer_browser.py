@@ -133,3 +133,35 @@ def test_docs_render_with_no_network() -> None:
             browser.close()
     assert "/sessions/{session_id}/frames" in paths and "/sessions/{session_id}/events" in paths
     assert refused == []  # nothing it needs lives elsewhere
+
+
+def test_the_viewer_draws_the_local_maps_adjusted_trajectory_too(
+    stereo_frames: list[tuple[bytes, bytes]],  # noqa: F811
+) -> None:
+    """With the local map, the page draws the adjusted trajectory beside the online one, at the poses
+    ``GET trajectory?kind=refined`` serves."""
+    from service.demo import DEMO_BASELINE_M
+    from tests.service.test_api import post_stereo
+
+    sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright is not installed (pip install playwright)")
+    body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M,
+            "tracker": {"map": {"enabled": True}}}
+    with local_service(store=MemoryStore()) as (url, _), httpx.Client(base_url=url, timeout=60) as c:
+        sid = c.post("/sessions", json=body).json()["id"]
+        for k, pair in enumerate(stereo_frames):
+            post_stereo(c, sid, k, pair)
+        refined = c.get(f"/sessions/{sid}/trajectory", params={"kind": "refined"}).json()
+        expected = [[r["pose"]["T_w_c"][0][3], r["pose"]["T_w_c"][2][3]] for r in refined]
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{url}/sessions/{sid}/view")
+            page.wait_for_function("window.dfvoViewer && window.dfvoViewer.drawnRefinedVertices.length === 8",
+                                   timeout=20_000)  # fmt: skip
+            drawn = page.evaluate("window.dfvoViewer.refinedVertices()")
+            assert np.allclose(drawn, expected, atol=1e-9)
+            assert "adjusted by the local map" in (page.text_content("#legend") or "")
+            browser.close()
+        assert not errors, errors

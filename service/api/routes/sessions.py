@@ -11,9 +11,10 @@ from anyio import to_thread
 from fastapi import APIRouter, Response, status
 from fastapi.responses import StreamingResponse
 
+from dfvo_core.local_map import refined_trajectory
 from service.api.deps import ManagerDep, OwnerDep
 from service.api.errors import TrajectoryHasGaps
-from service.api.schemas import SessionCreate, SessionPublic, error_responses
+from service.api.schemas import SessionCreate, SessionPublic, error_responses, pose_public
 from service.api.store import PoseRecord
 from service.io.trajectory import TrajectoryFormat, format_pose_line, frame_gaps
 
@@ -61,16 +62,38 @@ class TrajectoryQueryFormat(StrEnum):
     TUM = "tum"  # the frame's timestamp, or its index when it was sent without one
 
 
-def _lines(records: Iterator[PoseRecord], fmt: TrajectoryQueryFormat) -> Iterator[str]:
+class TrajectoryKind(StrEnum):
+    ONLINE = "online"  # each frame's pose as it was answered
+    REFINED = "refined"  # with the local map: every pose after the later windowed adjustments (else = online)
+
+
+def _pose(rec: PoseRecord) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :4] = np.array(rec.pose_3x4).reshape(3, 4)
+    return T
+
+
+def _refined(records: list[PoseRecord]) -> dict[int, np.ndarray]:
+    """The poses after every revision the records carry (``dfvo_core.local_map.refined_trajectory``)."""
+    frames = [(rec.frame_index, _pose(rec), bool(rec.result.get("keyframe")),
+               tuple((v["frame_index"], np.array(v["T_w_c"])) for v in rec.result.get("revisions") or ()))
+              for rec in records]  # fmt: skip
+    return refined_trajectory(frames)
+
+
+def _lines(records: list[PoseRecord], fmt: TrajectoryQueryFormat, kind: TrajectoryKind) -> Iterator[str]:
+    poses = _refined(records) if kind is TrajectoryKind.REFINED else None
     if fmt is TrajectoryQueryFormat.JSON:
         yield "["
         for n, rec in enumerate(records):
-            yield ("," if n else "") + json.dumps(rec.result)
+            body = rec.result
+            if poses is not None:
+                body = {**body, "pose": pose_public(poses[rec.frame_index]).model_dump()}
+            yield ("," if n else "") + json.dumps(body)
         yield "]\n"
         return
     for rec in records:
-        T = np.eye(4)
-        T[:3, :4] = np.array(rec.pose_3x4).reshape(3, 4)
+        T = _pose(rec) if poses is None else poses[rec.frame_index]
         stamp = rec.timestamp if rec.timestamp is not None else float(rec.frame_index)
         yield format_pose_line(T, TrajectoryFormat(str(fmt)), stamp, rec.frame_index) + "\n"
 
@@ -97,8 +120,11 @@ def _records(manager: ManagerDep, session_id: str, owner: str | None, fmt: Traje
                **error_responses(401, 404, 409, 422, 503)},
 )
 async def get_trajectory(
-    session_id: str, manager: ManagerDep, owner: OwnerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON
+    session_id: str, manager: ManagerDep, owner: OwnerDep, format: TrajectoryQueryFormat = TrajectoryQueryFormat.JSON,
+    kind: TrajectoryKind = TrajectoryKind.ONLINE,
 ) -> StreamingResponse:
+    """The trajectory so far: ``kind=online`` as answered frame by frame, ``kind=refined`` with the local
+    map's later adjustments applied (the same as online for a session without the map)."""
     records = await to_thread.run_sync(_records, manager, session_id, owner, format)
     media = "application/json" if format is TrajectoryQueryFormat.JSON else "text/plain"
-    return StreamingResponse(_lines(iter(records), format), media_type=media)
+    return StreamingResponse(_lines(records, format, kind), media_type=media)

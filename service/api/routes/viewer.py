@@ -64,6 +64,7 @@ def pose_event(record: PoseRecord) -> dict[str, Any]:
         "scale_confidence": d.get("scale_confidence"), "ground_height_m": d.get("ground_height_m"),
         "inliers": {k: d.get(k) for k in ("correspondences", "essential_inliers", "pnp_inliers", "scale_inliers")},
         "pipeline_ms": r["timings_ms"].get("pipeline"), "reason": d.get("reason"),
+        "keyframe": bool(r.get("keyframe")), "revisions": r.get("revisions") or [],
     }  # fmt: skip
 
 

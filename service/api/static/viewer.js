@@ -19,11 +19,13 @@
 
   const frames = []; // the pose events since the stream (re)started or the session was reset
   const view = {
-    frames, resets: 0, status: "connecting", drawnVertices: [], groundTruth: null,
+    frames, resets: 0, status: "connecting", drawnVertices: [], drawnRefinedVertices: [], groundTruth: null,
     // the newest frame's image as drawn: its index, the correspondences served and those drawn
     image: null,
     // world (x, z) of every vertex of the drawn path, in frame order
     vertices: () => frames.map((f) => [f.position[0], f.position[2]]),
+    // with the local map: (x, z) of every frame after the later adjustments (empty without revisions)
+    refinedVertices: () => refined().map((p) => [p[0], p[2]]),
     // the ground truth's (x, z), moved so that it starts where the estimate does (at its first frame)
     truthVertices: () => alignedTruth().map((p) => [p[0], p[2]]),
   };
@@ -58,6 +60,28 @@
   }
   window.dfvoViewer = view;
 
+  // The local map's adjusted trajectory (as GET trajectory?kind=refined): a keyframe takes its newest
+  // revision; any other frame moves with the keyframe before it (T_kf' · T_kf⁻¹ · T_f).
+  function refined() {
+    if (!frames.some((f) => f.revisions && f.revisions.length)) return [];
+    const latest = new Map(), online = new Map();
+    let anchor = null;
+    const anchors = frames.map((f) => {
+      const T = mat(f.T_w_c.slice(0, 3).flat());
+      online.set(f.frame_index, T);
+      if (f.keyframe) { anchor = f.frame_index; latest.set(anchor, T); }
+      for (const r of f.revisions || []) latest.set(r.frame_index, mat(r.T_w_c.slice(0, 3).flat()));
+      return anchor;
+    });
+    return frames.map((f, i) => {
+      const kf = anchors[i];
+      let T = online.get(f.frame_index);
+      if (latest.has(f.frame_index)) T = latest.get(f.frame_index);
+      else if (kf !== null && latest.has(kf)) T = mul(mul(latest.get(kf), inv(online.get(kf))), T);
+      return [T[0][3], T[1][3], T[2][3]];
+    });
+  }
+
   const pathCanvas = document.getElementById("path");
   const timeCanvas = document.getElementById("timeline");
   const badge = document.getElementById("state");
@@ -91,9 +115,10 @@
     ctx.clearRect(0, 0, w, h);
     const pts = view.vertices();
     const truth = view.truthVertices();
+    const adjusted = view.refinedVertices();
     let xmin = pts.length ? Infinity : -1, xmax = pts.length ? -Infinity : 1;
     let zmin = xmin, zmax = xmax;
-    for (const [x, z] of [...pts, ...truth]) {
+    for (const [x, z] of [...pts, ...truth, ...adjusted]) {
       xmin = Math.min(xmin, x); xmax = Math.max(xmax, x); zmin = Math.min(zmin, z); zmax = Math.max(zmax, z);
     }
     const span = Math.max(xmax - xmin, zmax - zmin, 0.05);
@@ -107,6 +132,13 @@
       truth.map(toCanvas).forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
       ctx.stroke(); ctx.setLineDash([]);
     }
+    if (adjusted.length) { // the local map's adjusted trajectory under the online one
+      ctx.lineWidth = 3; ctx.strokeStyle = "rgba(28, 156, 90, 0.55)";
+      ctx.beginPath();
+      adjusted.map(toCanvas).forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+      ctx.stroke();
+    }
+    view.drawnRefinedVertices = adjusted.map(toCanvas);
     const drawn = pts.map(toCanvas);
     ctx.lineWidth = 2;
     ctx.strokeStyle = "#2f6fde";
@@ -276,9 +308,15 @@
       `<span><i style="background:#b0b7c2"></i>ground truth (${view.groundTruth.frame_index.length} poses, aligned at the first frame)</span>`);
     schedule();
   });
+  let mapShown = false;
   events.addEventListener("pose", (e) => {
     const f = JSON.parse(e.data);
     frames.push(f);
+    if (!mapShown && f.revisions && f.revisions.length) {
+      mapShown = true;
+      document.getElementById("legend").insertAdjacentHTML("beforeend",
+        '<span><i style="background:rgba(28, 156, 90, 0.55)"></i>adjusted by the local map</span>');
+    }
     setStatus(f.tracking_state);
     schedule();
   });

@@ -67,13 +67,17 @@ class PoseRecord:
                   "scale_source": str(r.scale_source), "metric": r.metric,
                   "metric_verdict": None if r.metric_verdict is None else str(r.metric_verdict),
                   "diagnostics": r.diagnostics(),
-                  "timings_ms": {"pipeline": float(sum(r.timings_ms.values()))}}  # fmt: skip
+                  "timings_ms": {"pipeline": float(sum(r.timings_ms.values()))},
+                  "keyframe": r.keyframe,
+                  "revisions": [{"frame_index": f, "T_w_c": T.tolist()} for f, T in r.revisions]}  # fmt: skip
         data = cls(r.frame_index, r.timestamp, pose, fields, rel).to_compact()
         return cls(r.frame_index, r.timestamp, pose, None, rel, (session_id, data))
 
     def to_compact(self) -> bytes:
-        """~0.28 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes) plus the
-        fallback reason's text; of the timings only the pipeline's total is kept (the viewer's latency)."""
+        """~0.28 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes), the local
+        map's keyframe flag and revisions (frame index and 3x4 pose each, ~0.1 KB a revision, keyframes
+        only), then the fallback reason's text; of the timings only the pipeline's total is kept (the
+        viewer's latency)."""
         if self.compact is not None:
             return self.compact[1]
         r = self.result
@@ -89,8 +93,11 @@ class PoseRecord:
             *(int(d.get(k) or 0) for k in _COUNTS),
             _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
             int(bool(r["metric"])) | (_VERDICTS.index(r.get("metric_verdict")) << 1),
+            int(bool(r.get("keyframe"))), len(r.get("revisions") or ()),
         )  # fmt: skip
-        return head + (d["reason"] or "").encode()
+        revisions = b"".join(_REVISION.pack(v["frame_index"], *(x for row in v["T_w_c"][:3] for x in row))
+                             for v in r.get("revisions") or ())  # fmt: skip
+        return head + revisions + (d["reason"] or "").encode()
 
     @classmethod
     def from_compact(cls, session_id: str, data: bytes) -> PoseRecord:
@@ -115,9 +122,17 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
     floats = dict(zip(names, values[28 : 28 + len(names)], strict=True))
     pipeline_ms = floats.pop("pipeline_ms", float("nan"))
     scale = values[27]
-    counts = dict(zip(_COUNTS, values[28 + len(names) : -4], strict=True))
-    method, state, source, metric = values[-4:]
-    reason = data[layout.size :].decode() or None
+    enums = values[-6:-2] if data[0] >= 6 else values[-4:]
+    counts = dict(zip(_COUNTS, values[28 + len(names) : 28 + len(names) + len(_COUNTS)], strict=True))
+    method, state, source, metric = enums
+    keyframe, n_revisions = (bool(values[-2]), int(values[-1])) if data[0] >= 6 else (False, 0)
+    revisions = []
+    for k in range(n_revisions):
+        f, *row_major = _REVISION.unpack_from(data, layout.size + k * _REVISION.size)
+        T_kf = np.eye(4)
+        T_kf[:3, :4] = np.array(row_major).reshape(3, 4)
+        revisions.append({"frame_index": int(f), "T_w_c": T_kf.tolist()})
+    reason = data[layout.size + n_revisions * _REVISION.size :].decode() or None
     T, T_rel = np.eye(4), np.eye(4)
     T[:3, :4] = np.array(poses[:12]).reshape(3, 4)
     T_rel[:3, :4] = np.array(poses[12:]).reshape(3, 4)
@@ -130,12 +145,14 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
         "diagnostics": {**{k: int(counts.get(k, 0)) for k in _COUNTS},
                         **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS_NOW}, "reason": reason},
         "timings_ms": {} if math.isnan(pipeline_ms) else {"pipeline": pipeline_ms},
+        "keyframe": keyframe, "revisions": revisions,
     }  # fmt: skip
 
 
-_COMPACT_VERSION = 5
+_COMPACT_VERSION = 6
 # version, frame index, timestamp, 24 pose values, scale, the float diagnostics (and the pipeline's ms),
-# 5 counts, 4 enum bytes (the last: bit 0 metric, bits 1–2 the session's metric verdict)
+# 5 counts, 4 enum bytes (the last: bit 0 metric, bits 1–2 the session's metric verdict); from version 6
+# a keyframe byte and the number of revisions that follow the layout (each a frame index and 12 float64)
 _FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
 _FLOATS_NOW = (*_FLOATS, "scale_confidence", "ground_height_m")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
@@ -143,9 +160,12 @@ _FLOAT_NAMES = {
     2: _FLOATS[:3],  # records written before the direction evidence
     3: _FLOATS,  # before the pipeline's time
     4: (*_FLOATS, "pipeline_ms"),  # before the evidence for the metres
+    5: (*_FLOATS_NOW, "pipeline_ms"),  # before the local map
     _COMPACT_VERSION: (*_FLOATS_NOW, "pipeline_ms"),
 }
-_LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B") for v, names in _FLOAT_NAMES.items()}
+_LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B" + ("BH" if v >= 6 else ""))
+            for v, names in _FLOAT_NAMES.items()}  # fmt: skip
+_REVISION = struct.Struct("<q12d")
 _COMPACT = _LAYOUTS[_COMPACT_VERSION]
 
 

@@ -1,0 +1,264 @@
+"""The local map: keyframes, points tracked through the flow, and a windowed bundle adjustment.
+
+After the tracker has a frame's pose, :meth:`LocalMap.step` moves the map's tracks into the frame
+(:mod:`dfvo_core.tracks`), optionally refines the pose on the map's points (motion-only, robust), and
+when the frame is a keyframe (enough parallax, too few tracks left, or too long since the last) adds it
+to the window with its observations and the depth there, seeds new points from its depth, and adjusts
+the window (:mod:`dfvo_core.bundle`). The pose handed back is what the tracker chains from, so the
+map's corrections carry forward. Everything is a pure function of the state and the frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.bundle import adjust_bundle
+from dfvo_core.config import MapConfig
+from dfvo_core.correspondences import fb_inconsistency_px
+from dfvo_core.errors import StateError
+from dfvo_core.se3 import se3_inverse
+from dfvo_core.tracks import propagate_tracks, seed_pixels
+from dfvo_core.types import FlowPair
+
+__all__ = ["LocalMap", "MapState", "MapUpdate"]
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+_ARRAYS = ("frames_k", "T_w_kf_k44", "T_prev_kf_k44", "T_w_anchor_44", "X_w_p3", "obs_kp2", "depth_kp", "uv_p2")
+
+
+@dataclass(frozen=True)
+class MapState:
+    """Keyframes ``frames_k`` (K,) with world-from-camera poses ``T_w_kf_k44`` (K,4,4) and the tracker's
+    motion from the keyframe before, ``T_prev_kf_k44`` (K,4,4; camera k−1 from camera k, entry 0 unused);
+    ``T_w_anchor_44``: the last keyframe's pose as it was handed out (what the tracker chained on from); points
+    ``X_w_p3`` (P,3) with their pixels ``obs_kp2`` (K,P,2) and depths ``depth_kp`` (K,P) in each
+    keyframe (NaN: not seen / no depth), and where each is in the last frame, ``uv_p2`` (P,2; NaN: lost)."""
+
+    frames_k: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    T_w_kf_k44: F64 = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    T_prev_kf_k44: F64 = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    T_w_anchor_44: F64 = field(default_factory=lambda: np.eye(4))
+    X_w_p3: F64 = field(default_factory=lambda: np.zeros((0, 3)))
+    obs_kp2: F32 = field(default_factory=lambda: np.zeros((0, 0, 2), np.float32))
+    depth_kp: F32 = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    uv_p2: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def empty(self) -> bool:
+        return len(self.frames_k) == 0
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, name).nbytes for name in _ARRAYS)
+
+    def to_arrays(self) -> dict[str, NDArray[Any]]:
+        return {} if self.empty else {f"map_{name}": getattr(self, name) for name in _ARRAYS}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, NDArray[Any]]) -> MapState:
+        present = [name for name in _ARRAYS if f"map_{name}" in arrays]
+        if not present:
+            return cls()
+        if len(present) != len(_ARRAYS):
+            raise StateError(f"local map state is incomplete: has only {present}")
+        state = cls(**{name: arrays[f"map_{name}"] for name in _ARRAYS})
+        k, p = len(state.frames_k), len(state.X_w_p3)
+        shapes = (state.T_w_kf_k44.shape, state.T_prev_kf_k44.shape, state.T_w_anchor_44.shape, state.obs_kp2.shape,
+                  state.depth_kp.shape, state.uv_p2.shape)  # fmt: skip
+        if shapes != ((k, 4, 4), (k, 4, 4), (4, 4), (k, p, 2), (k, p), (p, 2)):
+            raise StateError("local map state is inconsistent: its arrays' shapes disagree")
+        return state
+
+
+@dataclass(frozen=True)
+class MapUpdate:
+    T_w_cur: F64  # (4,4) the frame's pose after the map (what the tracker chains from)
+    keyframe: bool
+    tracked_points: int  # map points seen in this frame
+    revisions: tuple[tuple[int, F64], ...] = ()  # (frame index, T_w_kf) of keyframes the adjustment moved
+    refined_on_map: bool = False  # the pose was refined on the map's points
+
+
+class LocalMap:
+    def __init__(self, K: F64, config: MapConfig, depth_sigma_rel: float, depth_flat_m: float | None) -> None:
+        self.K = K
+        self.config = config
+        self.depth_sigma_rel = depth_sigma_rel
+        self.depth_flat_m = depth_flat_m
+
+    def step(self, state: MapState, frame_index: int, T_w_cur: F64, flow: FlowPair | None,
+             depth_hw: F32 | None, image_hw: NDArray[np.uint8], measured: bool,
+             image_ref_hw: NDArray[np.uint8] | None = None) -> tuple[MapState, MapUpdate]:  # fmt: skip
+        """The map after this frame and the frame's pose. ``measured``: the tracker measured the pose
+        (not extrapolated): only such frames become keyframes or move the map. ``image_ref_hw``: the
+        previous frame's image (the tracks are refined on the images)."""
+        cfg = self.config
+        if depth_hw is None:  # the map's points start from depth: none, no map
+            return state, MapUpdate(T_w_cur, False, 0)
+        if state.empty:
+            return self._new_keyframe(MapState(), frame_index, T_w_cur, depth_hw, image_hw, None, first=True)
+        uv = state.uv_p2
+        if flow is not None:
+            images = (image_ref_hw, image_hw) if cfg.refine_tracks and image_ref_hw is not None else None
+            uv = propagate_tracks(uv, flow, cfg.fb_threshold_px, images=images)
+        alive = np.isfinite(uv[:, 0])
+        state = replace(state, uv_p2=uv)
+        refined = False
+        if cfg.track_on_map and measured and alive.sum() >= cfg.min_points:
+            T_new = self._refine_on_map(T_w_cur, state.X_w_p3[alive], uv[alive])
+            refined = T_new is not None
+            T_w_cur = T_new if T_new is not None else T_w_cur
+        if measured and self._is_keyframe(state, frame_index, alive):
+            return self._new_keyframe(state, frame_index, T_w_cur, depth_hw, image_hw, flow, refined=refined)
+        return state, MapUpdate(T_w_cur, False, int(alive.sum()), refined_on_map=refined)
+
+    def _is_keyframe(self, state: MapState, frame_index: int, alive: NDArray[np.bool_]) -> bool:
+        cfg = self.config
+        if frame_index - int(state.frames_k[-1]) >= cfg.keyframe_max_gap:
+            return True
+        last = state.obs_kp2[-1].astype(np.float64)
+        in_last = np.isfinite(last[:, 0])
+        both = in_last & alive
+        if in_last.sum() == 0 or both.sum() < cfg.keyframe_min_tracked_ratio * in_last.sum():
+            return True
+        parallax = float(np.median(np.linalg.norm(state.uv_p2[both] - last[both], axis=1)))
+        return parallax >= cfg.keyframe_parallax_px
+
+    def _new_keyframe(self, state: MapState, frame_index: int, T_w_cur: F64, depth_hw: F32,
+                      image_hw: NDArray[np.uint8], flow: FlowPair | None, first: bool = False,
+                      refined: bool = False) -> tuple[MapState, MapUpdate]:  # fmt: skip
+        cfg = self.config
+        uv = state.uv_p2
+        alive = np.isfinite(uv[:, 0])
+        obs = np.concatenate([state.obs_kp2, uv.astype(np.float32)[None]], axis=0)
+        tracked_depth = _depth_at(depth_hw, uv) if cfg.depth_at_every_keyframe else np.full(len(uv), np.nan, np.float32)
+        depth = np.concatenate([state.depth_kp, tracked_depth[None]], axis=0)
+        frames = np.append(state.frames_k, np.int64(frame_index))
+        poses = np.concatenate([state.T_w_kf_k44, T_w_cur[None]], axis=0)
+        motion = np.eye(4) if first else se3_inverse(state.T_w_anchor_44) @ T_w_cur
+        motions = np.concatenate([state.T_prev_kf_k44, motion[None]], axis=0)
+        X = state.X_w_p3
+        # new points where the frame has too few tracks, from its depth
+        consistent = None
+        if flow is not None and cfg.seed_fb_threshold_px is not None:
+            backward = FlowPair(flow.backward_hw2, flow.forward_hw2)
+            consistent = fb_inconsistency_px(backward, validate=False) < cfg.seed_fb_threshold_px
+        seeds = seed_pixels(image_hw, depth_hw, uv[alive], cfg.grid, cfg.points_per_cell,
+                            cfg.max_points - int(alive.sum()), consistent_hw=consistent)  # fmt: skip
+        if len(seeds):
+            z = depth_hw[seeds[:, 1].astype(np.intp), seeds[:, 0].astype(np.intp)].astype(np.float64)
+            rays = np.linalg.solve(self.K, np.column_stack([seeds, np.ones(len(seeds))]).T).T
+            X_new = (T_w_cur[:3, :3] @ (rays * z[:, None]).T).T + T_w_cur[:3, 3]
+            k = len(frames)
+            obs_new = np.full((k, len(seeds), 2), np.nan, np.float32)
+            obs_new[-1] = seeds
+            depth_new = np.full((k, len(seeds)), np.nan, np.float32)
+            depth_new[-1] = z
+            obs = np.concatenate([obs, obs_new], axis=1)
+            depth = np.concatenate([depth, depth_new], axis=1)
+            X = np.concatenate([X, X_new], axis=0)
+            uv = np.concatenate([uv, seeds], axis=0)
+        if len(frames) > cfg.window:  # the oldest keyframe leaves the window
+            frames, poses, motions, obs, depth = frames[1:], poses[1:], motions[1:], obs[1:], depth[1:]
+        new = MapState(frames, poses, motions, T_w_cur, X, obs, depth, uv)
+        revisions: tuple[tuple[int, F64], ...] = ()
+        if cfg.bundle_adjustment and not first and len(frames) >= 2:
+            new, revisions = self._adjust(new)
+        new = _prune(new)
+        T_w = new.T_w_kf_k44[-1]
+        new = replace(new, T_w_anchor_44=T_w)
+        return new, MapUpdate(T_w, True, int(alive.sum()), revisions, refined)
+
+    def _adjust(self, state: MapState) -> tuple[MapState, tuple[tuple[int, F64], ...]]:
+        cfg = self.config
+        T_c_w = se3_inverse(state.T_w_kf_k44)
+        result = adjust_bundle(self.K, T_c_w, state.X_w_p3, state.obs_kp2, state.depth_kp, fixed=1,
+                               pixel_sigma_px=cfg.pixel_sigma_px, depth_sigma_rel=self.depth_sigma_rel,
+                               depth_flat_m=self.depth_flat_m,
+                               T_prev_cur_k44=state.T_prev_kf_k44 if cfg.odometry_prior else None,
+                               odometry_sigma_rel=cfg.odometry_sigma_rel, odometry_sigma_deg=cfg.odometry_sigma_deg,
+                               huber=cfg.huber_sigma, max_evaluations=cfg.max_evaluations)  # fmt: skip
+        T_w_kf = se3_inverse(result.T_c_w_k44)
+        outlier = ~result.inlier_kp & np.isfinite(state.obs_kp2[..., 0])
+        obs, depth, uv = state.obs_kp2.copy(), state.depth_kp.copy(), state.uv_p2.copy()
+        obs[outlier] = np.nan
+        depth[outlier] = np.nan
+        uv[outlier[-1]] = np.nan  # a track that disagrees with the map in the newest keyframe ends
+        new = MapState(state.frames_k, T_w_kf, state.T_prev_kf_k44, state.T_w_anchor_44, result.X_w_p3, obs, depth, uv)
+        revisions = tuple((int(f), T) for f, T in zip(state.frames_k[1:], T_w_kf[1:], strict=True))
+        return new, revisions
+
+    def _refine_on_map(self, T_w_cur: F64, X_w_n3: F64, uv_n2: F64) -> F64 | None:
+        """The frame's pose refined on the map points it sees: gated by reprojection, then Levenberg–
+        Marquardt on the inliers, twice (None when too few agree)."""
+        cfg = self.config
+        T_c_w = se3_inverse(T_w_cur)
+        rvec: Any = cv2.Rodrigues(T_c_w[:3, :3])[0]
+        tvec: Any = T_c_w[:3, 3].copy().reshape(3, 1)
+        for gate in (cfg.map_gate_px, 3 * cfg.pixel_sigma_px):
+            proj = cv2.projectPoints(X_w_n3, rvec, tvec, self.K, None)[0].reshape(-1, 2)
+            inl = np.linalg.norm(proj - uv_n2, axis=1) < gate
+            if inl.sum() < cfg.min_points:
+                return None
+            rvec, tvec = cv2.solvePnPRefineLM(X_w_n3[inl], uv_n2[inl], self.K, None, rvec, tvec)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        return se3_inverse(T)
+
+
+def _depth_at(depth_hw: F32, uv_n2: F64) -> F32:
+    """The depth at each position, bilinear between its four pixels (NaN where one of them is invalid,
+    or no position): near the ground, one pixel of rounding is percents of depth."""
+    h, w = depth_hw.shape
+    out = np.full(len(uv_n2), np.nan, np.float32)
+    ok = np.isfinite(uv_n2[:, 0])
+    x, y = np.clip(uv_n2[ok, 0], 0, w - 1.001), np.clip(uv_n2[ok, 1], 0, h - 1.001)
+    x0, y0 = x.astype(np.intp), y.astype(np.intp)
+    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+    a, b = depth_hw[y0, x0], depth_hw[y0, x0 + 1]
+    c, d = depth_hw[y0 + 1, x0], depth_hw[y0 + 1, x0 + 1]
+    z = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+    valid = (a > 0) & (b > 0) & (c > 0) & (d > 0)
+    out[ok] = np.where(valid, z, np.nan)
+    return out
+
+
+def _prune(state: MapState) -> MapState:
+    """Drop points no keyframe of the window sees any more."""
+    keep = np.isfinite(state.obs_kp2[..., 0]).any(axis=0)
+    if keep.all():
+        return state
+    return replace(state, X_w_p3=state.X_w_p3[keep], obs_kp2=state.obs_kp2[:, keep], depth_kp=state.depth_kp[:, keep],
+                   uv_p2=state.uv_p2[keep])  # fmt: skip
+
+
+def refined_trajectory(frames: list[tuple[int, F64, bool, tuple[tuple[int, F64], ...]]]) -> dict[int, F64]:
+    """Every frame's pose after all later adjustments, from ``(frame index, online T_w_cur, keyframe,
+    revisions)`` in order: a keyframe takes its last revision, any other frame moves with the keyframe
+    before it (``T_w_kf' · T_w_kf⁻¹ · T_w_f``)."""
+    latest: dict[int, F64] = {}
+    online: dict[int, F64] = {}
+    anchor_of: dict[int, int] = {}
+    anchor: int | None = None
+    for index, T_w, keyframe, revisions in frames:
+        online[index] = T_w
+        if keyframe:
+            anchor = index
+            latest[index] = T_w
+        anchor_of[index] = index if anchor is None else anchor
+        for kf, T in revisions:
+            latest[kf] = T
+    out: dict[int, F64] = {}
+    for index, T_w in online.items():
+        kf = anchor_of[index]
+        if index in latest:
+            out[index] = latest[index]
+        else:
+            out[index] = latest[kf] @ se3_inverse(online[kf]) @ T_w if kf in latest else T_w
+    return out

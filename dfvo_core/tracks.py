@@ -1,0 +1,128 @@
+"""Points tracked across frames by chaining the dense forward/backward flow, checked at every hop.
+
+A track's position moves by the forward flow sampled (bilinearly) where it is; the backward flow sampled
+at the new position must bring it back within the forward–backward threshold, else the track ends.
+New tracks are seeded on a grid where none are, at the strongest image gradient with valid depth.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core.types import FlowPair
+
+__all__ = ["propagate_tracks", "seed_pixels"]
+
+F64 = NDArray[np.float64]
+
+
+def _sample(field_hw2: NDArray[np.float32], uv_n2: F64) -> F64:
+    """``field_hw2`` bilinearly sampled at ``uv_n2`` (x, y); NaN outside the image."""
+    map_n1 = uv_n2.astype(np.float32).reshape(-1, 1, 2)
+    out = cv2.remap(field_hw2, map_n1, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    return out.reshape(-1, 2).astype(np.float64)
+
+
+def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    return image if image.ndim == 2 else np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+
+
+def propagate_tracks(uv_ref_n2: F64, flow: FlowPair, fb_threshold_px: float, border_px: float = 2.0,
+                     images: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None,
+                     refine_max_px: float = 1.0) -> F64:  # fmt: skip
+    """Positions in cur of the tracks at ``uv_ref_n2`` in ref (NaN rows stay NaN; a track that leaves
+    the image or fails the forward–backward check becomes NaN). ``images`` (ref, cur): each position
+    the flow predicts is refined by pyramidal Lucas–Kanade on the images themselves (dense flow is
+    smoothed: under forward motion it lags the expansion by tenths of a pixel a frame, which a chain
+    adds up); a refinement that fails or moves it more than ``refine_max_px`` ends the track."""
+    h, w = flow.forward_hw2.shape[:2]
+    uv_cur = uv_ref_n2 + _sample(flow.forward_hw2, uv_ref_n2)
+    refined_ok = np.ones(len(uv_cur), bool)
+    if images is not None:
+        live = np.flatnonzero(np.isfinite(uv_cur).all(axis=1))
+        if len(live):
+            ref, cur = (_gray(im) for im in images)
+            p0 = uv_ref_n2[live].astype(np.float32).reshape(-1, 1, 2)
+            guess = uv_cur[live].astype(np.float32).reshape(-1, 1, 2)
+            p1, status, _ = cv2.calcOpticalFlowPyrLK(
+                ref, cur, p0, guess, winSize=(15, 15), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01),
+            )  # fmt: skip
+            moved = np.linalg.norm(p1.reshape(-1, 2) - uv_cur[live], axis=1)
+            good = (status.ravel() == 1) & (moved < refine_max_px)
+            uv_cur[live] = p1.reshape(-1, 2).astype(np.float64)
+            refined_ok[live[~good]] = False
+    inside = (
+        (uv_cur[:, 0] >= border_px) & (uv_cur[:, 0] <= w - 1 - border_px)
+        & (uv_cur[:, 1] >= border_px) & (uv_cur[:, 1] <= h - 1 - border_px)
+    )  # fmt: skip
+    back = uv_cur + _sample(flow.backward_hw2, uv_cur)
+    fb = np.linalg.norm(back - uv_ref_n2, axis=1)
+    ok = inside & np.isfinite(fb) & (fb < fb_threshold_px) & refined_ok
+    uv_cur[~ok] = np.nan
+    return uv_cur
+
+
+def seed_pixels(
+    image_hw: NDArray[np.uint8],
+    depth_hw: NDArray[np.float32],
+    occupied_n2: F64,
+    grid: tuple[int, int],
+    per_cell: int,
+    at_most: int,
+    max_depth_step: float = 0.05,
+    consistent_hw: NDArray[np.bool_] | None = None,
+) -> F64:
+    """Up to ``per_cell`` pixels (x, y) in each grid cell holding fewer than ``per_cell`` tracks
+    (``occupied_n2``): the strongest gradients with valid depth that varies by less than
+    ``max_depth_step`` (relative) around them, at most ``at_most`` in all, in cell order
+    (deterministic); ``consistent_hw``: only where it is True."""
+    if at_most <= 0:
+        return np.zeros((0, 2))
+    h, w = depth_hw.shape
+    gray = _gray(image_hw)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    strength = gx * gx + gy * gy
+    # valid depth, away from depth edges (an edge pixel's depth may be the other side's)
+    valid = np.isfinite(depth_hw) & (depth_hw > 0)
+    depth = np.where(valid, depth_hw, 0).astype(np.float32)
+    kernel = np.ones((5, 5), np.uint8)
+    big = np.float32(np.finfo(np.float32).max / 4)  # what an invalid pixel counts as nearest (never an edge)
+    near, far = cv2.erode(np.where(valid, depth, big).astype(np.float32), kernel), cv2.dilate(depth, kernel)
+    strength[~valid | (far > near * np.float32(1 + max_depth_step))] = -1.0
+    if consistent_hw is not None:  # where the flow into this frame was consistent (it tracks well here)
+        strength[~consistent_hw] = -1.0
+    margin = 4
+    strength[:margin], strength[-margin:], strength[:, :margin], strength[:, -margin:] = -1, -1, -1, -1
+    rows, cols = grid
+    counts = np.zeros((rows, cols), dtype=np.int64)
+    if len(occupied_n2):
+        cx = np.clip((occupied_n2[:, 0] * cols / w).astype(np.int64), 0, cols - 1)
+        cy = np.clip((occupied_n2[:, 1] * rows / h).astype(np.int64), 0, rows - 1)
+        np.add.at(counts, (cy, cx), 1)
+    seeds: list[tuple[float, float]] = []
+    for r in range(rows):
+        y0, y1 = r * h // rows, (r + 1) * h // rows
+        for c in range(cols):
+            need = per_cell - int(counts[r, c])
+            if need <= 0:
+                continue
+            x0, x1 = c * w // cols, (c + 1) * w // cols
+            cell = strength[y0:y1, x0:x1]
+            flat = cell.ravel()
+            k = min(need * 8, flat.size)
+            # the strongest few, each at least 3 px from those kept before it
+            best = np.argpartition(-flat, k - 1)[:k]
+            best = best[np.lexsort((best, -flat[best]))]
+            kept: list[tuple[int, int]] = []
+            for i in best:
+                if flat[i] <= 0 or len(kept) == need:
+                    break
+                y, x = divmod(int(i), cell.shape[1])
+                if all(abs(x - a) + abs(y - b) >= 3 for a, b in kept):
+                    kept.append((x, y))
+            seeds.extend((float(x0 + x), float(y0 + y)) for x, y in kept)
+    return np.array(seeds[:at_most], dtype=np.float64).reshape(-1, 2)

@@ -1,0 +1,144 @@
+"""The local map: tracks chained through the flow, the windowed bundle adjustment, keyframes, and a
+map that is part of the state (resumable bit for bit, bounded)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dfvo_core import DfvoConfig, FlowPair, Frame, OdometryState, StateError, VisualOdometry
+from dfvo_core.bundle import adjust_bundle
+from dfvo_core.local_map import MapState, refined_trajectory
+from dfvo_core.se3 import se3_inverse
+from dfvo_core.sources import DisFlow, SensorDepth
+from dfvo_core.synthetic import RoomScene, handheld_trajectory
+from dfvo_core.tracks import propagate_tracks, seed_pixels
+from tests.conftest import CAMERA, SyntheticSequence
+
+MAP = DfvoConfig().merged({"map": {"enabled": True}})
+
+
+def test_tracks_follow_the_flow_and_end_where_it_is_inconsistent() -> None:
+    h, w = 48, 64
+    fwd = np.zeros((h, w, 2), np.float32)
+    fwd[...] = (2.5, -1.0)
+    bwd = -fwd.copy()
+    bwd[:, 40:] += 3.0  # the backward flow disagrees on the right
+    uv = np.array([[10.0, 20.0], [30.25, 10.5], [50.0, 20.0], [62.0, 20.0], [np.nan, np.nan]])
+    out = propagate_tracks(uv, FlowPair(fwd, bwd), fb_threshold_px=0.5)
+    assert np.allclose(out[:2], uv[:2] + np.array([2.5, -1.0]))
+    assert np.isnan(out[2:]).all()  # inconsistent, leaving the image, already lost
+
+
+def test_seeds_avoid_depth_edges_and_cells_already_full() -> None:
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (64, 64)).astype(np.uint8)
+    depth = np.full((64, 64), 2.0, np.float32)
+    depth[:, 32:] = 6.0  # a depth edge down the middle
+    depth[:16] = 0.0  # no depth at the top
+    occupied = np.array([[5.0, 40.0]] * 4)  # the bottom-left cell is full
+    seeds = seed_pixels(image, depth, occupied, (2, 2), per_cell=4, at_most=100)
+    assert len(seeds) == 12
+    assert (seeds[:, 1] >= 16).all() and (np.abs(seeds[:, 0] - 31.5) > 2).all()
+    assert not ((seeds[:, 0] < 32) & (seeds[:, 1] >= 32)).any()
+    assert np.array_equal(seeds, seed_pixels(image, depth, occupied, (2, 2), per_cell=4, at_most=100))
+
+
+def test_bundle_adjustment_recovers_perturbed_poses_and_flags_outliers() -> None:
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    n_kf, n_pts = 5, 200
+    T_w = np.tile(np.eye(4), (n_kf, 1, 1))
+    for k in range(n_kf):
+        T_w[k, :3, :3] = Rotation.from_rotvec([0, 0.03 * k, 0.01 * k]).as_matrix()
+        T_w[k, :3, 3] = [0.1 * k, 0.02 * k, 0.25 * k]
+    X = np.column_stack([rng.uniform(-3, 3, n_pts), rng.uniform(-2, 2, n_pts), rng.uniform(4, 12, n_pts)])
+    T_c_w = se3_inverse(T_w)
+    Pc = np.einsum("kij,pj->kpi", T_c_w[:, :3, :3], X) + T_c_w[:, None, :3, 3]
+    obs = Pc[..., :2] / Pc[..., 2:] * 500 + (320, 240) + rng.normal(0, 0.3, (n_kf, n_pts, 2))
+    obs[rng.random((n_kf, n_pts)) > 0.8] = np.nan
+    obs[2, :10] += 25.0  # wrong tracks
+    depth = Pc[..., 2] * (1 + rng.normal(0, 0.02, (n_kf, n_pts)))
+    start = T_c_w.copy()
+    for k in range(1, n_kf):
+        start[k, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ start[k, :3, :3]
+        start[k, :3, 3] += rng.normal(0, 0.05, 3)
+    X0 = X + rng.normal(0, 0.1, X.shape)
+    r = adjust_bundle(K, start, X0, obs.astype(np.float32), depth.astype(np.float32), pixel_sigma_px=0.3,
+                      depth_sigma_rel=0.02, max_evaluations=12)  # fmt: skip
+    assert np.array_equal(r.T_c_w_k44[0], start[0])  # the gauge
+    before = [np.linalg.norm(se3_inverse(start[k])[:3, 3] - T_w[k, :3, 3]) for k in range(1, n_kf)]
+    after = [np.linalg.norm(se3_inverse(r.T_c_w_k44[k])[:3, 3] - T_w[k, :3, 3]) for k in range(1, n_kf)]
+    assert max(after) < 0.1 * min(before) and r.cost_after < 0.1 * r.cost_before
+    seen = np.isfinite(obs[2, :10, 0])
+    assert not r.inlier_kp[2, :10][seen].any()  # the wrong tracks are found out
+    assert r.inlier_kp[np.isfinite(obs[..., 0])].mean() > 0.9
+
+
+def test_refined_trajectory_moves_frames_with_their_keyframe() -> None:
+    def at(x: float) -> np.ndarray:
+        T = np.eye(4)
+        T[0, 3] = x
+        return T
+
+    # a keyframe's own adjustment is its online pose; a later one moves it and the frames after it
+    frames = [(0, at(0.0), True, ()), (1, at(1.0), False, ()), (2, at(2.5), True, ((2, at(2.5)),)),
+              (3, at(3.5), False, ((2, at(2.2)),)), (4, at(4.5), False, ())]  # fmt: skip
+    out = refined_trajectory(frames)
+    assert [out[k][0, 3] for k in range(5)] == pytest.approx([0.0, 1.0, 2.2, 3.2, 4.2])
+
+
+@pytest.fixture(scope="module")
+def room() -> SyntheticSequence:
+    scene = RoomScene(seed=2)
+    poses = handheld_trajectory(24, "orbit", seed=2)
+    rendered = [scene.render(CAMERA, T) for T in poses]
+    return SyntheticSequence(CAMERA, poses, [d for _, d in rendered], [i for i, _ in rendered])
+
+
+def _frames(seq: SyntheticSequence) -> list[Frame]:
+    return [Frame(k, img, k / 30, depth_m=d) for k, (img, d) in enumerate(zip(seq.images, seq.depths, strict=True))]
+
+
+def test_the_map_is_part_of_the_state_bounded_and_resumable(room: SyntheticSequence) -> None:
+    vo = VisualOdometry(CAMERA, DisFlow(), SensorDepth(), MAP)
+    frames = _frames(room)
+    straight, states = [], []
+    state = OdometryState()
+    for f in frames:
+        state, r = vo.process(state, f)
+        straight.append(r)
+        states.append(state)
+    assert straight[0].keyframe and sum(r.keyframe for r in straight) >= 3
+    assert any(r.revisions for r in straight) and all(r.map_points > 0 for r in straight[1:])
+    cfg = MAP.map
+    sizes = [len(s.map.frames_k) for s in states]
+    assert max(sizes) <= cfg.window and max(len(s.map.X_w_p3) for s in states) <= cfg.max_points + 16 * 8 * 3
+    assert states[-1].map.nbytes < 200_000
+    # resumed from bytes at every frame, as a service does: the same poses, bit for bit
+    state, resumed = OdometryState(), []
+    for f in frames:
+        state = OdometryState.from_bytes(state.to_bytes())
+        state, r = vo.process(state, f)
+        resumed.append(r)
+    for a, b in zip(straight, resumed, strict=True):
+        assert np.array_equal(a.T_w_cur, b.T_w_cur) and a.keyframe == b.keyframe
+    # and it tracks: the end point within 2 cm of the truth on this 24-frame hand-held arc
+    gt = np.linalg.inv(room.poses[0]) @ room.poses[-1]
+    assert np.linalg.norm(straight[-1].T_w_cur[:3, 3] - gt[:3, 3]) < 0.02
+
+
+def test_without_depth_there_is_no_map_and_a_broken_map_is_an_error(room: SyntheticSequence) -> None:
+    vo = VisualOdometry(CAMERA, DisFlow(), None, MAP)
+    state = OdometryState()
+    for f in _frames(room)[:3]:
+        state, r = vo.process(state, Frame(f.index, f.image, f.timestamp))
+        assert not r.keyframe and state.map.empty
+    arrays = MapState(frames_k=np.array([0]), T_w_kf_k44=np.eye(4)[None]).to_arrays()
+    del arrays["map_uv_p2"]
+    with pytest.raises(StateError, match="incomplete"):
+        MapState.from_arrays(arrays)
+    arrays = MapState(frames_k=np.array([0, 1]), T_w_kf_k44=np.eye(4)[None]).to_arrays()
+    with pytest.raises(StateError, match="inconsistent"):
+        MapState.from_arrays(arrays)

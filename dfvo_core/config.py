@@ -276,7 +276,7 @@ class MapConfig(_Frozen):
     grid: tuple[int, int] = Field((8, 16), description="(rows, cols) of the cells new points are seeded in")
     points_per_cell: int = Field(3, ge=1)
     max_points: int = Field(250, ge=20, description="map points at most (bounds the checkpoint)")
-    fb_threshold_px: float = Field(0.5, gt=0.0, description="forward-backward inconsistency that ends a track")
+    fb_threshold_px: float = Field(1.0, gt=0.0, description="forward-backward inconsistency that ends a track")
     refine_tracks: bool = Field(True, description="refine each hop of a track by Lucas–Kanade on the images")
     seed_fb_threshold_px: float | None = Field(
         None, gt=0.0, description="new points only where the flow into the keyframe was this consistent"

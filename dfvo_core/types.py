@@ -140,6 +140,7 @@ class FrameResult:
     # keyframes its adjustment moved, as (frame index, T_w_kf (4,4)), oldest first
     keyframe: bool = False
     map_points: int = 0
+    map_bytes: int = 0  # the local map's arrays in the state after this frame (its part of the checkpoint)
     revisions: tuple[tuple[int, F64], ...] = field(default=(), repr=False, compare=False)
     timings_ms: dict[str, float] = field(default_factory=dict)
     # the selected ref↔cur correspondences in the working image's pixels (None on a first frame)

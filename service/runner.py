@@ -185,6 +185,7 @@ def result_to_json(r: FrameResult) -> dict[str, Any]:
         **r.diagnostics(),
         "keyframe": r.keyframe,
         "map_points": r.map_points,
+        "map_bytes": r.map_bytes,
         "T_w_cur": r.T_w_cur[:3].round(9).tolist(),
         "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
     }

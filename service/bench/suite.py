@@ -112,7 +112,9 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
         refined = {"ate_6dof_refined_m": evaluate_against(seq.ground_truth, later, Alignment.SIX_DOF).ate,
                    "ate_7dof_refined_m": evaluate_against(seq.ground_truth, later, Alignment.SEVEN_DOF).ate,
                    "keyframes": sum(r.keyframe for r in results),
-                   "map_ms_p50": statistics.median(r.timings_ms.get("map", 0.0) for r in results[1:])}  # fmt: skip
+                   "map_ms_p50": statistics.median(r.timings_ms.get("map", 0.0) for r in results[1:]),
+                   "map_bytes_p50": statistics.median(r.map_bytes for r in results),
+                   "map_bytes_max": max(r.map_bytes for r in results)}  # fmt: skip
     methods = {str(m): sum(r.method is m for r in results) for m in TrackingMethod}
     path = six.path_length_m
     if plot is not None:
@@ -246,6 +248,7 @@ def _windowed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     "map_ate_6dof_m": r["ate_6dof_m"], "map_ate_7dof_m": r["ate_7dof_m"],
                     "refined_ate_6dof_m": r["ate_6dof_refined_m"], "refined_ate_7dof_m": r["ate_7dof_refined_m"],
                     "keyframes": r["keyframes"], "map_ms_p50": r["map_ms_p50"],
+                    "map_bytes_p50": r["map_bytes_p50"], "map_bytes_max": r["map_bytes_max"],
                     "ms_per_frame_p50": r["ms_per_frame_p50"]})  # fmt: skip
     return out
 

@@ -41,7 +41,8 @@ def test_run_with_the_local_map_writes_the_adjusted_trajectory_too(
     diag = [json.loads(line) for line in out.with_name("traj.frames.jsonl").read_text().splitlines()]
     assert diag[0]["keyframe"] and sum(d["keyframe"] for d in diag) >= 3 and all(d["map_points"] for d in diag[1:])
     captured = capsys.readouterr()
-    assert "local map:" in captured.out and "keyframes" in captured.out
+    assert "local map:" in captured.out and "KB of checkpoint" in captured.out
+    assert 0 < max(d["map_bytes"] for d in diag) < 200_000
     assert json.loads(captured.out.strip().splitlines()[-1])["none"]["ate"] < 0.05
 
 

@@ -6,6 +6,7 @@ import json
 import signal
 import socket
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -85,15 +86,20 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], redis_url: str) -> None:
+@pytest.mark.parametrize("tracker", [{}, {"map": {"enabled": True}}], ids=["front-end", "local-map"])
+def test_killed_service_resumes_where_it_stopped(demo: list[StreamMessage], redis_url: str,
+                                                 tracker: dict[str, Any]) -> None:  # fmt: skip
+    """SIGKILL mid-stream, a new process on the same Redis: the session goes on with the same poses (with
+    the local map, the map is in the checkpoint)."""
     url = redis_url  # the session's private server, emptied for this test
     port = _free_port()
+    body = BODY | {"tracker": tracker}
     proc = start_service(port, url)
     try:
         with DfvoClient(f"http://127.0.0.1:{port}") as c:
-            straight_id = c.create_session(BODY)
+            straight_id = c.create_session(body)
             straight = list(c.stream(straight_id, demo))
-            sid = c.create_session(BODY)
+            sid = c.create_session(body)
             first = list(c.stream(sid, demo[:6]))
     finally:
         proc.send_signal(signal.SIGKILL)

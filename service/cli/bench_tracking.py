@@ -109,7 +109,8 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
         print(f"  {c['sequence']} (exact depth, auto): ATE 6-DoF {c['ate_6dof_m']:.4f} m, {verdict} the bound "
               f"{c['bound_m']:.4f} m (2 % of the path or 1 cm)")  # fmt: skip
     for c in report.get("windowed", []):
-        print(f"  {c['sequence']} ({c['depth']}, {c['mode']}): front end ATE 6-DoF {c['front_end_ate_6dof_m']:.4f} m / "
+        print(f"  {c['sequence']} ({c['depth']}, {c['mode']}): front end ATE 6-DoF "
+              f"{c['front_end_ate_6dof_m']:.4f} m / "
               f"7-DoF {c['front_end_ate_7dof_m']:.4f} m; with the map {c['map_ate_6dof_m']:.4f} / "
               f"{c['map_ate_7dof_m']:.4f} m online, {c['refined_ate_6dof_m']:.4f} / {c['refined_ate_7dof_m']:.4f} m "
               f"adjusted; {c['keyframes']} keyframes, map {c['map_ms_p50']:.1f} ms/frame (median), "

@@ -109,12 +109,12 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
         print(f"  {c['sequence']} (exact depth, auto): ATE 6-DoF {c['ate_6dof_m']:.4f} m, {verdict} the bound "
               f"{c['bound_m']:.4f} m (2 % of the path or 1 cm)")  # fmt: skip
     for c in report.get("windowed", []):
+        kb, kb_max = c["map_bytes_p50"] / 1024, c["map_bytes_max"] / 1024
         print(f"  {c['sequence']} ({c['depth']}, {c['mode']}): front end ATE 6-DoF "
-              f"{c['front_end_ate_6dof_m']:.4f} m / "
-              f"7-DoF {c['front_end_ate_7dof_m']:.4f} m; with the map {c['map_ate_6dof_m']:.4f} / "
-              f"{c['map_ate_7dof_m']:.4f} m online, {c['refined_ate_6dof_m']:.4f} / {c['refined_ate_7dof_m']:.4f} m "
-              f"adjusted; {c['keyframes']} keyframes, map {c['map_ms_p50']:.1f} ms/frame (median), "
-              f"{c['map_bytes_p50'] / 1024:.0f} KB of checkpoint (at most {c['map_bytes_max'] / 1024:.0f})")  # fmt: skip
+              f"{c['front_end_ate_6dof_m']:.4f} m / 7-DoF {c['front_end_ate_7dof_m']:.4f} m; with the map "
+              f"{c['map_ate_6dof_m']:.4f} / {c['map_ate_7dof_m']:.4f} m online, {c['refined_ate_6dof_m']:.4f} / "
+              f"{c['refined_ate_7dof_m']:.4f} m adjusted; {c['keyframes']} keyframes, map "
+              f"{c['map_ms_p50']:.1f} ms/frame (median), {kb:.0f} KB of checkpoint (at most {kb_max:.0f})")
     for name in report["skipped"]:
         print(f"  skipped: {name}")
     return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
+from typing import Any
 
 import cv2
 import httpx
@@ -31,6 +32,16 @@ FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "-
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium on this machine (apt-get install chromium)")
 
 
+def _open_view(pw: Any, url: str) -> tuple[Any, Any, list[str]]:
+    """Headless Chromium on ``url``: the browser, the page, and the page's errors as they come."""
+    browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    return browser, page, errors
+
+
 def test_the_viewer_draws_every_answered_frame_where_the_service_put_it(
     stereo_frames: list[tuple[bytes, bytes]], tmp_path: Path  # noqa: F811
 ) -> None:
@@ -47,11 +58,7 @@ def test_the_viewer_draws_every_answered_frame_where_the_service_put_it(
         for k in range(4):  # before the page opens: it must catch up
             post(c, sid, k, stereo_frames[k][0])
         with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
-            page = browser.new_page(viewport={"width": 1400, "height": 1000})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(f"{url}/sessions/{sid}/view")
+            browser, page, errors = _open_view(pw, f"{url}/sessions/{sid}/view")
             page.wait_for_function("window.dfvoViewer && window.dfvoViewer.frames.length === 4", timeout=20_000)
             for k in range(4, 8):  # while it watches
                 post(c, sid, k, stereo_frames[k][0])
@@ -153,11 +160,7 @@ def test_the_viewer_draws_the_local_maps_adjusted_trajectory_too(
         refined = c.get(f"/sessions/{sid}/trajectory", params={"kind": "refined"}).json()
         expected = [[r["pose"]["T_w_c"][0][3], r["pose"]["T_w_c"][2][3]] for r in refined]
         with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
-            page = browser.new_page(viewport={"width": 1400, "height": 1000})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(f"{url}/sessions/{sid}/view")
+            browser, page, errors = _open_view(pw, f"{url}/sessions/{sid}/view")
             page.wait_for_function("window.dfvoViewer && window.dfvoViewer.drawnRefinedVertices.length === 8",
                                    timeout=20_000)  # fmt: skip
             drawn = page.evaluate("window.dfvoViewer.refinedVertices()")

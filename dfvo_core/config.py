@@ -271,6 +271,9 @@ class MapConfig(_Frozen):
     bundle_adjustment: bool = Field(True, description="adjust the window at each keyframe (off: tracks only)")
     window: int = Field(6, ge=2, le=30, description="keyframes in the adjusted window (the oldest is fixed)")
     keyframe_parallax_px: float = Field(12.0, gt=0.0, description="median track motion since the last keyframe")
+    parallax_without_rotation: bool = Field(
+        False, description="the keyframe parallax less the rotation's share (a turn alone takes no keyframe)"
+    )
     keyframe_min_tracked_ratio: float = Field(0.6, ge=0.0, le=1.0, description="of the last keyframe's points")
     keyframe_max_gap: int = Field(10, ge=1, description="frames after which a keyframe is taken anyway")
     grid: tuple[int, int] = Field((8, 16), description="(rows, cols) of the cells new points are seeded in")

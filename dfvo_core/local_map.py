@@ -114,11 +114,11 @@ class LocalMap:
             T_new = self._refine_on_map(T_w_cur, state.X_w_p3[alive], uv[alive])
             refined = T_new is not None
             T_w_cur = T_new if T_new is not None else T_w_cur
-        if measured and self._is_keyframe(state, frame_index, alive):
+        if measured and self._is_keyframe(state, frame_index, alive, T_w_cur):
             return self._new_keyframe(state, frame_index, T_w_cur, depth_hw, image_hw, flow, refined=refined)
         return state, MapUpdate(T_w_cur, False, int(alive.sum()), refined_on_map=refined)
 
-    def _is_keyframe(self, state: MapState, frame_index: int, alive: NDArray[np.bool_]) -> bool:
+    def _is_keyframe(self, state: MapState, frame_index: int, alive: NDArray[np.bool_], T_w_cur: F64) -> bool:
         cfg = self.config
         if frame_index - int(state.frames_k[-1]) >= cfg.keyframe_max_gap:
             return True
@@ -127,7 +127,12 @@ class LocalMap:
         both = in_last & alive
         if in_last.sum() == 0 or both.sum() < cfg.keyframe_min_tracked_ratio * in_last.sum():
             return True
-        parallax = float(np.median(np.linalg.norm(state.uv_p2[both] - last[both], axis=1)))
+        then = last[both]
+        if cfg.parallax_without_rotation:  # where the last keyframe's pixels are after the rotation alone
+            R_cur_kf = T_w_cur[:3, :3].T @ state.T_w_anchor_44[:3, :3]
+            rays = np.column_stack([then, np.ones(len(then))]) @ (self.K @ R_cur_kf @ np.linalg.inv(self.K)).T
+            then = rays[:, :2] / rays[:, 2:]
+        parallax = float(np.median(np.linalg.norm(state.uv_p2[both] - then, axis=1)))
         return parallax >= cfg.keyframe_parallax_px
 
     def _new_keyframe(self, state: MapState, frame_index: int, T_w_cur: F64, depth_hw: F32,

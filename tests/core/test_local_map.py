@@ -142,3 +142,23 @@ def test_without_depth_there_is_no_map_and_a_broken_map_is_an_error(room: Synthe
     arrays = MapState(frames_k=np.array([0, 1]), T_w_kf_k44=np.eye(4)[None]).to_arrays()
     with pytest.raises(StateError, match="inconsistent"):
         MapState.from_arrays(arrays)
+
+
+def test_a_turn_on_the_spot_takes_keyframes_only_without_rotation_compensation() -> None:
+    """A camera turning 1°/frame in place: raw track motion passes 12 px every ~2 frames; less the
+    rotation's share, nothing moves, and only the tracked-points and gap rules take keyframes."""
+    scene = RoomScene(seed=2)
+    start = handheld_trajectory(1, "orbit", seed=2)[0]
+    poses = []
+    for k in range(12):
+        T = start.copy()
+        T[:3, :3] = start[:3, :3] @ Rotation.from_rotvec([0.0, np.deg2rad(1.0) * k, 0.0]).as_matrix()
+        poses.append(T)
+    rendered = [scene.render(CAMERA, T) for T in poses]
+    frames = [Frame(k, img, k / 30, depth_m=d) for k, (img, d) in enumerate(rendered)]
+    counts = {}
+    for compensate in (False, True):
+        vo = VisualOdometry(CAMERA, DisFlow(), SensorDepth(),
+                            MAP.merged({"map": {"parallax_without_rotation": compensate}}))  # fmt: skip
+        counts[compensate] = sum(r.keyframe for r in vo.run(frames))
+    assert counts[False] >= 5 and counts[True] <= 3, counts

@@ -100,10 +100,7 @@ def adjust_bundle(
 
     def unpack(x: F64) -> tuple[F64, F64, F64, F64]:
         xi = x[:n_pose].reshape(-1, 6)
-        dR = Rotation.from_rotvec(xi[:, :3]).as_matrix()
-        R, t = R0.copy(), t0.copy()
-        R[fixed:] = dR @ R0[fixed:]
-        t[fixed:] = np.einsum("kij,kj->ki", dR, t0[fixed:]) + xi[:, 3:]
+        R, t = poses(x)
         v = np.zeros((n_kf, 3))
         v[fixed:] = xi[:, 3:]
         X = X_w_p3.copy()
@@ -192,12 +189,13 @@ def adjust_bundle(
     x = np.concatenate([np.zeros(n_pose), X_w_p3[free_points].ravel()])
     cost_before = cost_after = _huber_cost(residuals(x), m, huber)
     evaluations = 0
+    rounds = max(1, min(rounds, max_evaluations // 2))  # a round needs 2 evaluations to take a step
     for _ in range(rounds):
         sqrt_w = _huber_sqrt_weights(residuals(x), m, huber)
         solution = least_squares(
             lambda x_, w=sqrt_w: w * residuals(x_), x,
             jac=lambda x_, w=sqrt_w: jacobian(x_, w),
-            method="trf", tr_solver="lsmr", x_scale="jac", max_nfev=max(1, max_evaluations // rounds),
+            method="trf", tr_solver="lsmr", x_scale="jac", max_nfev=max(2, max_evaluations // rounds),
             ftol=1e-4, xtol=1e-7, gtol=1e-8, tr_options={"atol": 1e-3, "btol": 1e-3},
         )  # fmt: skip
         evaluations += int(solution.nfev)

@@ -14,7 +14,7 @@ import json
 import tomllib
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -276,9 +276,15 @@ class MapConfig(_Frozen):
     )
     keyframe_min_tracked_ratio: float = Field(0.6, ge=0.0, le=1.0, description="of the last keyframe's points")
     keyframe_max_gap: int = Field(10, ge=1, description="frames after which a keyframe is taken anyway")
-    grid: tuple[int, int] = Field((8, 16), description="(rows, cols) of the cells new points are seeded in")
-    points_per_cell: int = Field(3, ge=1)
-    max_points: int = Field(250, ge=20, description="map points at most (bounds the checkpoint)")
+    grid: tuple[Annotated[int, Field(ge=1, le=64)], Annotated[int, Field(ge=1, le=64)]] = Field(
+        (8, 16), description="(rows, cols) of the cells new points are seeded in"
+    )
+    points_per_cell: int = Field(3, ge=1, le=32)
+    max_points: int = Field(250, ge=20, le=2000, description="tracked points at most (new ones fill up to it)")
+    max_map_points: int = Field(
+        1000, ge=20, le=10000, description="points in the window at most, untracked ones dropped oldest first "
+        "(with max_points and window, bounds the checkpoint)"
+    )
     fb_threshold_px: float = Field(1.0, gt=0.0, description="forward-backward inconsistency that ends a track")
     refine_tracks: bool = Field(True, description="refine each hop of a track by Lucas–Kanade on the images")
     seed_fb_threshold_px: float | None = Field(

@@ -81,7 +81,7 @@ class MapUpdate:
     T_w_cur: F64  # (4,4) the frame's pose after the map (what the tracker chains from)
     keyframe: bool
     tracked_points: int  # map points seen in this frame
-    revisions: tuple[tuple[int, F64], ...] = ()  # (frame index, T_w_kf) of keyframes the adjustment moved
+    revisions: tuple[tuple[int, F64], ...] = ()  # (frame index, T_w_kf): the window's free keyframes, adjusted
     refined_on_map: bool = False  # the pose was refined on the map's points
 
 
@@ -99,14 +99,16 @@ class LocalMap:
         (not extrapolated): only such frames become keyframes or move the map. ``image_ref_hw``: the
         previous frame's image (the tracks are refined on the images)."""
         cfg = self.config
-        if depth_hw is None:  # the map's points start from depth: none, no map
-            return state, MapUpdate(T_w_cur, False, 0)
         if state.empty:
+            if depth_hw is None:  # the map's points start from depth: none yet, no map yet
+                return state, MapUpdate(T_w_cur, False, 0)
             return self._new_keyframe(MapState(), frame_index, T_w_cur, depth_hw, image_hw, None, first=True)
         uv = state.uv_p2
         if flow is not None:
             images = (image_ref_hw, image_hw) if cfg.refine_tracks and image_ref_hw is not None else None
             uv = propagate_tracks(uv, flow, cfg.fb_threshold_px, images=images)
+        else:  # no flow into this frame: where the tracks are is unknown
+            uv = np.full_like(uv, np.nan)
         alive = np.isfinite(uv[:, 0])
         state = replace(state, uv_p2=uv)
         refined = False
@@ -114,7 +116,7 @@ class LocalMap:
             T_new = self._refine_on_map(T_w_cur, state.X_w_p3[alive], uv[alive])
             refined = T_new is not None
             T_w_cur = T_new if T_new is not None else T_w_cur
-        if measured and self._is_keyframe(state, frame_index, alive, T_w_cur):
+        if measured and depth_hw is not None and self._is_keyframe(state, frame_index, alive, T_w_cur):
             return self._new_keyframe(state, frame_index, T_w_cur, depth_hw, image_hw, flow, refined=refined)
         return state, MapUpdate(T_w_cur, False, int(alive.sum()), refined_on_map=refined)
 
@@ -132,6 +134,8 @@ class LocalMap:
             R_cur_kf = T_w_cur[:3, :3].T @ state.T_w_anchor_44[:3, :3]
             rays = np.column_stack([then, np.ones(len(then))]) @ (self.K @ R_cur_kf @ np.linalg.inv(self.K)).T
             then = rays[:, :2] / rays[:, 2:]
+        if not both.any():
+            return True
         parallax = float(np.median(np.linalg.norm(state.uv_p2[both] - then, axis=1)))
         return parallax >= cfg.keyframe_parallax_px
 
@@ -175,9 +179,9 @@ class LocalMap:
         revisions: tuple[tuple[int, F64], ...] = ()
         if cfg.bundle_adjustment and not first and len(frames) >= 2:
             new, revisions = self._adjust(new)
-        new = _prune(new)
-        T_w = new.T_w_kf_k44[-1]
-        new = replace(new, T_w_anchor_44=T_w)
+        new = _prune(new, cfg.max_map_points)
+        T_w = new.T_w_kf_k44[-1].copy()
+        new = replace(new, T_w_anchor_44=T_w.copy())
         return new, MapUpdate(T_w, True, int(alive.sum()), revisions, refined)
 
     def _adjust(self, state: MapState) -> tuple[MapState, tuple[tuple[int, F64], ...]]:
@@ -196,7 +200,7 @@ class LocalMap:
         depth[outlier] = np.nan
         uv[outlier[-1]] = np.nan  # a track that disagrees with the map in the newest keyframe ends
         new = MapState(state.frames_k, T_w_kf, state.T_prev_kf_k44, state.T_w_anchor_44, result.X_w_p3, obs, depth, uv)
-        revisions = tuple((int(f), T) for f, T in zip(state.frames_k[1:], T_w_kf[1:], strict=True))
+        revisions = tuple((int(f), T.copy()) for f, T in zip(state.frames_k[1:], T_w_kf[1:], strict=True))
         return new, revisions
 
     def _refine_on_map(self, T_w_cur: F64, X_w_n3: F64, uv_n2: F64) -> F64 | None:
@@ -234,9 +238,14 @@ def _depth_at(depth_hw: F32, uv_n2: F64) -> F32:
     return out
 
 
-def _prune(state: MapState) -> MapState:
-    """Drop points no keyframe of the window sees any more."""
-    keep = np.isfinite(state.obs_kp2[..., 0]).any(axis=0)
+def _prune(state: MapState, at_most: int) -> MapState:
+    """Drop points no keyframe of the window sees any more, then, beyond ``at_most``, the oldest of those
+    no longer tracked (the live tracks are bounded by the seeding)."""
+    keep: NDArray[np.bool_] = np.asarray(np.isfinite(state.obs_kp2[..., 0]).any(axis=0))
+    excess = int(keep.sum()) - at_most
+    if excess > 0:
+        dead = np.flatnonzero(keep & ~np.isfinite(state.uv_p2[:, 0]))
+        keep[dead[:excess]] = False
     if keep.all():
         return state
     return replace(state, X_w_p3=state.X_w_p3[keep], obs_kp2=state.obs_kp2[:, keep], depth_kp=state.depth_kp[:, keep],

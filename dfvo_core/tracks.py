@@ -37,6 +37,8 @@ def propagate_tracks(uv_ref_n2: F64, flow: FlowPair, fb_threshold_px: float, bor
     the flow predicts is refined by pyramidal Lucas–Kanade on the images themselves (dense flow is
     smoothed: under forward motion it lags the expansion by tenths of a pixel a frame, which a chain
     adds up); a refinement that fails or moves it more than ``refine_max_px`` ends the track."""
+    if len(uv_ref_n2) == 0:
+        return uv_ref_n2.copy()
     h, w = flow.forward_hw2.shape[:2]
     uv_cur = uv_ref_n2 + _sample(flow.forward_hw2, uv_ref_n2)
     refined_ok = np.ones(len(uv_cur), bool)

@@ -136,8 +136,9 @@ class FrameResult:
     metric_verdict: MetricVerdict | None = None
     scale_confidence: float | None = None
     ground_height_m: float | None = None
-    # the local map (dfvo_core.local_map): this frame became a keyframe; map points it sees; the
-    # keyframes its adjustment moved, as (frame index, T_w_kf (4,4)), oldest first
+    # the local map (dfvo_core.local_map): this frame became a keyframe; map points it sees; on a
+    # keyframe, the window's free keyframes (this one included) as its adjustment left them, as
+    # (frame index, T_w_kf (4,4)), oldest first
     keyframe: bool = False
     map_points: int = 0
     map_bytes: int = 0  # the local map's arrays in the state after this frame (its part of the checkpoint)

@@ -231,7 +231,7 @@ def run_sequence(
         try:
             for result in measured_results(vo, frames, measurer):
                 stamp = result.timestamp if result.timestamp is not None else float(result.frame_index)
-                traj.write(format_pose_line(result.T_w_cur, fmt, stamp) + "\n")
+                traj.write(format_pose_line(result.T_w_cur, fmt, stamp, result.frame_index) + "\n")
                 traj.flush()
                 dj.write(json.dumps(result_to_json(result)) + "\n")
                 results.append(result)
@@ -246,7 +246,7 @@ def run_sequence(
         with refined_path.open("w") as f:
             for r in refined_results(results):
                 stamp = r.timestamp if r.timestamp is not None else float(r.frame_index)
-                f.write(format_pose_line(r.T_w_cur, fmt, stamp) + "\n")
+                f.write(format_pose_line(r.T_w_cur, fmt, stamp, r.frame_index) + "\n")
     return RunSummary(results, out, diag, depth, refined_path)
 
 

@@ -146,8 +146,9 @@ class FramePublic(BaseModel):
     timings_ms: dict[str, float]
     keyframe: bool = Field(False, description="the local map (tracker option map.enabled) made this frame a keyframe")
     revisions: list[RevisionPublic] = Field(
-        default_factory=list, description="earlier keyframes whose poses this frame's windowed bundle adjustment moved "
-        "(oldest first); GET trajectory?kind=refined applies them all"
+        default_factory=list, description="on a keyframe: the window's keyframes (this one included, the fixed "
+        "oldest not) as its windowed bundle adjustment left them, oldest first; GET trajectory?kind=refined "
+        "applies them all"
     )
     replayed: bool = Field(False, description="true when this frame index was answered before (idempotent)")
 

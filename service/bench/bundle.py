@@ -1,11 +1,13 @@
 """``dfvo bench bundle``: the windowed bundle adjustment's solver, timed and scored on synthetic windows.
 
 Each window: ``keyframes`` cameras moving forward and turning, ``points`` points seen in 80 % of them
-with 0.5 px of pixel noise and 3 % of depth noise, 2 % of the observations wrong by 25 px, the
+with 0.5 px of pixel noise and 3 % of depth noise, 2 % of the observations wrong by 25 px in x and y, the
 poses after the first perturbed by 1 cm–5 cm and 0.5°. Timed: :func:`dfvo_core.bundle.adjust_bundle`
 (SciPy's sparse trust-region solver, what the map uses) and, where it is installed (``pip install
 gtsam``; BSD), GTSAM's Levenberg–Marquardt on the same factors (projection, range prior from the
-depth, Huber on both, the first pose fixed): the measurement that chose the solver.
+depth, Huber on both, the first pose fixed): the measurement that chose the solver. Budgets:
+``iterations`` evaluations for SciPy (in 3 reweighted rounds, as the map runs it), ``iterations``
+Levenberg–Marquardt iterations for GTSAM.
 """
 
 from __future__ import annotations

@@ -162,3 +162,36 @@ def test_a_turn_on_the_spot_takes_keyframes_only_without_rotation_compensation()
                             MAP.merged({"map": {"parallax_without_rotation": compensate}}))  # fmt: skip
         counts[compensate] = sum(r.keyframe for r in vo.run(frames))
     assert counts[False] >= 5 and counts[True] <= 3, counts
+
+
+def test_a_map_with_no_points_and_frames_without_depth_or_flow_do_not_break_it(room: SyntheticSequence) -> None:
+    """A first keyframe that seeds nothing (no valid depth) is tracked on; a frame without depth moves
+    the tracks but takes no keyframe; without flow the tracks end."""
+    from dfvo_core.local_map import LocalMap
+
+    local = LocalMap(CAMERA.K, MAP.map, 0.03, 5.0)
+    flat = np.zeros_like(room.depths[0], dtype=np.float32)
+    state, first = local.step(MapState(), 0, np.eye(4), None, flat, room.images[0], True)
+    assert first.keyframe and len(state.X_w_p3) == 0
+    state, _ = local.step(state, 1, np.eye(4), room.flow(1), flat, room.images[1], True, room.images[0])
+    state, _ = local.step(MapState(), 0, np.eye(4), None, room.depths[0].astype(np.float32), room.images[0], True)
+    moved, update = local.step(state, 1, np.eye(4), room.flow(1), None, room.images[1], True, room.images[0])
+    assert not update.keyframe and np.isfinite(moved.uv_p2[:, 0]).sum() > 0.5 * len(moved.uv_p2)
+    assert not np.array_equal(moved.uv_p2, state.uv_p2, equal_nan=True)  # they followed the flow
+    lost, _ = local.step(moved, 2, np.eye(4), None, None, room.images[2], True)
+    assert np.isnan(lost.uv_p2).all()
+
+
+def test_a_small_evaluation_budget_still_takes_steps() -> None:
+    rng = np.random.default_rng(1)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.column_stack([rng.uniform(-2, 2, 80), rng.uniform(-1, 1, 80), rng.uniform(4, 8, 80)])
+    T_c_w = np.tile(np.eye(4), (2, 1, 1))
+    T_c_w[1, 0, 3] = -0.3
+    Pc = np.einsum("kij,pj->kpi", T_c_w[:, :3, :3], X) + T_c_w[:, None, :3, 3]
+    obs = (Pc[..., :2] / Pc[..., 2:] * 500 + (320, 240)).astype(np.float32)
+    start = T_c_w.copy()
+    start[1, :3, 3] += (0.02, -0.01, 0.03)
+    for budget in (2, 3, 6):
+        r = adjust_bundle(K, start, X, obs, Pc[..., 2].astype(np.float32), max_evaluations=budget)
+        assert r.cost_after < 0.5 * r.cost_before, budget

@@ -242,3 +242,13 @@ def test_stream_reports_accuracy_and_keeps_frame_indices(
     assert [e.key for e in read_trajectory(out)] == [float(k) for k in range(12) if k != 4]
     assert main(["eval", "--gt", str(seq / "poses.txt"), "--pred", str(out), "--align", "6dof"]) == 0
     assert "11 poses paired by frame index" in capsys.readouterr().out
+
+
+def test_run_writes_indexed_kitti_lines(demo_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "traj.txt"
+    args = ["run", str(demo_root), "--out", str(out), "--depth", "stereo", "--map", "--quiet", "--format",
+            "kitti-indexed"]  # fmt: skip
+    assert main(args) == 0
+    for path in (out, tmp_path / "traj.refined.txt"):
+        lines = path.read_text().splitlines()
+        assert [int(line.split()[0]) for line in lines] == list(range(12)) and len(lines[0].split()) == 13

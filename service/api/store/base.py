@@ -74,10 +74,10 @@ class PoseRecord:
         return cls(r.frame_index, r.timestamp, pose, None, rel, (session_id, data))
 
     def to_compact(self) -> bytes:
-        """~0.28 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes), the local
-        map's keyframe flag and revisions (frame index and 3x4 pose each, ~0.1 KB a revision, keyframes
-        only), then the fallback reason's text; of the timings only the pipeline's total is kept (the
-        viewer's latency)."""
+        """~0.32 KB: a fixed binary layout (poses as float64, counts as int32, enums as bytes), the local
+        map's keyframe flag and revisions (frame index and 3x4 pose each, 104 B a revision, keyframes
+        only: ~0.5 KB with a 6-keyframe window), then the fallback reason's text; of the timings only the
+        pipeline's total is kept (the viewer's latency)."""
         if self.compact is not None:
             return self.compact[1]
         r = self.result

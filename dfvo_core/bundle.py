@@ -68,7 +68,11 @@ def adjust_bundle(
     """
     n_kf, n_pts = obs_kp2.shape[:2]
     seen = np.isfinite(obs_kp2[..., 0])
-    free_points = np.flatnonzero(seen[fixed:].any(axis=0)) if n_kf > fixed else np.zeros(0, np.intp)
+    depth_ok = np.isfinite(depth_kp) & (depth_kp > 0)
+    # a point seen once, with the depth there, fits any pose exactly: it leaves the poses' optimum as it
+    # is, so it is not an unknown here; it is placed from its keyframe's adjusted pose afterwards
+    single = (seen.sum(axis=0) == 1) & (seen & depth_ok).any(axis=0)
+    free_points = np.flatnonzero(seen[fixed:].any(axis=0) & ~single) if n_kf > fixed else np.zeros(0, np.intp)
     inlier = seen.copy()
     if len(free_points) == 0:
         return BundleResult(T_c_w_k44.copy(), X_w_p3.copy(), inlier, 0.0, 0.0, 0)
@@ -208,6 +212,11 @@ def adjust_bundle(
     T[:, :3, :3], T[:, :3, 3] = R, t
     r = residuals(x)[: 2 * m].reshape(m, 2)
     inlier[k_i, p_i] = np.linalg.norm(r, axis=1) < 3.0
+    k_s, p_s = np.nonzero(seen & single[None, :])  # the points seen once, where their keyframe now puts them
+    k_s, p_s = k_s[k_s >= fixed], p_s[k_s >= fixed]
+    rays = np.linalg.solve(K, np.column_stack([obs_kp2[k_s, p_s].astype(np.float64), np.ones(len(k_s))]).T).T
+    P_c = rays * depth_kp[k_s, p_s].astype(np.float64)[:, None]
+    X[p_s] = np.einsum("nji,nj->ni", R[k_s], P_c - t[k_s])  # R^T (P_c − t)
     return BundleResult(T, X, inlier, cost_before, cost_after, evaluations)
 
 

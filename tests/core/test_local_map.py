@@ -195,3 +195,22 @@ def test_a_small_evaluation_budget_still_takes_steps() -> None:
     for budget in (2, 3, 6):
         r = adjust_bundle(K, start, X, obs, Pc[..., 2].astype(np.float32), max_evaluations=budget)
         assert r.cost_after < 0.5 * r.cost_before, budget
+
+
+def test_a_point_seen_once_moves_with_its_keyframe() -> None:
+    rng = np.random.default_rng(2)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.column_stack([rng.uniform(-2, 2, 60), rng.uniform(-1, 1, 60), rng.uniform(4, 8, 60)])
+    T_c_w = np.tile(np.eye(4), (3, 1, 1))
+    T_c_w[1, 0, 3], T_c_w[2, 0, 3] = -0.2, -0.4
+    Pc = np.einsum("kij,pj->kpi", T_c_w[:, :3, :3], X) + T_c_w[:, None, :3, 3]
+    obs = (Pc[..., :2] / Pc[..., 2:] * 500 + (320, 240)).astype(np.float32)
+    depth = Pc[..., 2].astype(np.float32)
+    obs[:2, -1], depth[:2, -1] = np.nan, np.nan  # the last point: only keyframe 2 sees it
+    start = T_c_w.copy()
+    start[2, :3, 3] += (0.03, 0.0, -0.02)
+    r = adjust_bundle(K, start, X, obs, depth, max_evaluations=6)
+    ray = np.linalg.solve(K, [*obs[2, -1].astype(float), 1.0]) * depth[2, -1]
+    T_w_2 = se3_inverse(r.T_c_w_k44[2])
+    assert np.allclose(r.X_w_p3[-1], T_w_2[:3, :3] @ ray + T_w_2[:3, 3], atol=1e-9)
+    assert np.linalg.norm(se3_inverse(r.T_c_w_k44[2])[:3, 3] - se3_inverse(T_c_w[2])[:3, 3]) < 0.005

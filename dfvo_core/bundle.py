@@ -20,6 +20,8 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix, vstack
 from scipy.spatial.transform import Rotation
 
+from dfvo_core.triangulation import bearings_from_pixels
+
 __all__ = ["BundleResult", "adjust_bundle"]
 
 F64 = NDArray[np.float64]
@@ -214,8 +216,7 @@ def adjust_bundle(
     inlier[k_i, p_i] = np.linalg.norm(r, axis=1) < 3.0
     k_s, p_s = np.nonzero(seen & single[None, :])  # the points seen once, where their keyframe now puts them
     k_s, p_s = k_s[k_s >= fixed], p_s[k_s >= fixed]
-    rays = np.linalg.solve(K, np.column_stack([obs_kp2[k_s, p_s].astype(np.float64), np.ones(len(k_s))]).T).T
-    P_c = rays * depth_kp[k_s, p_s].astype(np.float64)[:, None]
+    P_c = bearings_from_pixels(obs_kp2[k_s, p_s].astype(np.float64), K) * depth_kp[k_s, p_s].astype(np.float64)[:, None]
     X[p_s] = np.einsum("nji,nj->ni", R[k_s], P_c - t[k_s])  # R^T (P_c − t)
     return BundleResult(T, X, inlier, cost_before, cost_after, evaluations)
 

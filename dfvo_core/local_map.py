@@ -23,6 +23,7 @@ from dfvo_core.correspondences import fb_inconsistency_px
 from dfvo_core.errors import StateError
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.tracks import propagate_tracks, seed_pixels
+from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import FlowPair
 
 __all__ = ["LocalMap", "MapState", "MapUpdate"]
@@ -162,8 +163,7 @@ class LocalMap:
                             cfg.max_points - int(alive.sum()), consistent_hw=consistent)  # fmt: skip
         if len(seeds):
             z = depth_hw[seeds[:, 1].astype(np.intp), seeds[:, 0].astype(np.intp)].astype(np.float64)
-            rays = np.linalg.solve(self.K, np.column_stack([seeds, np.ones(len(seeds))]).T).T
-            X_new = (T_w_cur[:3, :3] @ (rays * z[:, None]).T).T + T_w_cur[:3, 3]
+            X_new = (T_w_cur[:3, :3] @ (bearings_from_pixels(seeds, self.K) * z[:, None]).T).T + T_w_cur[:3, 3]
             k = len(frames)
             obs_new = np.full((k, len(seeds), 2), np.nan, np.float32)
             obs_new[-1] = seeds

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from dfvo_core.frames import to_gray
 from dfvo_core.types import FlowPair
 
 __all__ = ["propagate_tracks", "seed_pixels"]
@@ -23,10 +24,6 @@ def _sample(field_hw2: NDArray[np.float32], uv_n2: F64) -> F64:
     map_n1 = uv_n2.astype(np.float32).reshape(-1, 1, 2)
     out = cv2.remap(field_hw2, map_n1, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
     return out.reshape(-1, 2).astype(np.float64)
-
-
-def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    return image if image.ndim == 2 else np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
 
 
 def propagate_tracks(uv_ref_n2: F64, flow: FlowPair, fb_threshold_px: float, border_px: float = 2.0,
@@ -45,7 +42,7 @@ def propagate_tracks(uv_ref_n2: F64, flow: FlowPair, fb_threshold_px: float, bor
     if images is not None:
         live = np.flatnonzero(np.isfinite(uv_cur).all(axis=1))
         if len(live):
-            ref, cur = (_gray(im) for im in images)
+            ref, cur = (to_gray(im) for im in images)
             p0 = uv_ref_n2[live].astype(np.float32).reshape(-1, 1, 2)
             guess = uv_cur[live].astype(np.float32).reshape(-1, 1, 2)
             p1, status, _ = cv2.calcOpticalFlowPyrLK(
@@ -84,7 +81,7 @@ def seed_pixels(
     if at_most <= 0:
         return np.zeros((0, 2))
     h, w = depth_hw.shape
-    gray = _gray(image_hw)
+    gray = to_gray(image_hw)
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
     strength = gx * gx + gy * gy

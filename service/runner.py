@@ -230,8 +230,7 @@ def run_sequence(
         measurer = pool or AheadMeasurer(InThreadMeasurer(vo.depth_source, vo.flow_source))
         try:
             for result in measured_results(vo, frames, measurer):
-                stamp = result.timestamp if result.timestamp is not None else float(result.frame_index)
-                traj.write(format_pose_line(result.T_w_cur, fmt, stamp, result.frame_index) + "\n")
+                traj.write(_pose_line(result, fmt))
                 traj.flush()
                 dj.write(json.dumps(result_to_json(result)) + "\n")
                 results.append(result)
@@ -244,10 +243,14 @@ def run_sequence(
     if any(r.keyframe for r in results):  # the local map ran: its adjusted trajectory beside the online one
         refined_path = out.with_name(out.stem + ".refined" + out.suffix)
         with refined_path.open("w") as f:
-            for r in refined_results(results):
-                stamp = r.timestamp if r.timestamp is not None else float(r.frame_index)
-                f.write(format_pose_line(r.T_w_cur, fmt, stamp, r.frame_index) + "\n")
+            f.writelines(_pose_line(r, fmt) for r in refined_results(results))
     return RunSummary(results, out, diag, depth, refined_path)
+
+
+def _pose_line(r: FrameResult, fmt: TrajectoryFormat) -> str:
+    """A result's trajectory line (TUM: its timestamp, or its index when it has none)."""
+    stamp = r.timestamp if r.timestamp is not None else float(r.frame_index)
+    return format_pose_line(r.T_w_cur, fmt, stamp, r.frame_index) + "\n"
 
 
 def evaluate_against(

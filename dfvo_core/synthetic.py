@@ -17,16 +17,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.camera import Intrinsics
+from dfvo_core.photo_texture import PhotoTexture, footprint_m
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.types import FlowPair
 
 __all__ = [
     "HANDHELD_MOTIONS",
+    "PhotoTexture",
     "RoomScene",
     "StreetScene",
     "exact_flow_pair",
     "flow_from_depth",
     "handheld_trajectory",
+    "room_views",
     "street_trajectory",
 ]
 
@@ -90,8 +93,15 @@ def _rays_in_view(box: _Box, camera: Intrinsics, T_w_c: F64) -> NDArray[np.intp]
 class StreetScene:
     """World frame = camera frame of a camera at the origin: x right, y down, z forward (metres)."""
 
-    def __init__(self, seed: int = 0, ground_y: float = 1.6, half_width: float = 7.0, far_z: float = 150.0) -> None:
+    def __init__(self, seed: int = 0, ground_y: float = 1.6, half_width: float = 7.0, far_z: float = 150.0,
+                 texture: PhotoTexture | None = None, texture_weight: float = 0.6,
+                 sky: bool = False) -> None:  # fmt: skip
+        """``sky``: façades and the far wall end at a skyline (6–25 m up) and the sky above has no depth."""
         rng = np.random.default_rng(seed)
+        self.texture, self.texture_weight = texture, texture_weight
+        sky_rng = np.random.default_rng(seed + 1)
+        self.skyline = (ground_y - sky_rng.uniform(6.0, 25.0, 3)) if sky else None  # left, right, far: y (down)
+        self.sky_grey = float(sky_rng.uniform(150.0, 250.0))
         self.ground_y = ground_y
         self.half_width = half_width
         self.far_z = far_z
@@ -121,6 +131,8 @@ class StreetScene:
             for sid, (axis, value) in enumerate(planes):
                 t = (value - o[axis]) / d[:, axis]
                 hit = (t > 1e-6) & (t < t_best)
+                if self.skyline is not None and sid > 0:  # above the skyline: no façade there
+                    hit &= o[1] + t * d[:, 1] >= self.skyline[sid - 1]
                 t_best[hit], surface[hit] = t[hit], sid
             inv_d = [1.0 / d[:, a] for a in range(3)]
             for bid, box in enumerate(self.boxes):
@@ -135,14 +147,24 @@ class StreetScene:
                     t_far = np.fmin(t_far, np.fmax(ta, tb))
                 hit = (t_near <= t_far) & (t_near > 1e-6) & (t_near < t_best)
                 t_best[hit], surface[hit] = t_near[hit], 4 + bid
-        p = o + d * t_best[:, None]
+        p = o + d * np.where(np.isfinite(t_best), t_best, 0.0)[:, None]  # the sky: anything finite
         u = np.where(surface == 1, p[:, 2], np.where(surface == 2, p[:, 2], p[:, 0]))
         v = np.where(surface == 0, p[:, 2], p[:, 1])
         on_box = surface >= 4
         u = np.where(on_box, p[:, 0] + p[:, 2], u)
         v = np.where(on_box, p[:, 1] + 0.37 * surface, v)
         shade = 0.55 + 0.08 * (surface % 5)
-        grey = 255.0 * np.clip(shade * (0.25 + 1.1 * self._noise(u + 13.0 * surface, v)), 0.0, 1.0)
+        pattern = self._noise(u + 13.0 * surface, v)
+        if self.texture is not None:
+            normal = np.choose(np.clip(surface, 0, 4), [1, 0, 0, 2, 0]).astype(np.intp)
+            photo = self.texture.sample(u + 13.0 * surface, v, footprint_m(t_best, d, normal, camera.fx))
+            pattern = (1 - self.texture_weight) * pattern + self.texture_weight * photo
+        grey = 255.0 * np.clip(shade * (0.25 + 1.1 * pattern), 0.0, 1.0)
+        sky = ~np.isfinite(t_best)
+        if sky.any():  # brighter towards the zenith, a little haze
+            up = np.clip(-d[sky, 1] / np.linalg.norm(d[sky], axis=1), 0.0, 1.0)
+            haze = 8.0 * self._noise(3.0 * d[sky, 0], 3.0 * up)
+            grey[sky] = np.clip(self.sky_grey * (0.85 + 0.15 * up) + haze, 0, 255)
         depth = np.where(np.isfinite(t_best), t_best, 0.0).reshape(h, w).astype(np.float32)
         return grey.reshape(h, w).astype(np.uint8), depth
 
@@ -156,8 +178,9 @@ class RoomScene:
     lo = np.array([-2.5, -1.4, -1.5])
     hi = np.array([2.5, 1.3, 4.5])
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, texture: PhotoTexture | None = None, texture_weight: float = 0.6) -> None:
         rng = np.random.default_rng(seed)
+        self.texture, self.texture_weight = texture, texture_weight
         self.lattice = rng.random((256, 256))
         floor = self.hi[1]
         boxes = [
@@ -208,6 +231,9 @@ class RoomScene:
         v = np.where(axis == 1, p[:, 2], p[:, 1]) + 3.1 * surface
         shade = 0.5 + 0.07 * (surface % 7)
         texture = _value_noise(self.lattice, u, v, (0.5, 0.25, 0.12, 0.06, 0.03))
+        if self.texture is not None:
+            photo = self.texture.sample(u, v, footprint_m(t_best, d, axis, camera.fx))
+            texture = (1 - self.texture_weight) * texture + self.texture_weight * photo
         grey = 255.0 * np.clip(shade * (0.2 + 1.2 * texture), 0.0, 1.0)
         depth = np.where(np.isfinite(t_best), t_best, 0.0).reshape(camera.height, camera.width).astype(np.float32)
         return grey.reshape(camera.height, camera.width).astype(np.uint8), depth
@@ -294,6 +320,34 @@ def handheld_trajectory(n: int, motion: str = "orbit", seed: int = 0, fps: float
         T = np.eye(4)
         T[:3, :3] = R @ R_tremor
         T[:3, 3] = position + dx_tremor
+        poses.append(T)
+    return poses
+
+
+def room_views(n: int, seed: int = 0) -> list[F64]:
+    """``n`` independent camera-to-world poses inside :class:`RoomScene`, as a hand holds a camera: a
+    close look at the table (0.4–1.4 m from a point on it, 20–70° above its plane), a look at the table
+    from anywhere, or anywhere around the room (yaw all round, pitch 35° down to 20° up), each with ±10° of
+    roll. For depth training, where views need not form a sequence."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for _ in range(n):
+        kind = rng.random()
+        if kind < 0.4:
+            target = np.array([rng.uniform(-0.7, 0.7), 0.45, rng.uniform(1.45, 2.25)])
+            r, el, az = rng.uniform(0.4, 1.4), np.deg2rad(rng.uniform(20, 70)), np.deg2rad(rng.uniform(-80, 80))
+            offset = r * np.array([np.sin(az) * np.cos(el), -np.sin(el), -np.cos(az) * np.cos(el)])
+            position = np.clip(target + offset, RoomScene.lo + 0.55, RoomScene.hi - 0.55)
+            R = _look_at(position, target)
+        else:
+            position = np.array([rng.uniform(-1.8, 1.8), rng.uniform(-0.6, 0.4), rng.uniform(-1.0, 1.0)])
+            if kind < 0.7:
+                R = _look_at(position, np.array([0.0, 0.45, 1.85]) + rng.normal(0.0, 0.3, 3))
+            else:
+                R = _rot(0.0, rng.uniform(-np.pi, np.pi), 0.0) @ _rot(np.deg2rad(rng.uniform(-35.0, 20.0)), 0.0, 0.0)
+        T = np.eye(4)
+        T[:3, :3] = R @ _rot(0.0, 0.0, np.deg2rad(rng.uniform(-10.0, 10.0)))
+        T[:3, 3] = position
         poses.append(T)
     return poses
 

@@ -100,6 +100,11 @@ class DepthSpec(_Frozen):
         "depth is rescaled by the session camera's fx/width over this (a wider lens sees things smaller, so "
         "nearer than they look); unset: used as it is"
     )
+    canonical_fx_px: float | None = Field(
+        None, gt=0.0, description="camera-aware depth by the input: the image is resized so that its focal length "
+        "is this many pixels (the one camera the network learnt from), and its depth is metres as it is; "
+        "unset: the image goes in at the working size"
+    )
     camera_height_m: tuple[float, float] | None = Field(
         None, description="heights above the ground of the cameras it learnt from: the evidence for its metres "
         "(dfvo_core.metric_check); unset: its metres are never confirmed"
@@ -111,6 +116,9 @@ class DepthSpec(_Frozen):
             raise ValueError("min_depth_m must be below max_depth_m")
         if self.camera_height_m is not None and not 0 < self.camera_height_m[0] <= self.camera_height_m[1]:
             raise ValueError("camera_height_m is a range (low, high) of positive heights")
+        if self.canonical_fx_px is not None and self.focal_ratio is not None:
+            raise ValueError("canonical_fx_px (resize the input) and focal_ratio (rescale the output) "
+                             "exclude each other")
         return self
 
 
@@ -165,6 +173,8 @@ class ModelContract(_Frozen):
             raise ValueError(f"a {self.kind} model needs the 'flow' section")
         if self.kind is ModelKind.FLOW_FEATURES and (self.flow is None or not self.flow.decoder_file):
             raise ValueError("a flow_features model must name its decoder in flow.decoder_file")
+        if self.depth is not None and self.depth.canonical_fx_px is not None and self.input.width is not None:
+            raise ValueError("depth.canonical_fx_px resizes the input: the model must take any input size")
         return self
 
     def to_json(self) -> str:

@@ -16,8 +16,9 @@ __all__ = ["DEFAULT_SET", "ZOO_DIR", "ModelSet", "UnknownModelSetError", "model_
 
 ZOO_DIR = Path(__file__).resolve().parent / "zoo"
 DEFAULT_SET = "default"
-DEPTH_FILE = "dfvo-depth-s-v1.onnx"
-FLOW_FILE = "dfvo-flow-s-v1.onnx"
+KITTI_NC_DEPTH_FILE = "dfvo-depth-s-v1.onnx"  # KITTI-trained, CC BY-NC-SA 3.0: default, kitti-nc and dfvo-s sets
+OPEN_DEPTH_FILE = "dfvo-depth-open-v1.onnx"  # renders + TUM RGB-D, CC BY 4.0: the open set (hand-held, indoors)
+FLOW_FILE = "dfvo-flow-s-v1.onnx"  # shares kitti-nc's encoder, CC BY-NC-SA 3.0
 
 
 class UnknownModelSetError(KeyError):
@@ -34,11 +35,19 @@ class ModelSet:
 
 
 def _builtin() -> dict[str, ModelSet]:
-    depth = ZOO_DIR / DEPTH_FILE
+    kitti = ZOO_DIR / KITTI_NC_DEPTH_FILE
     flow = ZOO_DIR / FLOW_FILE
-    sets = {DEFAULT_SET: ModelSet(DEFAULT_SET, depth, None, "dfvo-depth-s depth network + DIS flow (measured best)")}
+    sets = {
+        DEFAULT_SET: ModelSet(DEFAULT_SET, kitti, None,
+                              "dfvo-depth-s depth network (KITTI-trained, CC BY-NC-SA 3.0) + DIS flow (measured best)"),
+        "kitti-nc": ModelSet("kitti-nc", kitti, None,
+                             "the default set by its licence's name: dfvo-depth-s (CC BY-NC-SA 3.0) + DIS flow"),
+    }  # fmt: skip
+    if (ZOO_DIR / OPEN_DEPTH_FILE).is_file():  # metres indoors, any licence; not for driving (its card)
+        sets["open"] = ModelSet("open", ZOO_DIR / OPEN_DEPTH_FILE, None,
+                                "dfvo-depth-open (renders + TUM RGB-D, CC BY 4.0; hand-held and indoors) + DIS flow")
     if flow.is_file():  # the project's flow network: an option, DIS gives better VO (models/zoo/README.md)
-        sets["dfvo-s"] = ModelSet("dfvo-s", depth, flow, "dfvo-depth-s + dfvo-flow-s networks")
+        sets["dfvo-s"] = ModelSet("dfvo-s", kitti, flow, "dfvo-depth-s + dfvo-flow-s networks (CC BY-NC-SA 3.0)")
     return sets
 
 

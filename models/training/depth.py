@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -37,7 +38,7 @@ from models.training.losses import (
 )
 from models.training.nets import DepthNet
 
-__all__ = ["DepthExample", "DepthRecipe", "StereoClip", "train_depth"]
+__all__ = ["DepthExample", "DepthRecipe", "StereoClip", "SupervisedSet", "train_depth"]
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
@@ -72,6 +73,28 @@ class DepthExample:
 
 
 @dataclass(frozen=True)
+class SupervisedSet:
+    """Examples with depth and how a step draws from them: ``per_batch`` crops of ``crop_hw`` (None: whole
+    images, all of one size), the loss ``weight``, shape only (``scale_invariant``), and ``zoom``: a random
+    resize by s in that range before cropping, which divides the depth target by s (a camera-aware network
+    judges distance by apparent size, so its targets are the metres of one canonical focal length)."""
+
+    name: str
+    examples: list[DepthExample]
+    per_batch: int
+    crop_hw: tuple[int, int] | None
+    weight: float
+    scale_invariant: bool = False
+    zoom: tuple[float, float] | None = None
+    degrade: bool = False  # renders: random blur and sensor noise, as real frames have
+    strong_jitter: bool = False  # wide brightness, contrast and gamma changes (_jitter)
+
+    def __post_init__(self) -> None:
+        if self.zoom is not None and self.crop_hw is None:
+            raise ValueError(f"{self.name}: zoom needs crop_hw (zoomed images differ in size, a batch cannot)")
+
+
+@dataclass(frozen=True)
 class DepthRecipe:
     steps: int = 2400
     seed: int = 0
@@ -89,6 +112,7 @@ class DepthRecipe:
     # indoor sensor depth teaches shape only: its metric values (a desk at the bottom of the image)
     # would otherwise leak into street scenes (measured: ~0.85 m predicted over whole kitti/07 frames)
     sensor_scale_invariant: bool = True
+    standardise: bool = False  # DepthNet(standardise=…)
     threads: int = 2
     log_every: int = 50
     checkpoint_every: int = 200
@@ -159,9 +183,13 @@ def _views(clip: StereoClip, x0: int, width: int, flip: bool) -> tuple[_View, _V
     return left_view, right_view
 
 
-def _jitter(rng: np.random.Generator) -> Callable[[U8], U8]:
-    """The same brightness, contrast and gamma change for all images of one clip."""
-    gain, gamma, offset = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(-10, 10)
+def _jitter(rng: np.random.Generator, strong: bool = False) -> Callable[[U8], U8]:
+    """The same brightness, contrast and gamma change for all images of one clip; ``strong``: wide enough
+    that brightness and contrast tell nothing about distance or the kind of scene."""
+    if strong:
+        gain, gamma, offset = rng.uniform(0.5, 1.5), rng.uniform(0.6, 1.7), rng.uniform(-25, 25)
+    else:
+        gain, gamma, offset = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(-10, 10)
     lut = np.clip(255.0 * (np.arange(256) / 255.0) ** gamma * gain + offset, 0, 255).astype(np.uint8)
     return lambda image: lut[image]
 
@@ -224,58 +252,72 @@ def _stereo_loss(net: DepthNet, clips: list[StereoClip], rng: np.random.Generato
     return {"total": total, "photo": photo, "smooth": smooth, "consistency": consistency, "stereo_bm": sup}
 
 
-def _supervised_loss(net: DepthNet, examples: list[DepthExample], n: int, crop_hw: tuple[int, int] | None,
-                     rng: np.random.Generator, smoothness: float, scale_invariant: bool = False) -> Tensor:  # fmt: skip
+def _degraded(image: U8, rng: np.random.Generator) -> U8:
+    sigma = rng.uniform(0.0, 1.2)
+    out = cv2.GaussianBlur(image, (0, 0), sigma) if sigma > 0.3 else image
+    noise = rng.normal(0.0, rng.uniform(0.0, 4.0), out.shape)
+    return np.asarray(np.clip(out + noise, 0, 255), np.uint8)
+
+
+def _zoomed(image: U8, depth: F32, s: float) -> tuple[U8, F32]:
+    size = (max(1, round(image.shape[1] * s)), max(1, round(image.shape[0] * s)))
+    img = cv2.resize(image, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    dep = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST) / np.float32(s)
+    return np.asarray(img, np.uint8), np.asarray(dep, np.float32)
+
+
+def _supervised_loss(net: DepthNet, batch: SupervisedSet, rng: np.random.Generator, smoothness: float) -> Tensor:
     images, depths = [], []
-    for i in rng.choice(len(examples), size=n, replace=False):
-        ex = examples[int(i)]
+    for i in rng.choice(len(batch.examples), size=batch.per_batch, replace=False):
+        ex = batch.examples[int(i)]
         image, depth = ex.image, ex.depth_m
-        if crop_hw is not None:
-            ch, cw = crop_hw
+        if batch.zoom is not None:
+            ch, cw = batch.crop_hw or image.shape[:2]
+            lo = max(batch.zoom[0], ch / image.shape[0], cw / image.shape[1])
+            image, depth = _zoomed(image, depth, float(rng.uniform(lo, max(lo, batch.zoom[1]))))
+        if batch.crop_hw is not None:
+            ch, cw = batch.crop_hw
             y0 = int(rng.integers(0, image.shape[0] - ch + 1))
             x0 = int(rng.integers(0, image.shape[1] - cw + 1))
             image, depth = image[y0 : y0 + ch, x0 : x0 + cw], depth[y0 : y0 + ch, x0 : x0 + cw]
         if rng.random() < 0.5:
             image, depth = image[:, ::-1], depth[:, ::-1]
-        images.append(_jitter(rng)(np.ascontiguousarray(image)))
+        image = _jitter(rng, batch.strong_jitter)(np.ascontiguousarray(image))
+        images.append(_degraded(image, rng) if batch.degrade else image)
         depths.append(np.ascontiguousarray(depth))
     x = _tensor(images)
     disp = net(x)
     target = torch.from_numpy(np.stack(depths))
     pred = disparity_to_depth(disp)[:, 0]
-    loss = scale_invariant_log_l1(pred, target) if scale_invariant else log_depth_l1(pred, target)
+    loss = scale_invariant_log_l1(pred, target) if batch.scale_invariant else log_depth_l1(pred, target)
     return loss + smoothness * edge_aware_smoothness(disp, x)
 
 
 def train_depth(
     clips: list[StereoClip],
-    rendered: list[DepthExample],
-    sensor: list[DepthExample],
+    supervised: list[SupervisedSet],
     recipe: DepthRecipe,
     out_dir: Path,
     log: Callable[[str], None] = print,
 ) -> DepthNet:
-    """Train from scratch; writes ``depth.pt`` (state dict) and ``depth_train.jsonl`` into ``out_dir``."""
+    """Train from scratch on stereo clips (``recipe.clips_per_batch`` a step; none is fine) and the
+    ``supervised`` sets; writes ``depth.pt`` (state dict) and ``depth_train.jsonl`` into ``out_dir``."""
     torch.manual_seed(recipe.seed)
     torch.set_num_threads(recipe.threads)
     rng = np.random.default_rng(recipe.seed)
-    net = DepthNet()
+    net = DepthNet(standardise=recipe.standardise)
+
     def losses(step: int) -> tuple[Tensor, dict[str, Tensor]]:
-        picks = rng.choice(len(clips), size=recipe.clips_per_batch, replace=False)
-        parts = _stereo_loss(net, [clips[int(i)] for i in picks], rng, recipe)
-        total = parts["total"]
-        if rendered and recipe.rendered_per_batch:
-            parts["rendered"] = _supervised_loss(
-                net, rendered, recipe.rendered_per_batch, (rendered[0].image.shape[0], recipe.crop_width), rng,
-                recipe.smoothness,
-            )  # fmt: skip
-            total = total + recipe.rendered_supervision * parts["rendered"]
-        if sensor and recipe.sensor_per_batch:
-            parts["sensor"] = _supervised_loss(
-                net, sensor, recipe.sensor_per_batch, recipe.sensor_crop, rng, recipe.smoothness,
-                scale_invariant=recipe.sensor_scale_invariant,
-            )  # fmt: skip
-            total = total + recipe.sensor_supervision * parts["sensor"]
+        parts: dict[str, Tensor] = {}
+        total = torch.zeros(())
+        if clips and recipe.clips_per_batch:
+            picks = rng.choice(len(clips), size=recipe.clips_per_batch, replace=False)
+            parts = _stereo_loss(net, [clips[int(i)] for i in picks], rng, recipe)
+            total = parts["total"]
+        for batch in supervised:
+            if batch.examples and batch.per_batch:
+                parts[batch.name] = _supervised_loss(net, batch, rng, recipe.smoothness)
+                total = total + batch.weight * parts[batch.name]
         return total, parts
 
     optimise(net, losses, recipe.steps, recipe.lr, out_dir, "depth", recipe.log_every, recipe.checkpoint_every, log)

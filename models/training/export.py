@@ -12,9 +12,16 @@ from models.export.onnx_export import export_module, sha256_of
 from models.training.losses import MAX_DEPTH_M, MIN_DEPTH_M
 from models.training.nets import DepthNet, FlowNet
 
-__all__ = ["export_trained_depth", "export_trained_flow"]
+__all__ = ["KITTI_NC_LICENCE", "OPEN_LICENCE", "export_trained_depth", "export_trained_flow"]
 
-LICENCE = "CC-BY-NC-SA-3.0 (weights trained on KITTI frames, CC BY-NC-SA 3.0, and TUM RGB-D frames, CC BY 4.0)"
+KITTI_NC_LICENCE = (
+    "CC-BY-NC-SA-3.0 (weights trained on KITTI frames, CC BY-NC-SA 3.0, and TUM RGB-D frames, CC BY 4.0)"
+)
+LICENCE = KITTI_NC_LICENCE  # the flow network's: it learnt from KITTI frames too
+OPEN_LICENCE = (
+    "CC-BY-4.0 (weights trained on the project's renders, Apache-2.0, and TUM RGB-D fr1/xyz frames, CC BY 4.0: "
+    "J. Sturm et al., A Benchmark for the Evaluation of RGB-D SLAM Systems, IROS 2012)"
+)
 
 
 class _Pair(nn.Module):
@@ -34,14 +41,23 @@ TRAINING_CAMERA_HEIGHT_M = (1.5, 1.8)
 TRAINING_FOCAL_RATIO = 707.0912 / 1226
 
 
-def export_trained_depth(state: Path, out: Path, name: str, provenance: dict[str, str]) -> Path:
-    net = DepthNet()
+def export_trained_depth(state: Path, out: Path, name: str, provenance: dict[str, str], *,
+                         licence: str = KITTI_NC_LICENCE, focal_ratio: float | None = TRAINING_FOCAL_RATIO,
+                         canonical_fx_px: float | None = None,
+                         camera_height_m: tuple[float, float] | None = TRAINING_CAMERA_HEIGHT_M,
+                         standardise: bool = False) -> Path:  # fmt: skip
+    """``licence``, the camera-awareness (``focal_ratio``: the output rescaled from the canonical camera's fx /
+    width; or ``canonical_fx_px``: the input resized to that focal length) and ``camera_height_m`` (the
+    training cameras' heights) go into the contract; the defaults are the KITTI-trained recipe's. ``standardise``: as
+    the network was trained (``DepthNet``)."""
+    net = DepthNet(standardise=standardise)
     net.load_state_dict(torch.load(state, map_location="cpu", weights_only=True))
     contract = ModelContract(
         kind=ModelKind.DEPTH, name=name, input=InputSpec(resize=ResizeMode.AREA),
         depth=DepthSpec(output=DepthOutput.SIGMOID_DISPARITY, min_depth_m=MIN_DEPTH_M, max_depth_m=MAX_DEPTH_M,
-                        camera_height_m=TRAINING_CAMERA_HEIGHT_M, focal_ratio=TRAINING_FOCAL_RATIO),
-        licence=LICENCE, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
+                        camera_height_m=camera_height_m, focal_ratio=focal_ratio,
+                        canonical_fx_px=canonical_fx_px),
+        licence=licence, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
     )  # fmt: skip
     dynamic = {"image": {2: "height", 3: "width"}, "disparity": {2: "height", 3: "width"}}
     return export_module(net.eval(), (torch.rand(1, 3, 192, 640),), out, ["image"], ["disparity"], dynamic, contract)

@@ -48,11 +48,16 @@ def _grey(image: Tensor) -> Tensor:
 
 class DepthNet(nn.Module):
     """U-Net from one RGB image in [0,1] to a sigmoid disparity at full resolution (monodepth2's
-    output convention: ``1/depth = 1/max + (1/min − 1/max)·σ``)."""
+    output convention: ``1/depth = 1/max + (1/min − 1/max)·σ``).
+
+    ``standardise``: the grey image is brought to zero mean and unit deviation first, so that an image's
+    overall brightness and contrast (which say more about the camera and the light than about distance, and
+    which told a network trained on indoor photographs and rendered streets the two apart) cannot be used."""
 
     def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 96, 128),
-                 decoder: tuple[int, ...] = (96, 64, 32, 16, 16)) -> None:  # fmt: skip
+                 decoder: tuple[int, ...] = (96, 64, 32, 16, 16), standardise: bool = False) -> None:  # fmt: skip
         super().__init__()
+        self.standardise = standardise
         self.encoder = _Encoder(channels)
         skips = [*channels[:-1][::-1], 0]
         ups, cin = [], channels[-1]
@@ -65,7 +70,12 @@ class DepthNet(nn.Module):
         nn.init.constant_(self.head.bias, -4.6)  # start near 10 m rather than 0.2 m
 
     def forward(self, image: Tensor) -> Tensor:
-        feats = self.encoder(_grey(image))
+        grey = _grey(image)
+        if self.standardise:
+            mean = grey.mean(dim=(2, 3), keepdim=True)
+            std = (grey - mean).square().mean(dim=(2, 3), keepdim=True).add(1e-4).sqrt()
+            grey = (grey - mean) / std
+        feats = self.encoder(grey)
         x = feats[-1]
         skips = [*feats[:-1][::-1], None]
         for block, skip in zip(self.ups, skips, strict=True):

@@ -134,16 +134,24 @@ def _abs_rel(pred: F32, gt: F32, median_scaled: bool, max_depth: float) -> float
     return float(np.mean(np.abs(p - g) / g))
 
 
-def _depth_checks(depth: OnnxDepth, data: Path) -> dict[str, Any]:
-    tum = open_sequence(data / "tum" / "fr1_xyz_f000-099")
+def _tum_abs_rel(depth: OnnxDepth, root: Path) -> tuple[list[tuple[int, float]], list[tuple[int, float]]]:
+    """(median-scaled, metric) abs-rel per depth frame of a TUM sequence, by position among them."""
+    tum = open_sequence(root)
     prep = FramePreparer(tum.camera, tum.camera.size)
-    tum_rel: list[tuple[int, float]] = []
-    specs = [s for s in tum.specs if s.depth is not None]
-    for i, spec in enumerate(specs):
+    scaled: list[tuple[int, float]] = []
+    metric: list[tuple[int, float]] = []
+    for i, spec in enumerate(s for s in tum.specs if s.depth is not None):
         frame = prep.prepare(tum.frame(spec, depth=True))
         pred = _predict(depth, frame)
         assert frame.depth_native_m is not None
-        tum_rel.append((i, _abs_rel(pred, frame.depth_native_m, True, 10.0)))
+        scaled.append((i, _abs_rel(pred, frame.depth_native_m, True, 10.0)))
+        metric.append((i, _abs_rel(pred, frame.depth_native_m, False, 10.0)))
+    return scaled, metric
+
+
+def _depth_checks(depth: OnnxDepth, data: Path) -> dict[str, Any]:
+    tum_rel, tum_metric = _tum_abs_rel(depth, data / "tum" / "fr1_xyz_f000-099")
+    rpy_rel, rpy_metric = _tum_abs_rel(depth, data / "tum" / "fr1_rpy_f000-149")
     kitti = open_sequence(data / "kitti" / "06_f0000-0050")
     assert kitti.baseline_m is not None
     kprep = FramePreparer(kitti.camera, WORK_SIZE)
@@ -166,11 +174,16 @@ def _depth_checks(depth: OnnxDepth, data: Path) -> dict[str, Any]:
     return {
         "tum_abs_rel_median_scaled": mean(tum_rel),
         "tum_abs_rel_median_scaled_held_out": mean(tum_rel, lambda i: i % 2 == 1),
+        "tum_abs_rel_metric": mean(tum_metric),
+        "tum_abs_rel_metric_held_out": mean(tum_metric, lambda i: i % 2 == 1),
+        "tum_rpy_abs_rel_median_scaled": mean(rpy_rel),
+        "tum_rpy_abs_rel_metric": mean(rpy_metric),
         "kitti06_abs_rel_median_scaled": mean(k_scaled),
         "kitti06_abs_rel_median_scaled_held_out": mean(k_scaled, lambda i: i >= KITTI_HELD_OUT_FROM),
         "kitti06_abs_rel_metric": mean(k_metric),
         "kitti06_abs_rel_metric_held_out": mean(k_metric, lambda i: i >= KITTI_HELD_OUT_FROM),
         "tum_frames": len(tum_rel),
+        "tum_rpy_frames": len(rpy_rel),
         "kitti06_frames": len(k_scaled),
     }
 
@@ -180,8 +193,9 @@ FOCAL_RATIOS = (0.45, 0.58, 0.75, 0.9)  # fx / width: wide lenses to long ones (
 
 def _camera_aware_check(depth: OnnxDepth) -> dict[str, dict[str, float]]:
     """Rendered streets (camera 1.65 m up) through lenses of several focal lengths: the median ratio of the
-    network's depth to the true depth, as the network gives it and after the contract's camera-aware
-    rescaling (``models.sources.camera_scale``); 1 is right."""
+    network's depth to the true depth, as the network gives it and camera-aware as the contract says
+    (its output rescaled, ``models.sources.camera_scale``, or its input resized to the canonical focal
+    length); 1 is right."""
     from dfvo_core import Frame, Intrinsics
     from dfvo_core.synthetic import StreetScene, street_trajectory
     from models.sources import camera_scale
@@ -189,6 +203,7 @@ def _camera_aware_check(depth: OnnxDepth) -> dict[str, dict[str, float]]:
     w, h = WORK_SIZE
     scene, out = StreetScene(seed=77, ground_y=1.65), {}
     focal = depth.contract.depth.focal_ratio if depth.contract.depth else None
+    canonical = depth.contract.depth.canonical_fx_px if depth.contract.depth else None
     for ratio in FOCAL_RATIOS:
         cam = Intrinsics(ratio * w, ratio * w, w / 2 - 0.5, h / 2 - 0.5, w, h)
         prep = FramePreparer(cam, WORK_SIZE)
@@ -200,7 +215,12 @@ def _camera_aware_check(depth: OnnxDepth) -> dict[str, dict[str, float]]:
             ok = (truth > 0) & (truth < 40)
             ok[: int(0.3 * h)] = False
             aware.append(float(np.median(pred[ok] / truth[ok])))
-            raw.append(aware[-1] / (camera_scale(frame, focal) if focal else 1.0))
+            if canonical is not None:  # raw: the image as it is, as if its lens were the canonical one
+                as_is = FramePreparer(Intrinsics(canonical, canonical, cam.cx, cam.cy, w, h), WORK_SIZE)
+                raw_pred = _predict(depth, as_is.prepare(Frame(0, grey)))
+                raw.append(float(np.median(raw_pred[ok] / truth[ok])))
+            else:
+                raw.append(aware[-1] / (camera_scale(frame, focal) if focal else 1.0))
         out[f"{ratio:.2f}"] = {"raw": float(np.median(raw)), "camera_aware": float(np.median(aware))}
     return out
 

@@ -186,11 +186,13 @@ def cmd_bench_models(args: argparse.Namespace) -> int:
               f"selected points with GT {r['kitti_selected_epe_px']:5.2f} px; "
               f"RubberWhale EPE {r['rubberwhale_epe_px']:.3f} px")  # fmt: skip
     for name, r in result.get("depth", {}).items():
-        print(f"  depth {name}: TUM abs-rel (median-scaled) {r['tum_abs_rel_median_scaled']:.3f} "
-              f"(held-out frames {r['tum_abs_rel_median_scaled_held_out']:.3f}); kitti/06 vs stereo BM "
-              f"{r['kitti06_abs_rel_median_scaled']:.3f} median-scaled "
-              f"(held-out {r['kitti06_abs_rel_median_scaled_held_out']:.3f}), metric "
-              f"{r['kitti06_abs_rel_metric']:.3f} (held-out {r['kitti06_abs_rel_metric_held_out']:.3f})")  # fmt: skip
+        print(f"  depth {name}: TUM fr1/xyz abs-rel metric {r['tum_abs_rel_metric']:.3f} (held-out frames "
+              f"{r['tum_abs_rel_metric_held_out']:.3f}), median-scaled {r['tum_abs_rel_median_scaled']:.3f} "
+              f"(held-out {r['tum_abs_rel_median_scaled_held_out']:.3f}); TUM fr1/rpy metric "
+              f"{r['tum_rpy_abs_rel_metric']:.3f}, median-scaled {r['tum_rpy_abs_rel_median_scaled']:.3f}; "
+              f"kitti/06 vs stereo BM metric {r['kitti06_abs_rel_metric']:.3f} (held-out "
+              f"{r['kitti06_abs_rel_metric_held_out']:.3f}), median-scaled {r['kitti06_abs_rel_median_scaled']:.3f} "
+              f"(held-out {r['kitti06_abs_rel_median_scaled_held_out']:.3f})")  # fmt: skip
     if result.get("camera_aware"):
         ratios = result["camera_aware"].items()
         print("  depth / true depth on rendered streets by focal length (fx/width): " + ", ".join(

@@ -11,6 +11,8 @@ from typing import Any
 from dfvo_core import DfvoError
 from service.cli.common import sizes_arg
 
+OPEN_STEPS = 3000  # the open depth recipe's length (models/zoo/dfvo-depth-open-v1.md)
+
 
 def _need_torch() -> None:
     try:
@@ -135,20 +137,35 @@ def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train the default depth or flow network from scratch and export it with its contract."""
-    from models.registry import DEPTH_FILE, FLOW_FILE
-    from models.training.export import export_trained_depth, export_trained_flow
-    from service.io.training_data import train_default_depth, train_default_flow
+    """Train a shipped depth or flow network from scratch and export it with its contract."""
+    from models.registry import FLOW_FILE, KITTI_NC_DEPTH_FILE, OPEN_DEPTH_FILE
+    from models.training.export import OPEN_LICENCE, export_trained_depth, export_trained_flow
+    from service.io.training_data import (
+        OPEN_CANONICAL_FX_PX,
+        train_default_depth,
+        train_default_flow,
+        train_open_depth,
+    )
 
     shared, out = Path(args.shared), Path(args.out)
-    args.steps = args.steps or (1000 if args.network == "depth" else 2400)
+    open_recipe = args.network == "depth" and args.recipe == "open"
+    args.steps = args.steps or (2400 if args.network == "flow" else OPEN_STEPS if open_recipe else 1000)
     if not (shared / "data").is_dir():
         raise SystemExit(f"dfvo train: {shared / 'data'} not found (the shared datasets are read in place)")
-    provenance = {"recipe": f"dfvo train {args.network} --steps {args.steps} --seed {args.seed}",
+    recipe = f" --recipe {args.recipe}" if args.network == "depth" else ""
+    provenance = {"recipe": f"dfvo train {args.network}{recipe} --steps {args.steps} --seed {args.seed}",
                   "seed": str(args.seed), "steps": str(args.steps)}  # fmt: skip
-    if args.network == "depth":
+    if open_recipe:
+        state = train_open_depth(shared, out, args.steps, args.seed, args.threads)
+        onnx_path = export_trained_depth(state, out / OPEN_DEPTH_FILE, "dfvo-depth-open", provenance,
+                                         licence=OPEN_LICENCE, focal_ratio=None,
+                                         canonical_fx_px=OPEN_CANONICAL_FX_PX, camera_height_m=None,
+                                         standardise=True)  # fmt: skip
+        # no camera heights: its metres are never confirmed. Measured on kitti/07, they are 1.5× short while
+        # the ground check against its renders' heights (1.0–2.2 m, ±25 %) would have called them metric
+    elif args.network == "depth":
         state = train_default_depth(shared, out, args.steps, args.seed, args.threads)
-        onnx_path = export_trained_depth(state, out / DEPTH_FILE, "dfvo-depth-s", provenance)
+        onnx_path = export_trained_depth(state, out / KITTI_NC_DEPTH_FILE, "dfvo-depth-s", provenance)
     else:
         state = train_default_flow(shared, out, args.steps, args.seed, args.threads)
         onnx_path = export_trained_flow(state, out / FLOW_FILE, "dfvo-flow-s", provenance)
@@ -213,9 +230,13 @@ def add_commands(sub: Any) -> None:
 
     tr = sub.add_parser("train", help="train the project's own depth or flow network (needs the torch extra)")
     tr.add_argument("network", choices=["depth", "flow"], help="which network's recipe to run")
+    tr.add_argument("--recipe", choices=["kitti-nc", "open"], default="kitti-nc",
+                    help="depth: kitti-nc = the default set's network (KITTI-trained, CC BY-NC-SA 3.0); open = the "
+                         "open set's (renders + TUM RGB-D, CC BY 4.0)")  # fmt: skip
     tr.add_argument("--shared", default="../shared", help="folder holding data/ (read in place)")
     tr.add_argument("--out", required=True, help="folder for the state dict, training journal and ONNX file")
-    tr.add_argument("--steps", type=int, help="default: the shipped recipe's (depth 1000, flow 2400)")
+    tr.add_argument("--steps", type=int,
+                    help=f"default: the shipped recipe's (depth open {OPEN_STEPS}, kitti-nc 1000; flow 2400)")
     tr.add_argument("--seed", type=int, default=0, help="random seed (the recipes are seed-stable)")
     tr.add_argument("--threads", type=int, default=2, help="PyTorch intra-op threads")
     tr.set_defaults(func=cmd_train)

@@ -20,7 +20,7 @@ from dfvo_core.frames import FramePreparer
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources.dis_flow import DisFlow
 from dfvo_core.sources.stereo_depth import StereoDepth
-from dfvo_core.synthetic import StreetScene, street_trajectory
+from dfvo_core.synthetic import PhotoTexture, RoomScene, StreetScene, room_views, street_trajectory
 from dfvo_core.types import FlowPair
 from models.recipe import DepthKind, FlowKind, SourceRecipe
 from service.io.datasets import open_sequence
@@ -29,8 +29,13 @@ from service.runner import build_odometry
 
 __all__ = [
     "KITTI_HELD_OUT_FROM",
+    "OPEN_CANONICAL_FX_PX",
     "kitti_stereo_clips",
+    "open_room_examples",
+    "open_street_examples",
     "rendered_examples",
+    "train_open_depth",
+    "tum_canonical_examples",
     "tum_examples",
 ]
 
@@ -136,14 +141,127 @@ def train_default_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, 
     learns the desk's depth at the bottom of the image and predicts ~0.85 m over whole unseen street
     frames (kitti/07); without TUM at all, indoor shape suffers (TUM abs-rel 0.38). Shape-only indoor
     supervision keeps both. Returns the state-dict path."""
-    from models.training.depth import DepthRecipe, train_depth
+    from models.training.depth import DepthRecipe, SupervisedSet, train_depth
 
     data = shared / "data"
     clips = kitti_stereo_clips(data / "kitti" / "06_f0000-0050")
     sensor = tum_examples(data / "tum" / "fr1_xyz_f000-099", parity=0) if indoor else []
     rendered = rendered_examples(seed=seed)
     recipe = DepthRecipe(steps=steps, seed=seed, threads=threads, sensor_per_batch=2 if indoor else 0)
-    train_depth(clips, rendered, sensor, recipe, out_dir)  # type: ignore[arg-type]
+    sets = [
+        SupervisedSet("rendered", rendered, recipe.rendered_per_batch, (WORK_SIZE[1], recipe.crop_width),  # type: ignore[arg-type]
+                      recipe.rendered_supervision),
+        SupervisedSet("sensor", sensor, recipe.sensor_per_batch, recipe.sensor_crop, recipe.sensor_supervision,  # type: ignore[arg-type]
+                      scale_invariant=recipe.sensor_scale_invariant),
+    ]  # fmt: skip
+    train_depth(clips, sets, recipe, out_dir)  # type: ignore[arg-type]
+    return out_dir / "depth.pt"
+
+
+# The open set's network sees every image at one focal length, 384 px (0.6 × a 640-px-wide working image):
+# training images are rendered or resized to it, and the runtime resizes a session's images to it
+# (DepthSpec.canonical_fx_px), so that apparent size means the same distance on any camera.
+OPEN_CANONICAL_FX_PX = 384.0
+OPEN_CAMERA_HEIGHT_M = (1.0, 2.2)  # the rendered streets' cameras, hand to car (dfvo_core.metric_check)
+_MAX_DEPTH_M = 80.0
+
+
+def _photo_texture(photos: list[U8], rng: np.random.Generator, px_per_m: tuple[float, float]) -> PhotoTexture | None:
+    """A random square crop of a random photo, tiled at a random density; None without photos."""
+    if not photos:
+        return None
+    photo = photos[int(rng.integers(len(photos)))]
+    side = min(photo.shape[:2])
+    y0, x0 = int(rng.integers(photo.shape[0] - side + 1)), int(rng.integers(photo.shape[1] - side + 1))
+    return PhotoTexture(photo[y0 : y0 + side, x0 : x0 + side], float(rng.uniform(*px_per_m)))
+
+
+def _clipped(depth: NDArray[np.float32]) -> NDArray[np.float32]:
+    depth[depth > _MAX_DEPTH_M] = 0.0
+    return depth
+
+
+def open_street_examples(n_scenes: int = 40, frames_per_scene: int = 6, seed: int = 0,
+                         photos: list[U8] | None = None) -> list[object]:  # fmt: skip
+    """Rendered streets at 640×192 through the canonical lens, cameras 1.0–2.2 m above the road, pitched and
+    rolled a little, their surfaces textured with ``photos`` mixed into the noise, most under a sky (depth 0)."""
+    from models.training.depth import DepthExample
+
+    rng = np.random.default_rng(seed)
+    out: list[object] = []
+    f = OPEN_CANONICAL_FX_PX
+    for s in range(n_scenes):
+        height = float(rng.uniform(*OPEN_CAMERA_HEIGHT_M))
+        texture = _photo_texture(photos or [], rng, (40.0, 200.0))
+        scene = StreetScene(seed=seed * 1000 + s, ground_y=height, half_width=float(rng.uniform(4.0, 12.0)),
+                            texture=texture, texture_weight=float(rng.uniform(0.3, 0.8)),
+                            sky=bool(rng.random() < 0.7))  # fmt: skip
+        for T in street_trajectory(frames_per_scene, step_m=float(rng.uniform(2.0, 6.0)), seed=seed * 1000 + s):
+            cam = Intrinsics(fx=f, fy=f, cx=float(rng.uniform(290, 350)), cy=float(rng.uniform(70, 120)),
+                             width=WORK_SIZE[0], height=WORK_SIZE[1])  # fmt: skip
+            tilt = np.eye(4)
+            tilt[:3, :3] = cv2.Rodrigues(np.array([rng.normal(0, 0.03), 0.0, rng.normal(0, 0.02)]))[0]
+            image, depth = scene.render(cam, T @ tilt)
+            out.append(DepthExample(image, _clipped(depth)))
+    return out
+
+
+def open_room_examples(n_scenes: int = 40, views_per_scene: int = 6, seed: int = 0,
+                       photos: list[U8] | None = None) -> list[object]:  # fmt: skip
+    """Rendered rooms at 320×256 through the canonical lens, hand-held views (close looks at the table among
+    them), textured as the streets."""
+    from models.training.depth import DepthExample
+
+    rng = np.random.default_rng(seed + 7)
+    out: list[object] = []
+    f = OPEN_CANONICAL_FX_PX
+    for s in range(n_scenes):
+        texture = _photo_texture(photos or [], rng, (150.0, 500.0))
+        scene = RoomScene(seed=seed * 1000 + s, texture=texture, texture_weight=float(rng.uniform(0.3, 0.8)))
+        for T in room_views(views_per_scene, seed=seed * 1000 + s):
+            cam = Intrinsics(fx=f, fy=f, cx=float(rng.uniform(120, 200)), cy=float(rng.uniform(100, 156)),
+                             width=320, height=256)  # fmt: skip
+            image, depth = scene.render(cam, T)
+            out.append(DepthExample(image, depth))
+    return out
+
+
+def tum_canonical_examples(root: Path, parity: int = 0) -> list[object]:
+    """:func:`tum_examples` resized to the canonical focal length (metres unchanged)."""
+    from models.training.depth import DepthExample
+
+    seq = open_sequence(root)
+    s = OPEN_CANONICAL_FX_PX / FramePreparer(seq.camera, seq.camera.size).camera_work.fx
+    out: list[object] = []
+    for e in tum_examples(root, parity):
+        h, w = e.depth_m.shape  # type: ignore[attr-defined]
+        size = (round(w * s), round(h * s))
+        image = cv2.resize(e.image, size, interpolation=cv2.INTER_AREA)  # type: ignore[attr-defined]
+        depth = cv2.resize(e.depth_m, size, interpolation=cv2.INTER_NEAREST)  # type: ignore[attr-defined]
+        out.append(DepthExample(np.asarray(image, np.uint8), np.asarray(depth, np.float32)))
+    return out
+
+
+def train_open_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
+    """The open default depth network's recipe, on data whose licences allow any use, all seen through the
+    canonical lens: rendered streets (cameras 1.0–2.2 m up, most under a sky) and rooms (the project's,
+    Apache-2.0) with exact metric depth, their surfaces partly textured with photographs, and the even TUM
+    fr1/xyz frames (CC BY 4.0) with their sensor depth as shape only. No KITTI frame."""
+    from models.training.depth import DepthRecipe, SupervisedSet, train_depth
+
+    recipe = DepthRecipe(steps=steps, seed=seed, threads=threads, clips_per_batch=0, standardise=True)
+    tum = tum_canonical_examples(shared / "data" / "tum" / "fr1_xyz_f000-099")
+    # the TUM training frames also texture the renders: photo texture must not tell a room from a street
+    photos = [e.image for e in tum]  # type: ignore[attr-defined]
+    sets = [
+        SupervisedSet("streets", open_street_examples(seed=seed, photos=photos), 3, (WORK_SIZE[1], 448), 1.0,  # type: ignore[arg-type]
+                      degrade=True),
+        SupervisedSet("rooms", open_room_examples(seed=seed, photos=photos), 3, None, 1.0, degrade=True),  # type: ignore[arg-type]
+        # shape only: TUM's metres would teach that a real photograph is a room (measured: kitti/06 read at
+        # 0.12 × its depth); the renders give the metres
+        SupervisedSet("tum", tum, 2, (256, 320), 1.0, scale_invariant=True),  # type: ignore[arg-type]
+    ]  # fmt: skip
+    train_depth([], sets, recipe, out_dir)
     return out_dir / "depth.pt"
 
 
@@ -211,12 +329,12 @@ def rendered_flow_pairs(n_scenes: int = 4, frames_per_scene: int = 16, seed: int
 def train_default_flow(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
     """The committed flow model's recipe: real consecutive pairs (self-supervised, with the DIS teacher)
     + rendered pairs with exact flow."""
-    from models.registry import DEPTH_FILE, ZOO_DIR
+    from models.registry import KITTI_NC_DEPTH_FILE, ZOO_DIR
     from models.training.flow import FlowRecipe, encoder_state_from_onnx, train_flow
 
     data = shared / "data"
     recipe = FlowRecipe(steps=steps, seed=seed, threads=threads)
-    encoder = encoder_state_from_onnx(ZOO_DIR / DEPTH_FILE)  # the shipped depth model's, frozen
+    encoder = encoder_state_from_onnx(ZOO_DIR / KITTI_NC_DEPTH_FILE)  # the shipped depth model's, frozen
     train_flow(real_flow_pairs(data), rendered_flow_pairs(seed=seed + 1), recipe, out_dir,  # type: ignore[arg-type]
                encoder)  # fmt: skip
     return out_dir / "flow.pt"

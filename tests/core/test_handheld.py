@@ -18,7 +18,7 @@ from dfvo_core.pnp import pose_from_pnp
 from dfvo_core.se3 import so3_angle_deg
 from dfvo_core.sources.dis_flow import DisFlow
 from dfvo_core.sources.file_depth import SensorDepth
-from dfvo_core.synthetic import HANDHELD_MOTIONS, RoomScene, exact_flow_pair, handheld_trajectory
+from dfvo_core.synthetic import HANDHELD_MOTIONS, RoomScene, exact_flow_pair, handheld_trajectory, room_views
 
 CAMERA = Intrinsics(262.5, 262.5, 159.5, 119.5, 320, 240)  # a Kinect-like camera at half resolution
 FRAMES = 40
@@ -60,6 +60,20 @@ def test_room_scene_and_handheld_trajectories() -> None:
             assert 5.0 < mm < 25.0
     with pytest.raises(ValueError):
         handheld_trajectory(3, "cartwheel")
+
+
+def test_room_views_are_inside_the_room_and_varied() -> None:
+    """The depth training's hand-held views: inside the walls, room-scale depth, many directions, seeded."""
+    poses = room_views(24, seed=5)
+    assert all(np.array_equal(a, b) for a, b in zip(poses, room_views(24, seed=5), strict=True))
+    assert all((T[:3, 3] > RoomScene.lo + 0.5).all() and (T[:3, 3] < RoomScene.hi - 0.5).all() for T in poses)
+    yaw = np.degrees(np.arctan2([T[0, 2] for T in poses], [T[2, 2] for T in poses]))
+    assert np.ptp(yaw) > 180  # all round, not only towards the table
+    scene = RoomScene(seed=5)
+    camera = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=64.0, width=160, height=128)
+    for T in poses[:6]:
+        grey, depth = scene.render(camera, T)
+        assert depth.min() > 0.05 and depth.max() < 8.0 and grey.std() > 10
 
 
 def test_rotation_dominant_motion_never_takes_a_translation_direction_from_e() -> None:

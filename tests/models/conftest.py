@@ -42,7 +42,7 @@ def _model(nodes: list[Any], inputs: list[Any], outputs: list[Any], inits: list[
     return model
 
 
-def depth_model(h: int = 32, w: int = 64) -> onnx.ModelProto:
+def depth_model(h: int | str = 32, w: int | str = 64) -> onnx.ModelProto:
     """disparity = sigmoid(mean over channels)."""
     x = helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, h, w])
     y = helper.make_tensor_value_info("disparity", TensorProto.FLOAT, [1, 1, h, w])

@@ -193,12 +193,12 @@ def test_model_sets_ignore_int8_variants(tmp_path: Path, tiny_models: dict[str, 
 
 
 def test_shipped_int8_depth_is_described_and_close(int8_everywhere: None) -> None:
-    from models.registry import DEPTH_FILE, ZOO_DIR
+    from models.registry import KITTI_NC_DEPTH_FILE, ZOO_DIR
 
-    exact_path = ZOO_DIR / DEPTH_FILE
+    exact_path = ZOO_DIR / KITTI_NC_DEPTH_FILE
     contract = read_contract(int8_variant(exact_path))
     assert contract.precision == "int8" and contract.licence == read_contract(exact_path).licence
-    assert json.loads(contract.to_json())["provenance"]["quantised_from"] == DEPTH_FILE
+    assert json.loads(contract.to_json())["provenance"]["quantised_from"] == KITTI_NC_DEPTH_FILE
     image = synthetic_calibration(640, 192, n=14, seed=5)[13]
     frame = FramePreparer(Intrinsics(370.0, 370.0, 319.5, 95.5, 640, 192), (640, 192)).prepare(Frame(0, image))
     d_exact = OnnxDepth(exact_path).depth(frame)

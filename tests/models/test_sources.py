@@ -46,6 +46,36 @@ def test_camera_aware_depth_rescales_by_the_focal_length(tiny_models: dict[str, 
         assert a is not None and b is not None and np.allclose(a, expected * b, rtol=1e-6)
 
 
+def test_canonical_focal_length_resizes_the_input(tiny_models: dict[str, Path], tmp_path: Path) -> None:
+    """A contract with ``canonical_fx_px``: the image goes in at that focal length (a lens half as long is
+    fed at twice the size), the depth comes back as metres, and where the feed size had to snap to
+    multiples of 32 the depth follows the lens the network really saw."""
+    from dfvo_core import Frame
+    from models.contract import ContractError, DepthSpec
+    from models.sources import _to_tensor, disparity_to_depth
+    from tests.models.conftest import contract_json, depth_model, save
+
+    depth = {"output": "sigmoid_disparity", "min_depth_m": 0.1, "max_depth_m": 100.0, "canonical_fx_px": 64.0}
+    dynamic = depth_model(h="height", w="width")
+    aware = OnnxDepth(save(dynamic, tmp_path / "canonical.onnx", contract_json(depth=depth, input={"resize": "area"})))
+    plain = OnnxDepth(save(dynamic, tmp_path / "plain.onnx", contract_json(input={"resize": "area"})))
+    image = np.random.default_rng(0).integers(0, 256, (32, 64), dtype=np.uint8)  # textured: sizes differ
+    # fx → (feed height, width), and the lens the network saw over the canonical one: 128 px fed at half
+    # width but (32 px at least) full height is √(64 · 128) px
+    for fx, shape, lens in ((64.0, (32, 64), 1.0), (32.0, (64, 128), 1.0), (128.0, (32, 32), np.sqrt(2.0))):
+        frame = FramePreparer(Intrinsics(fx, fx, 31.5, 15.5, 64, 32), (64, 32)).prepare(Frame(0, image))
+        got = aware.depth(frame)
+        assert got is not None and got.shape == shape
+        feed = _to_tensor(frame.image_work, plain.contract.input, shape[1], shape[0])
+        assert plain.contract.depth is not None
+        expected = disparity_to_depth(plain.runner.run({"image": feed})[0][0, 0], plain.contract.depth) * lens
+        np.testing.assert_allclose(got, expected, rtol=1e-5)
+    with pytest.raises(ValueError, match="exclude each other"):
+        DepthSpec.model_validate(depth | {"focal_ratio": 0.5})
+    with pytest.raises(ContractError, match="any input size"):
+        OnnxDepth(save(depth_model(), tmp_path / "fixed.onnx", contract_json(depth=depth)))
+
+
 def test_flow_pair_scales_to_working_pixels(tiny_models: dict[str, Path]) -> None:
     flow = OnnxFlow(tiny_models["flow_pair"])
     img = np.zeros((64, 96, 3), np.uint8)

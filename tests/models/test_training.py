@@ -12,14 +12,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from dfvo_core import Intrinsics  # noqa: E402
+from dfvo_core import Frame, Intrinsics  # noqa: E402
+from dfvo_core.frames import FramePreparer  # noqa: E402
 from dfvo_core.se3 import se3_inverse  # noqa: E402
 from dfvo_core.synthetic import StreetScene, flow_from_depth, street_trajectory  # noqa: E402
 from models.contract import ModelKind  # noqa: E402
-from models.registry import DEPTH_FILE, ZOO_DIR  # noqa: E402
+from models.registry import KITTI_NC_DEPTH_FILE, ZOO_DIR  # noqa: E402
 from models.runtime import open_model  # noqa: E402
 from models.sources import OnnxDepth  # noqa: E402
-from models.training.depth import DepthExample, DepthRecipe, StereoClip, train_depth  # noqa: E402
+from models.training.depth import DepthExample, DepthRecipe, StereoClip, SupervisedSet, train_depth  # noqa: E402
 from models.training.export import export_trained_depth, export_trained_flow  # noqa: E402
 from models.training.flow import FlowPairExample, FlowRecipe, encoder_state_from_onnx, train_flow  # noqa: E402
 from models.training.losses import photometric, ssim_distance  # noqa: E402
@@ -62,10 +63,10 @@ def test_photometric_is_zero_for_identical_images_and_positive_otherwise() -> No
 def test_depth_training_is_seeded_and_lowers_the_loss(tmp_path: Path) -> None:
     clips = _clips()
     rendered = [DepthExample(im, d) for im, d in _renders(3)[0]]
-    recipe = DepthRecipe(steps=12, clips_per_batch=2, crop_width=96, rendered_per_batch=2, sensor_per_batch=0,
-                         threads=1, log_every=1, checkpoint_every=12)  # fmt: skip
-    a = train_depth(clips, rendered, [], recipe, tmp_path / "a", log=lambda _: None)
-    b = train_depth(clips, rendered, [], recipe, tmp_path / "b", log=lambda _: None)
+    recipe = DepthRecipe(steps=12, clips_per_batch=2, crop_width=96, threads=1, log_every=1, checkpoint_every=12)
+    sets = [SupervisedSet("rendered", rendered, 2, (64, 96), 0.2)]
+    a = train_depth(clips, sets, recipe, tmp_path / "a", log=lambda _: None)
+    b = train_depth(clips, sets, recipe, tmp_path / "b", log=lambda _: None)
     for pa, pb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
         assert torch.equal(pa, pb)
     rows = [json.loads(line) for line in (tmp_path / "a" / "depth_train.jsonl").read_text().splitlines()]
@@ -75,6 +76,55 @@ def test_depth_training_is_seeded_and_lowers_the_loss(tmp_path: Path) -> None:
     depth = OnnxDepth(onnx_path)
     assert depth.contract.kind is ModelKind.DEPTH and depth.contract.provenance["seed"] == "0"
     assert depth.contract.input.width is None  # any multiple-of-32 size
+
+
+def test_supervised_only_training_with_zoom_and_degradation_is_seeded(tmp_path: Path) -> None:
+    """The open recipe's shape: no stereo clips, sets of different sizes, zoomed and degraded crops; the
+    export carries the licence, the canonical focal ratio and the camera heights it is given."""
+    renders = [DepthExample(im, d) for im, d in _renders(3)[0]]
+    zoomed = [DepthExample(cv2.resize(im, (160, 96)), cv2.resize(d, (160, 96), interpolation=cv2.INTER_NEAREST))
+              for im, d in _renders(3)[0]]  # fmt: skip
+    sets = [SupervisedSet("a", renders, 2, None, 1.0, degrade=True),
+            SupervisedSet("b", zoomed, 2, (64, 96), 1.0, zoom=(0.7, 1.3))]  # fmt: skip
+    recipe = DepthRecipe(steps=10, clips_per_batch=0, threads=1, log_every=1, checkpoint_every=10, standardise=True)
+    a = train_depth([], sets, recipe, tmp_path / "a", log=lambda _: None)
+    b = train_depth([], sets, recipe, tmp_path / "b", log=lambda _: None)
+    for pa, pb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        assert torch.equal(pa, pb)
+    rows = [json.loads(line) for line in (tmp_path / "a" / "depth_train.jsonl").read_text().splitlines()]
+    assert set(rows[0]) >= {"a", "b", "total"} and "photo" not in rows[0]
+    assert np.mean([r["total"] for r in rows[-3:]]) < np.mean([r["total"] for r in rows[:3]])
+    onnx_path = export_trained_depth(tmp_path / "a" / "depth.pt", tmp_path / "d.onnx", "t", {"seed": "0"},
+                                     licence="CC-BY-4.0 (test)", focal_ratio=None, canonical_fx_px=80.0,
+                                     camera_height_m=(1.0, 2.2), standardise=True)  # fmt: skip
+    depth = OnnxDepth(onnx_path)
+    spec = depth.contract
+    assert spec.licence.startswith("CC-BY-4.0") and spec.depth is not None
+    assert spec.depth.focal_ratio is None and spec.depth.canonical_fx_px == 80.0
+    assert spec.depth.camera_height_m == (1.0, 2.2)
+    # the exported graph is the trained one, standardisation included (ONNX Runtime against PyTorch)
+    from models.training.depth import _tensor
+
+    grey = renders[0].image
+    expected = a(_tensor([grey])).detach().numpy()[0, 0]
+    frame = FramePreparer(Intrinsics(40.0, 40.0, 63.5, 31.5, 128, 64), (128, 64)).prepare(Frame(0, grey))
+    got = depth.depth(frame)  # fx 40 → fed at twice the size, 256×128
+    assert got is not None and got.shape == (128, 256)
+    direct = depth.runner.run({depth.runner.input_names[0]: _tensor([grey]).numpy()})[0][0, 0]
+    np.testing.assert_allclose(direct, expected, atol=1e-4)
+
+
+def test_zoom_divides_the_depth_target_by_the_zoom() -> None:
+    from models.training.depth import _zoomed
+
+    with pytest.raises(ValueError, match="zoom needs crop_hw"):
+        SupervisedSet("z", [], 1, None, 1.0, zoom=(0.8, 1.2))
+
+    image = np.arange(64 * 96, dtype=np.uint8).reshape(64, 96)
+    depth = np.full((64, 96), 4.0, np.float32)
+    img2, dep2 = _zoomed(image, depth, 1.5)
+    assert img2.shape == dep2.shape == (96, 144)
+    np.testing.assert_allclose(dep2, 4.0 / 1.5, rtol=1e-6)  # magnified: nearer, as the network sees it
 
 
 def test_flow_training_runs_and_exports_a_flow_pair_model(tmp_path: Path) -> None:
@@ -111,7 +161,7 @@ def test_an_untrained_flow_network_already_follows_a_shift() -> None:
 
 
 def test_the_flow_encoder_loads_the_shipped_depth_encoder() -> None:
-    state = encoder_state_from_onnx(ZOO_DIR / DEPTH_FILE)
+    state = encoder_state_from_onnx(ZOO_DIR / KITTI_NC_DEPTH_FILE)
     net = FlowNet()
     net.encoder.load_state_dict(state, strict=True)  # names and shapes match the depth network's encoder
     assert torch.equal(net.encoder.state_dict()["blocks.0.0.0.weight"], state["blocks.0.0.0.weight"])

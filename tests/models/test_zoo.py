@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from dfvo_core.frames import FramePreparer
 from dfvo_core.sources import StereoDepth
 from models.contract import ModelKind
-from models.registry import DEFAULT_SET, ZOO_DIR, model_sets
+from models.registry import DEFAULT_SET, OPEN_DEPTH_FILE, ZOO_DIR, model_sets
 from models.runtime import open_model
 from models.sources import OnnxDepth, OnnxFlow
 from service.io.datasets import open_sequence
@@ -22,7 +23,9 @@ def test_shipped_models_meet_the_contract_have_cards_and_fit_the_budget() -> Non
     for f in files:
         runner = open_model(f)
         assert runner.contract.kind in (ModelKind.DEPTH, ModelKind.FLOW_PAIR)
-        assert "CC-BY-NC-SA-3.0" in runner.contract.licence
+        # the open network learnt from no KITTI frame (renders, TUM RGB-D: CC BY 4.0); the others did
+        licence = "CC-BY-4.0" if f.name == OPEN_DEPTH_FILE else "CC-BY-NC-SA-3.0"
+        assert runner.contract.licence.startswith(licence), (f.name, runner.contract.licence)
         assert {"recipe", "seed", "state_dict_sha256"} <= set(runner.contract.provenance)
         if runner.contract.precision == "int8":  # an INT8 variant: described in its FP32 model's card
             source = runner.contract.provenance["quantised_from"]
@@ -50,6 +53,32 @@ def test_default_depth_is_metric_on_a_held_out_kitti_frame() -> None:
     valid[:60] = False
     abs_rel = float(np.mean(np.abs(pred[valid] - ref[valid]) / ref[valid]))
     assert abs_rel < 0.3, abs_rel  # metric without any scaling
+
+
+@pytest.mark.shared_data
+def test_the_open_depth_network_is_nearer_the_metres_indoors_than_the_default() -> None:
+    """TUM fr1/rpy (never trained on), unscaled: the open set's depth (read at the canonical focal length)
+    is within a factor of 4 of the sensor's in median on every frame and nearer it than the KITTI-trained
+    default's on every frame (measured: 0.28–0.70× against the default's 6–17×; the model card)."""
+    seq = open_sequence(shared("tum/fr1_rpy_f000-149"))
+    prep = FramePreparer(seq.camera, seq.camera.size)
+    sets = model_sets()
+    open_path, default_path = sets["open"].depth, sets[DEFAULT_SET].depth
+    assert open_path is not None and default_path is not None
+    open_depth, default_depth = OnnxDepth(open_path), OnnxDepth(default_path)
+    assert open_depth.contract.depth is not None and open_depth.contract.depth.canonical_fx_px is not None
+    for spec in [s for s in seq.specs if s.depth is not None][::25]:
+        frame = prep.prepare(seq.frame(spec, depth=True))
+        ref = frame.depth_native_m
+        assert ref is not None
+        errors = []
+        for net in (open_depth, default_depth):
+            fed = net.depth(frame)
+            assert fed is not None
+            pred = np.asarray(cv2.resize(fed, ref.shape[::-1], interpolation=cv2.INTER_NEAREST))  # sensor's pixels
+            valid = (ref > 0) & (pred > 0)
+            errors.append(abs(float(np.log(np.median(pred[valid] / ref[valid])))))
+        assert errors[0] < np.log(4.0) and errors[0] < errors[1], errors
 
 
 @pytest.mark.shared_data

@@ -123,6 +123,8 @@ def test_model_sets_by_name_only(store: SessionStore) -> None:
     with client_for(store) as c:
         sets = {m["name"]: m for m in c.get("/models").json()}
         assert sets["default"]["depth"] == "dfvo-depth-s-v1.onnx" and sets["default"]["flow"] == "dis"
+        assert sets["kitti-nc"]["depth"] == "dfvo-depth-s-v1.onnx"
+        assert sets["open"]["depth"] == "dfvo-depth-open-v1.onnx"
         assert "/" not in json.dumps(list(sets.values()))  # names, never server paths
         r = c.post("/sessions", json={"camera": CAMERA, "model_set": "nope"})
         assert r.status_code == 422 and "unknown model set 'nope'" in r.json()["detail"]

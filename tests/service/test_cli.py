@@ -61,6 +61,7 @@ def test_models_list_names_the_sets(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["models", "list"]) == 0
     out = capsys.readouterr().out
     assert "default" in out and "dfvo-depth-s-v1.onnx" in out and "DIS" in out
+    assert "kitti-nc" in out and "open" in out and "dfvo-depth-open-v1.onnx" in out
 
 
 def test_run_tum_format_and_eval_round_trip(

@@ -87,7 +87,6 @@ class SupervisedSet:
     scale_invariant: bool = False
     zoom: tuple[float, float] | None = None
     degrade: bool = False  # renders: random blur and sensor noise, as real frames have
-    strong_jitter: bool = False  # wide brightness, contrast and gamma changes (_jitter)
 
     def __post_init__(self) -> None:
         if self.zoom is not None and self.crop_hw is None:
@@ -183,13 +182,9 @@ def _views(clip: StereoClip, x0: int, width: int, flip: bool) -> tuple[_View, _V
     return left_view, right_view
 
 
-def _jitter(rng: np.random.Generator, strong: bool = False) -> Callable[[U8], U8]:
-    """The same brightness, contrast and gamma change for all images of one clip; ``strong``: wide enough
-    that brightness and contrast tell nothing about distance or the kind of scene."""
-    if strong:
-        gain, gamma, offset = rng.uniform(0.5, 1.5), rng.uniform(0.6, 1.7), rng.uniform(-25, 25)
-    else:
-        gain, gamma, offset = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(-10, 10)
+def _jitter(rng: np.random.Generator) -> Callable[[U8], U8]:
+    """The same brightness, contrast and gamma change for all images of one clip."""
+    gain, gamma, offset = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(-10, 10)
     lut = np.clip(255.0 * (np.arange(256) / 255.0) ** gamma * gain + offset, 0, 255).astype(np.uint8)
     return lambda image: lut[image]
 
@@ -282,7 +277,7 @@ def _supervised_loss(net: DepthNet, batch: SupervisedSet, rng: np.random.Generat
             image, depth = image[y0 : y0 + ch, x0 : x0 + cw], depth[y0 : y0 + ch, x0 : x0 + cw]
         if rng.random() < 0.5:
             image, depth = image[:, ::-1], depth[:, ::-1]
-        image = _jitter(rng, batch.strong_jitter)(np.ascontiguousarray(image))
+        image = _jitter(rng)(np.ascontiguousarray(image))
         images.append(_degraded(image, rng) if batch.degrade else image)
         depths.append(np.ascontiguousarray(depth))
     x = _tensor(images)

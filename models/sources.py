@@ -94,19 +94,18 @@ class OnnxDepth:
 
     def depth(self, frame: PreparedFrame) -> F32 | None:
         spec = self.contract.input
-        h, w = frame.image_work.shape[:2]
+        h0, w0 = h, w = frame.image_work.shape[:2]
         assert self.contract.depth is not None
         canonical = self.contract.depth.canonical_fx_px
         if canonical is not None:  # camera-aware: the image at the canonical focal length
             s = canonical / frame.camera_work.fx
-            h, w = max(32, round(h * s)), max(32, round(w * s))
+            h, w = max(32, round(h0 * s)), max(32, round(w0 * s))
         width, height = (spec.width, spec.height) if spec.width and spec.height else network_size(h, w)[::-1]
         out = self.runner.run({self.runner.input_names[0]: _to_tensor(frame.image_work, spec, width, height)})[0]
         depth = disparity_to_depth(out[0, 0], self.contract.depth)
         if canonical is not None:
             # the feed size snaps to multiples of 32: the lens the network saw is the canonical one only
             # nearly, and its metres scale with that lens (geometric mean of the two axes' focal lengths)
-            h0, w0 = frame.image_work.shape[:2]
             cam = frame.camera_work
             seen = float(np.sqrt(cam.fx * width / w0 * cam.fy * height / h0))
             if abs(seen - canonical) > 1e-6 * canonical:

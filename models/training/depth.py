@@ -266,8 +266,8 @@ def _supervised_loss(net: DepthNet, batch: SupervisedSet, rng: np.random.Generat
     for i in rng.choice(len(batch.examples), size=batch.per_batch, replace=False):
         ex = batch.examples[int(i)]
         image, depth = ex.image, ex.depth_m
-        if batch.zoom is not None:
-            ch, cw = batch.crop_hw or image.shape[:2]
+        if batch.zoom is not None and batch.crop_hw is not None:  # (a zoom without a crop is refused)
+            ch, cw = batch.crop_hw
             lo = max(batch.zoom[0], ch / image.shape[0], cw / image.shape[1])
             image, depth = _zoomed(image, depth, float(rng.uniform(lo, max(lo, batch.zoom[1]))))
         if batch.crop_hw is not None:

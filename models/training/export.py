@@ -17,7 +17,6 @@ __all__ = ["KITTI_NC_LICENCE", "OPEN_LICENCE", "export_trained_depth", "export_t
 KITTI_NC_LICENCE = (
     "CC-BY-NC-SA-3.0 (weights trained on KITTI frames, CC BY-NC-SA 3.0, and TUM RGB-D frames, CC BY 4.0)"
 )
-LICENCE = KITTI_NC_LICENCE  # the flow network's: it learnt from KITTI frames too
 OPEN_LICENCE = (
     "CC-BY-4.0 (weights trained on the project's renders, Apache-2.0, and TUM RGB-D fr1/xyz frames, CC BY 4.0: "
     "J. Sturm et al., A Benchmark for the Evaluation of RGB-D SLAM Systems, IROS 2012)"
@@ -69,7 +68,7 @@ def export_trained_flow(state: Path, out: Path, name: str, provenance: dict[str,
     contract = ModelContract(
         kind=ModelKind.FLOW_PAIR, name=name, input=InputSpec(resize=ResizeMode.AREA),
         flow=FlowSpec(output_stride=4, output_scale=1.0),
-        licence=LICENCE, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
+        licence=KITTI_NC_LICENCE, provenance=provenance | {"state_dict_sha256": sha256_of(state)},
     )  # fmt: skip
     axes = {0: "batch", 2: "height", 3: "width"}
     dynamic = {"first": axes, "second": axes, "flow": axes}

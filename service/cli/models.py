@@ -139,13 +139,8 @@ def cmd_reference_checkpoints(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a shipped depth or flow network from scratch and export it with its contract."""
     from models.registry import FLOW_FILE, KITTI_NC_DEPTH_FILE, OPEN_DEPTH_FILE
-    from models.training.export import OPEN_LICENCE, export_trained_depth, export_trained_flow
-    from service.io.training_data import (
-        OPEN_CANONICAL_FX_PX,
-        train_default_depth,
-        train_default_flow,
-        train_open_depth,
-    )
+    from models.training.export import export_trained_depth, export_trained_flow
+    from service.io.training_data import export_open_depth, train_default_depth, train_default_flow, train_open_depth
 
     shared, out = Path(args.shared), Path(args.out)
     open_recipe = args.network == "depth" and args.recipe == "open"
@@ -157,12 +152,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                   "seed": str(args.seed), "steps": str(args.steps)}  # fmt: skip
     if open_recipe:
         state = train_open_depth(shared, out, args.steps, args.seed, args.threads)
-        onnx_path = export_trained_depth(state, out / OPEN_DEPTH_FILE, "dfvo-depth-open", provenance,
-                                         licence=OPEN_LICENCE, focal_ratio=None,
-                                         canonical_fx_px=OPEN_CANONICAL_FX_PX, camera_height_m=None,
-                                         standardise=True)  # fmt: skip
-        # no camera heights: its metres are never confirmed. Measured on kitti/07, they are 1.5× short while
-        # the ground check against its renders' heights (1.0–2.2 m, ±25 %) would have called them metric
+        onnx_path = export_open_depth(state, out / OPEN_DEPTH_FILE, provenance)
     elif args.network == "depth":
         state = train_default_depth(shared, out, args.steps, args.seed, args.threads)
         onnx_path = export_trained_depth(state, out / KITTI_NC_DEPTH_FILE, "dfvo-depth-s", provenance)

@@ -30,6 +30,7 @@ from service.runner import build_odometry
 __all__ = [
     "KITTI_HELD_OUT_FROM",
     "OPEN_CANONICAL_FX_PX",
+    "export_open_depth",
     "kitti_stereo_clips",
     "open_room_examples",
     "open_street_examples",
@@ -162,7 +163,8 @@ def train_default_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, 
 # training images are rendered or resized to it, and the runtime resizes a session's images to it
 # (DepthSpec.canonical_fx_px), so that apparent size means the same distance on any camera.
 OPEN_CANONICAL_FX_PX = 384.0
-OPEN_CAMERA_HEIGHT_M = (1.0, 2.2)  # the rendered streets' cameras, hand to car (dfvo_core.metric_check)
+OPEN_CAMERA_HEIGHT_M = (1.0, 2.2)  # the rendered streets' cameras, hand to car
+_OPEN_STANDARDISE = True  # DepthNet(standardise=…): as trained, as exported
 _MAX_DEPTH_M = 80.0
 
 
@@ -243,13 +245,13 @@ def tum_canonical_examples(root: Path, parity: int = 0) -> list[object]:
 
 
 def train_open_depth(shared: Path, out_dir: Path, steps: int, seed: int = 0, threads: int = 2) -> Path:
-    """The open default depth network's recipe, on data whose licences allow any use, all seen through the
+    """The open set's depth network's recipe, on data whose licences allow any use, all seen through the
     canonical lens: rendered streets (cameras 1.0–2.2 m up, most under a sky) and rooms (the project's,
     Apache-2.0) with exact metric depth, their surfaces partly textured with photographs, and the even TUM
     fr1/xyz frames (CC BY 4.0) with their sensor depth as shape only. No KITTI frame."""
     from models.training.depth import DepthRecipe, SupervisedSet, train_depth
 
-    recipe = DepthRecipe(steps=steps, seed=seed, threads=threads, clips_per_batch=0, standardise=True)
+    recipe = DepthRecipe(steps=steps, seed=seed, threads=threads, clips_per_batch=0, standardise=_OPEN_STANDARDISE)
     tum = tum_canonical_examples(shared / "data" / "tum" / "fr1_xyz_f000-099")
     # the TUM training frames also texture the renders: photo texture must not tell a room from a street
     photos = [e.image for e in tum]  # type: ignore[attr-defined]
@@ -338,3 +340,14 @@ def train_default_flow(shared: Path, out_dir: Path, steps: int, seed: int = 0, t
     train_flow(real_flow_pairs(data), rendered_flow_pairs(seed=seed + 1), recipe, out_dir,  # type: ignore[arg-type]
                encoder)  # fmt: skip
     return out_dir / "flow.pt"
+
+
+def export_open_depth(state: Path, out: Path, provenance: dict[str, str]) -> Path:
+    """The open network's ONNX file: its licence, its canonical focal length, the standardisation it was
+    trained with, and no camera heights, so that its metres are never confirmed (measured on kitti/07: they
+    are 1.5× short, while the ground check against its renders' heights, 1.0–2.2 m ±25 %, called them metric)."""
+    from models.training.export import OPEN_LICENCE, export_trained_depth
+
+    return export_trained_depth(state, out, "dfvo-depth-open", provenance, licence=OPEN_LICENCE, focal_ratio=None,
+                                canonical_fx_px=OPEN_CANONICAL_FX_PX, camera_height_m=None,
+                                standardise=_OPEN_STANDARDISE)  # fmt: skip

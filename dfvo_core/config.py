@@ -14,7 +14,7 @@ import json
 import tomllib
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -267,7 +267,12 @@ class MapConfig(_Frozen):
     """The local map and its windowed bundle adjustment (``dfvo_core.local_map``); it needs depth (a
     sensor's or a network's) to start its points from."""
 
-    enabled: bool = Field(False, description="keep a local map and adjust its window at each keyframe")
+    enabled: bool | Literal["auto"] = Field(
+        "auto", description="keep a local map and adjust its window at each keyframe; auto: on for a depth "
+        "camera's images (RGB-D), off for stereo, a depth network and no depth, by measurement (README: The local "
+        "map); `dfvo run` and the service decide auto from the session's depth, a tracker built directly takes "
+        "auto as off"
+    )
     bundle_adjustment: bool = Field(True, description="adjust the window at each keyframe (off: tracks only)")
     window: int = Field(6, ge=2, le=30, description="keyframes in the adjusted window (the oldest is fixed)")
     keyframe_parallax_px: float = Field(12.0, gt=0.0, description="median track motion since the last keyframe")
@@ -307,6 +312,11 @@ class MapConfig(_Frozen):
     track_on_map: bool = Field(True, description="refine each frame's pose on the map points it sees")
     map_gate_px: float = Field(4.0, gt=0.0, description="reprojection within which a map point counts at first")
     min_points: int = Field(30, ge=6, description="map points a frame must see to be refined on them")
+
+    @property
+    def on(self) -> bool:
+        """The map runs (``enabled`` true; auto left undecided is off)."""
+        return self.enabled is True
 
 
 class DfvoConfig(_Frozen):

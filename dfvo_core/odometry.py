@@ -103,7 +103,7 @@ class VisualOdometry:
         m = self.config.map
         network = self.config.metric.origin is DepthOrigin.NETWORK
         sigma, flat = (m.depth_sigma_network, None) if network else (m.depth_sigma_sensor, m.sensor_flat_depth_m)
-        self.local_map = LocalMap(self.tracker.K, m, sigma, flat) if m.enabled else None
+        self.local_map = LocalMap(self.tracker.K, m, sigma, flat) if m.on else None
 
     @property
     def camera_work(self) -> Intrinsics:

@@ -23,7 +23,16 @@ if TYPE_CHECKING:
     from dfvo_core.sources.base import DepthSource, FlowSource
     from models.sources import OnnxDepth, OnnxFlow
 
-__all__ = ["DIS_PRESETS", "DepthKind", "FlowKind", "NetworkCache", "SourceRecipe", "build_sources", "config_for"]
+__all__ = [
+    "DIS_PRESETS",
+    "DepthKind",
+    "FlowKind",
+    "NetworkCache",
+    "SourceRecipe",
+    "build_sources",
+    "config_for",
+    "map_for",
+]
 
 
 class DepthKind(StrEnum):
@@ -177,11 +186,21 @@ def config_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
     """The configuration for the recipe's depth: sensor depth (stereo, a depth camera) is used over the
     whole image (the reference's default crop of the top 30 % is meant for CNN depth, whose top rows are
     mostly sky) and is metric; a network's metres are judged against the camera heights its contract
-    names (``dfvo_core.metric_check``)."""
+    names (``dfvo_core.metric_check``); the local map's ``auto`` is decided (:func:`map_for`)."""
     depth = recipe.depth
     if depth in (DepthKind.IMAGE, DepthKind.STEREO) and config.depth.crop == DfvoConfig().depth.crop:
         config = config.merged({"depth": {"crop": [[0.0, 1.0], [0.0, 1.0]]}})
     if recipe.depth_model is not None:
         heights = config.metric.camera_height_m or _camera_heights(recipe.depth_model)
         config = config.merged({"metric": {"origin": "network", "camera_height_m": heights}})
-    return config
+    return map_for(recipe, config)
+
+
+def map_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
+    """``[map] enabled = "auto"`` decided by the depth: on for a depth camera's images, where the
+    windowed adjustment measured best (TUM fr1/rpy 0.096 → 0.031 m, fr1/xyz 0.0139 → 0.0134 m), off for
+    stereo and a depth network, where it measured worse (KITTI 06 stereo 0.035 → 0.240 m), and without
+    depth, where it has nothing to start its points from (README: The local map)."""
+    if config.map.enabled != "auto":
+        return config
+    return config.merged({"map": {"enabled": recipe.depth is DepthKind.IMAGE}})

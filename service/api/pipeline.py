@@ -16,7 +16,7 @@ from dfvo_core.sources import DisFlow
 from models.contract import ContractError
 from models.measure import InThreadMeasurer, Lookahead, Measurer
 from models.pool import InferenceError, InferencePool, PoolBusyError
-from models.recipe import NetworkCache, SourceRecipe, build_sources, config_for
+from models.recipe import NetworkCache, SourceRecipe, build_sources, config_for, map_for
 from service.api.errors import InferenceUnavailable, InvalidParameters, SessionBusy
 from service.api.metrics import ServiceMetrics
 from service.api.schemas import SessionCreate
@@ -57,7 +57,8 @@ class FramePipeline:
         try:
             camera = Intrinsics.from_values([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion], cam.width, cam.height)
             config = DfvoConfig().merged({"image": {"width": request.working_width, "height": request.working_height}})
-            config = config_for(options.recipe, config).merged(request.tracker)
+            # a client's tracker options win; a map left at (or set to) auto is decided by the depth
+            config = map_for(options.recipe, config_for(options.recipe, config).merged(request.tracker))
             workers = self.settings.pool_workers(bool(options.recipe.networks))
             if workers:  # the workers measure: check the networks once, keep only the geometry here
                 for path, kind in options.recipe.networks:

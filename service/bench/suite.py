@@ -94,7 +94,7 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
     figures are medians over the runs, and the per-seed ATEs are kept (methods and timing: first seed).
     ``config``: the configuration the mode and seed are set on (default: the defaults)."""
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
-    windowed = (config or DfvoConfig()).map.enabled
+    windowed = (config or DfvoConfig()).map.on
     label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}{'-map' * windowed}"
     assert seq.ground_truth is not None
     runs: list[tuple[list[FrameResult], OdometryMetrics, OdometryMetrics]] = []

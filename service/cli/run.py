@@ -68,8 +68,8 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
 
     recipe = recipe_from_args(seq, args)
     config = load_config(args.config)
-    if args.map:
-        config = config.merged({"map": {"enabled": True}})
+    if args.map is not None:  # --map / --no-map over the configuration (auto: on for depth images)
+        config = config.merged({"map": {"enabled": args.map}})
     vo = build_odometry(seq, recipe, config)
     depth, flow_name = recipe.depth, recipe.flow_source_name
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
@@ -212,8 +212,9 @@ def add_commands(sub: Any) -> None:
         "fast (= auto): BF16 via OpenVINO where the CPU has it, else the models' INT8 variants, else exact; "
         "bf16, int8: that path or an error (default: $DFVO_PRECISION or exact)",
     )
-    r.add_argument("--map", action="store_true",
-                   help="keep a local map with windowed bundle adjustment (needs depth; the [map] configuration)")
+    r.add_argument("--map", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep a local map with windowed bundle adjustment, or not (needs depth; default: the [map] "
+                   "configuration, whose auto keeps one for depth images)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 

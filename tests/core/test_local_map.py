@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from dfvo_core import DfvoConfig, FlowPair, Frame, OdometryState, StateError, VisualOdometry
 from dfvo_core.bundle import adjust_bundle
+from dfvo_core.errors import ConfigError
 from dfvo_core.local_map import MapState, refined_trajectory
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources import DisFlow, SensorDepth
@@ -214,3 +215,27 @@ def test_a_point_seen_once_moves_with_its_keyframe() -> None:
     T_w_2 = se3_inverse(r.T_c_w_k44[2])
     assert np.allclose(r.X_w_p3[-1], T_w_2[:3, :3] @ ray + T_w_2[:3, 3], atol=1e-9)
     assert np.linalg.norm(se3_inverse(r.T_c_w_k44[2])[:3, 3] - se3_inverse(T_c_w[2])[:3, 3]) < 0.005
+
+
+def test_the_map_is_on_by_default_for_depth_images_only() -> None:
+    """``enabled = "auto"`` (the default) is decided by the depth: on for a depth camera's images, off for
+    stereo, a depth network and no depth (README: The local map); a user's true or false stays as it is,
+    and a tracker built directly, with nothing to decide by, keeps no map."""
+    from models.recipe import DepthKind, FlowKind, SourceRecipe, config_for
+    from models.registry import DEFAULT_SET, model_sets
+
+    default = model_sets()[DEFAULT_SET]
+
+    def recipe(kind: DepthKind) -> SourceRecipe:
+        return SourceRecipe.resolve(kind, FlowKind.DIS, default, stereo_baseline_m=0.5)
+
+    assert DfvoConfig().map.enabled == "auto" and not DfvoConfig().map.on
+    decided = {kind: config_for(recipe(kind), DfvoConfig()).map.enabled for kind in DepthKind}
+    assert decided == {DepthKind.MODEL: False, DepthKind.STEREO: False, DepthKind.IMAGE: True, DepthKind.NONE: False}
+    off = DfvoConfig().merged({"map": {"enabled": False}})
+    assert config_for(recipe(DepthKind.IMAGE), off).map.enabled is False
+    on = DfvoConfig().merged({"map": {"enabled": True}})
+    assert config_for(recipe(DepthKind.MODEL), on).map.enabled is True
+    assert VisualOdometry(CAMERA, DisFlow(), SensorDepth(), DfvoConfig()).local_map is None
+    with pytest.raises(ConfigError):
+        DfvoConfig().merged({"map": {"enabled": "sometimes"}})

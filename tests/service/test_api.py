@@ -453,3 +453,40 @@ def test_bench_measures_redis_bytes_per_frame_without_the_streams_fixed_cost(red
     assert 270 < per_frame < 400  # the payload plus the entry's id and header
     assert (store.r.memory_usage("dfvo:probe:traj") or 0) / 3 > per_frame
     assert not store.r.exists("dfvo:probe:traj:probe")
+
+
+def test_a_depth_camera_session_keeps_a_local_map_by_default(store: SessionStore) -> None:
+    """RGB-D frames (a 16-bit depth PNG as part 'depth') over POST: the map is on unless the client turns it
+    off ("auto" decided by the session's depth), the same poses as asking for it, keyframes and revisions
+    in the answers; with it off, the front end's poses and no keyframe."""
+    from dfvo_core.synthetic import RoomScene, handheld_trajectory
+    from tests.conftest import CAMERA as ROOM_CAMERA
+
+    scene = RoomScene(seed=2)
+    frames = []
+    for T in handheld_trajectory(12, "orbit", seed=2):
+        image, depth = scene.render(ROOM_CAMERA, T)
+        mm = np.round(np.nan_to_num(depth, nan=0.0) * 5000).clip(0, 65535).astype(np.uint16)
+        frames.append((cv2.imencode(".png", image)[1].tobytes(), cv2.imencode(".png", mm)[1].tobytes()))
+    camera = {"fx": ROOM_CAMERA.fx, "fy": ROOM_CAMERA.fy, "cx": ROOM_CAMERA.cx, "cy": ROOM_CAMERA.cy,
+              "width": ROOM_CAMERA.width, "height": ROOM_CAMERA.height}  # fmt: skip
+
+    def track(c: TestClient, tracker: dict[str, Any]) -> list[dict]:
+        body = {"camera": camera, "depth": "image", "depth_scale": 5000.0, "tracker": tracker}
+        sid = c.post("/sessions", json=body).json()["id"]
+        answers = []
+        for k, (image, depth) in enumerate(frames):
+            files = {"image": ("i.png", image, "image/png"), "depth": ("d.png", depth, "image/png")}
+            r = c.post(f"/sessions/{sid}/frames", params={"frame_index": k, "timestamp": k / 30}, files=files)
+            assert r.status_code == 200, r.text
+            answers.append(r.json())
+        return answers
+
+    with client_for(store) as c:
+        auto, on = track(c, {}), track(c, {"map": {"enabled": True}})
+        off, said_auto = track(c, {"map": {"enabled": False}}), track(c, {"map": {"enabled": "auto"}})
+    assert [a["pose"] for a in auto] == [a["pose"] for a in on] == [a["pose"] for a in said_auto]
+    assert auto[0]["keyframe"] and sum(a["keyframe"] for a in auto) >= 2 and any(a["revisions"] for a in auto)
+    assert not any(a["keyframe"] or a["revisions"] for a in off)
+    assert any(a["pose"] != f["pose"] for a, f in zip(auto[1:], off[1:], strict=True))
+    assert all(a["scale_source"] in ("depth", "pnp") and a["metric"] for a in auto[1:])

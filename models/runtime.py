@@ -6,14 +6,13 @@ ONNX Runtime GPU provider is (its JIT convolutions run the DF-VO decoders ~1.3x 
 on these CPUs: ``dfvo bench inference`` prints both), else on ONNX Runtime. The fast path is OpenVINO
 with BF16 where the CPU has native BF16 (AVX-512 BF16 or AMX), else INT8: the model's quantised variant
 (``x.int8.onnx`` beside ``x.onnx``, ``models.quantize``) on OpenVINO when installed, else on ONNX Runtime,
-where the CPU has integer dot products worth using (AVX2, AVX-VNNI/AVX-512 VNNI, or ARM's dot product).
-``resolve_precision`` says which path a request takes here and why; ``fast_path_support`` whether the
-BF16 path is available. ``exact_engine`` says which engine the exact path uses here.
+where the CPU has integer dot products worth using (AVX2 but not on AMD Zen/Zen+, AVX-VNNI/AVX-512 VNNI,
+or ARM's dot product; :mod:`models.hardware` says what this CPU has). ``resolve_precision`` says which
+path a request takes here and why. ``exact_engine`` says which engine the exact path uses here.
 """
 
 from __future__ import annotations
 
-import functools
 import os
 import threading
 from collections.abc import Mapping
@@ -26,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.contract import ContractError, ModelContract, ModelKind
+from models.hardware import fast_path_support, has_openvino, int8_gains_nothing, int8_path_support, machine
 
 __all__ = [
     "Engine",
@@ -82,14 +82,6 @@ class RuntimeOptions:
     engine: Engine = field(default_factory=_engine_from_env)
 
 
-def _has_openvino() -> bool:
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def exact_engine(options: RuntimeOptions | None = None) -> Engine:
     """The engine of the exact path under ``options``: ONNX Runtime or OpenVINO (never ``auto``)."""
     options = options or RuntimeOptions()
@@ -98,7 +90,7 @@ def exact_engine(options: RuntimeOptions | None = None) -> Engine:
     import onnxruntime as ort
 
     gpu = [p for p in options.providers if p != "CPUExecutionProvider" and p in ort.get_available_providers()]
-    return Engine.OPENVINO if _has_openvino() and not gpu else Engine.ONNXRUNTIME
+    return Engine.OPENVINO if has_openvino() and not gpu else Engine.ONNXRUNTIME
 
 
 class Runner(Protocol):
@@ -116,48 +108,6 @@ class Runner(Protocol):
         ...
 
 
-@functools.cache
-def _cpuinfo() -> tuple[str, frozenset[str]]:
-    """(model name, feature flags) of this machine's CPU (x86 ``flags``, ARM ``Features``), read once."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        info = ""
-    lines = info.splitlines()
-    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in lines if line.startswith(("flags", "Features"))), [])
-    return model, frozenset(flags)
-
-
-def machine() -> dict[str, Any]:
-    """The CPU the figures were measured on: ``cpu`` (model name), ``cores`` and ``features`` (the vector
-    extensions that change the inference paths); benchmarks print it beside every figure."""
-    model, flags = _cpuinfo()
-    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_bf16", "amx_int8", "asimddp")
-    return {"cpu": model or "unknown", "cores": os.cpu_count() or 1, "features": [f for f in wanted if f in flags]}
-
-
-def fast_path_support() -> tuple[bool, str]:
-    """(available, reason): BF16 through OpenVINO needs the package and avx512_bf16 or amx_bf16."""
-    flags = _cpuinfo()[1]
-    if "avx512_bf16" not in flags and "amx_bf16" not in flags:
-        return False, "this CPU has no native BF16 (avx512_bf16 / amx_bf16)"
-    if not _has_openvino():
-        return False, "the openvino package is not installed (pip install 'dfvo[fast]')"
-    return True, "BF16 via OpenVINO (" + ("AMX" if "amx_bf16" in flags else "AVX-512 BF16") + ")"
-
-
-def int8_path_support() -> tuple[bool, str]:
-    """(worth it, reason): INT8 convolutions beat FP32 where the CPU has integer dot products or AVX2."""
-    flags = _cpuinfo()[1]
-    for flag, name in (("amx_int8", "AMX"), ("avx512_vnni", "AVX-512 VNNI"), ("avx_vnni", "AVX-VNNI"),
-                       ("avx2", "AVX2"), ("asimddp", "ARM dot product")):  # fmt: skip
-        if flag in flags:
-            engine = "OpenVINO" if _has_openvino() else "ONNX Runtime"
-            return True, f"INT8 via {engine} ({name})"
-    return False, "this CPU has neither native BF16 nor fast INT8 (AVX2, VNNI or ARM dot product)"
-
-
 def resolve_precision(precision: Precision | str) -> tuple[Precision, str]:
     """(EXACT, BF16 or INT8, why): the path a request for ``precision`` takes on this CPU. ``fast`` and
     ``auto`` take BF16 where the CPU has it, else INT8 where that pays, else exact; ``bf16`` and ``int8``
@@ -171,6 +121,9 @@ def resolve_precision(precision: Precision | str) -> tuple[Precision, str]:
         if not bf16:
             raise ContractError(f"BF16 path requested but unavailable: {bf16_reason}")
         return Precision.BF16, bf16_reason
+    no_gain = int8_gains_nothing() if precision is not Precision.INT8 else None
+    if int8 and no_gain is not None:  # fast/auto: the exact path is as fast here
+        return Precision.EXACT, f"exact: {no_gain}; no BF16 here ({bf16_reason})"
     if precision is Precision.INT8 or int8:
         if not int8:
             raise ContractError(f"INT8 path requested but unavailable: {int8_reason}")
@@ -181,7 +134,7 @@ def resolve_precision(precision: Precision | str) -> tuple[Precision, str]:
 def runs_on(resolved: Precision, options: RuntimeOptions | None = None) -> Engine:
     """The engine a resolved path (EXACT, BF16, INT8) runs on here: BF16 on OpenVINO, INT8 on OpenVINO when
     installed (else ONNX Runtime), exact on ``exact_engine``."""
-    if resolved is Precision.BF16 or (resolved is Precision.INT8 and _has_openvino()):
+    if resolved is Precision.BF16 or (resolved is Precision.INT8 and has_openvino()):
         return Engine.OPENVINO
     return Engine.ONNXRUNTIME if resolved is Precision.INT8 else exact_engine(options)
 
@@ -363,7 +316,9 @@ def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runne
         raise ContractError(f"{path}: no such model file")
     resolved, _ = resolve_precision(options.precision)
     wants_fast = options.precision in (Precision.FAST, Precision.AUTO)
-    note = " (exact: no fast path on this CPU)" if wants_fast and resolved is Precision.EXACT else ""
+    no_gain = int8_gains_nothing()
+    why = f"INT8 no faster on this CPU ({no_gain})" if no_gain else "no fast path on this CPU"
+    note = f" (exact: {why})" if wants_fast and resolved is Precision.EXACT else ""
     if resolved is Precision.INT8 and not path.name.endswith(INT8_SUFFIX):
         variant = int8_variant(path)
         if variant.is_file():
@@ -385,7 +340,7 @@ def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runne
                             f"{ort_runner.contract.precision}")  # fmt: skip
     runner: _OrtRunner | _OpenVinoRunner = ort_runner
     if engine is Engine.OPENVINO:
-        if not _has_openvino():
+        if not has_openvino():
             raise ContractError("exact engine 'openvino' requested but the openvino package is not installed")
         hint = "bf16" if resolved is Precision.BF16 else "f32"
         runner = _OpenVinoRunner(path, options, ort_runner.contract, ort_runner.input_names, hint)

@@ -21,6 +21,7 @@ from dfvo_core.bundle import adjust_bundle
 from dfvo_core.config import MapConfig
 from dfvo_core.correspondences import fb_inconsistency_px
 from dfvo_core.errors import StateError
+from dfvo_core.scale import sample_depth_bilinear
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.tracks import propagate_tracks, seed_pixels
 from dfvo_core.triangulation import bearings_from_pixels
@@ -222,19 +223,13 @@ class LocalMap:
 
 
 def _depth_at(depth_hw: F32, uv_n2: F64) -> F32:
-    """The depth at each position, bilinear between its four pixels (NaN where one of them is invalid,
-    or no position): near the ground, one pixel of rounding is percents of depth."""
-    h, w = depth_hw.shape
+    """The depth at each position (NaN: no position, or no depth there), as the scale reads it: bilinear in
+    inverse depth between four valid pixels within 10 % of each other (:func:`sample_depth_bilinear`), so a
+    point on a depth edge takes no prior from either side."""
     out = np.full(len(uv_n2), np.nan, np.float32)
     ok = np.isfinite(uv_n2[:, 0])
-    x, y = np.clip(uv_n2[ok, 0], 0, w - 1.001), np.clip(uv_n2[ok, 1], 0, h - 1.001)
-    x0, y0 = x.astype(np.intp), y.astype(np.intp)
-    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
-    a, b = depth_hw[y0, x0], depth_hw[y0, x0 + 1]
-    c, d = depth_hw[y0 + 1, x0], depth_hw[y0 + 1, x0 + 1]
-    z = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-    valid = (a > 0) & (b > 0) & (c > 0) & (d > 0)
-    out[ok] = np.where(valid, z, np.nan)
+    z = sample_depth_bilinear(depth_hw, uv_n2[ok])
+    out[np.flatnonzero(ok)[z > 0]] = z[z > 0]
     return out
 
 

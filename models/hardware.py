@@ -57,7 +57,8 @@ def int8_gains_nothing() -> str | None:
     AMD Zen and Zen+ (family 23, models below 0x30) execute 256-bit AVX2 as two 128-bit halves; there
     the shipped depth network ran at 1.09× its FP32 time in INT8 (`dfvo bench models`: 45.6 against 41.9 ms
     at 640×192), and `dfvo run` on KITTI 07 at 9.8 against 10.5 frames/s. Zen 2 and later have full-width
-    units (INT8 measured 0.75× there)."""
+    units. An AVX2-only EPYC of unrecorded generation ran the INT8 depth at 0.74× of FP32 (README: "The
+    fast path without BF16")."""
     flags = _cpuinfo()[1]
     if {"amx_int8", "avx512_vnni", "avx_vnni"} & flags:
         return None

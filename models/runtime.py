@@ -316,7 +316,7 @@ def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runne
         raise ContractError(f"{path}: no such model file")
     resolved, _ = resolve_precision(options.precision)
     wants_fast = options.precision in (Precision.FAST, Precision.AUTO)
-    no_gain = int8_gains_nothing()
+    no_gain = int8_gains_nothing() if wants_fast and resolved is Precision.EXACT else None
     why = f"INT8 no faster on this CPU ({no_gain})" if no_gain else "no fast path on this CPU"
     note = f" (exact: {why})" if wants_fast and resolved is Precision.EXACT else ""
     if resolved is Precision.INT8 and not path.name.endswith(INT8_SUFFIX):
@@ -329,7 +329,7 @@ def open_model(path: str | Path, options: RuntimeOptions | None = None) -> Runne
         else:
             resolved, note = Precision.EXACT, " (exact: no INT8 variant)"
     elif resolved is not Precision.INT8 and path.name.endswith(INT8_SUFFIX):
-        resolved = Precision.INT8  # asked for by name: it runs as what it is
+        resolved, note = Precision.INT8, ""  # asked for by name: it runs as what it is
     engine = runs_on(resolved, options)
     # always: ONNX Runtime validates the contract against the graph (unoptimised when it will not run it)
     ort_runner = _OrtRunner(path, options, optimise=engine is Engine.ONNXRUNTIME)

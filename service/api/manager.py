@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -57,7 +57,11 @@ class SessionManager:
     def create(self, request: SessionCreate, owner: str | None = None) -> str:
         options = self.sessions.options_for(request)
         session_id = self.sessions.new_id()
-        self.frames.build(session_id, options)  # camera, tracker options and networks checked now
+        vo = self.frames.build(session_id, options)  # camera, tracker options and networks checked now
+        # the map's "auto" as decided now is kept with the session: a later version that decides otherwise
+        # resumes it as it was created, not with a map its checkpoint never had
+        tracker = {**request.tracker, "map": {**request.tracker.get("map", {}), "enabled": vo.config.map.on}}
+        options = replace(options, request=request.model_copy(update={"tracker": tracker}))
         self.sessions.create(session_id, options, owner)
         self._touch(session_id)
         return session_id

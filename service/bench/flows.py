@@ -78,7 +78,8 @@ def _pair_ms(source: FlowSource, images: list[NDArray[np.uint8]], repeats: int) 
 def _vo_ate(data: Path, name: str, depth: DepthKind, flow: FlowSource, frames: int | None) -> dict[str, Any]:
     seq = open_sequence(data / name)
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
-    vo = build_odometry(seq, recipe, DfvoConfig(), flow=flow)
+    # the front end alone: what the flows are compared on (depth images would otherwise keep a local map)
+    vo = build_odometry(seq, recipe, DfvoConfig().merged({"map": {"enabled": False}}), flow=flow)
     stream = itertools.islice(seq.frames(depth=depth is DepthKind.IMAGE), frames)
     results = list(measured_results(vo, stream, InThreadMeasurer(vo.depth_source, vo.flow_source)))
     assert seq.ground_truth is not None

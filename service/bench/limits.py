@@ -45,7 +45,7 @@ def bench_limits(source: Path) -> dict[str, Any]:
     if not seq.has_depth or not (source / "groundtruth.txt").is_file():
         raise ValueError(f"{source} is not a TUM RGB-D folder with depth files and ground truth")
     recipe = recipe_for(seq, DepthKind.IMAGE, FlowKind.MODEL, resolve_model_set("default"))
-    vo = build_odometry(seq, recipe, DfvoConfig())
+    vo = build_odometry(seq, recipe, DfvoConfig().merged({"map": {"enabled": False}}))  # the front end's limits
     with tempfile.TemporaryDirectory() as tmp:
         results = run_sequence(seq, vo, recipe.depth, Path(tmp) / "auto.txt").results
     stamps = {s.index: float(s.timestamp or 0.0) for s in seq.specs}

@@ -20,7 +20,7 @@ import numpy as np
 from dfvo_core import DfvoConfig, FrameResult, TrackingMethod
 from dfvo_core.config import TrackingMode
 from dfvo_core.evaluation import Alignment, OdometryMetrics, aligned_positions
-from models.recipe import DepthKind, FlowKind
+from models.recipe import DepthKind, FlowKind, config_for
 from models.registry import resolve_model_set
 from service.io.datasets import Sequence, open_sequence
 from service.io.handheld import render_handheld_sequence
@@ -94,7 +94,7 @@ def _row(seq: Sequence, name: str, depth: DepthKind, mode: TrackingMode, out: Pa
     figures are medians over the runs, and the per-seed ATEs are kept (methods and timing: first seed).
     ``config``: the configuration the mode and seed are set on (default: the defaults)."""
     recipe = recipe_for(seq, depth, FlowKind.MODEL, resolve_model_set("default"))
-    windowed = (config or DfvoConfig()).map.on
+    windowed = config_for(recipe, config or DfvoConfig()).map.on  # as the run decides it
     label = f"{name.replace('/', '_')}-{depth}-{'auto' if mode is TrackingMode.HYBRID else mode}{'-map' * windowed}"
     assert seq.ground_truth is not None
     runs: list[tuple[list[FrameResult], OdometryMetrics, OdometryMetrics]] = []

@@ -260,4 +260,5 @@ def add_commands(sub: Any) -> None:
         model_dir=None,
         precision="exact",
         workers=0,
+        map=None,
     )

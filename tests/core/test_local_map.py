@@ -239,3 +239,19 @@ def test_the_map_is_on_by_default_for_depth_images_only() -> None:
     assert VisualOdometry(CAMERA, DisFlow(), SensorDepth(), DfvoConfig()).local_map is None
     with pytest.raises(ConfigError):
         DfvoConfig().merged({"map": {"enabled": "sometimes"}})
+
+
+def test_a_tracked_point_takes_no_depth_prior_across_a_depth_edge() -> None:
+    """The map reads depth as the scale does: bilinear in inverse depth on a smooth surface, nothing where
+    the four pixels around a point straddle a depth edge, nothing where there is no depth or no point."""
+    from dfvo_core.local_map import _depth_at
+
+    depth = np.full((8, 8), 2.0, np.float32)
+    depth[:, 4:] = 6.0
+    depth[6:, :2] = 0.0
+    uv = np.array([[1.5, 2.5], [3.5, 2.5], [5.5, 2.5], [0.5, 6.5], [np.nan, np.nan]])
+    z = _depth_at(depth, uv)
+    assert z[0] == pytest.approx(2.0) and z[2] == pytest.approx(6.0)
+    assert np.isnan(z[1]) and np.isnan(z[3]) and np.isnan(z[4])
+    slope = 1.0 / np.linspace(0.5, 0.6, 8, dtype=np.float32)[None, :].repeat(8, axis=0)  # inverse depth affine in x
+    assert _depth_at(slope, np.array([[2.5, 3.0]]))[0] == pytest.approx(1.0 / 0.5357142857, rel=1e-5)

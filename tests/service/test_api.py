@@ -485,6 +485,18 @@ def test_a_depth_camera_session_keeps_a_local_map_by_default(store: SessionStore
     with client_for(store) as c:
         auto, on = track(c, {}), track(c, {"map": {"enabled": True}})
         off, said_auto = track(c, {"map": {"enabled": False}}), track(c, {"map": {"enabled": "auto"}})
+    # the decision is kept with the session as created (a later version resumes it the same way)
+    from service.api.manager import SessionManager
+    from service.api.schemas import SessionCreate
+
+    manager = SessionManager(store, Settings())
+    sid = manager.create(SessionCreate.model_validate({"camera": camera, "depth": "image",
+                                                      "tracker": {"map": {"window": 5}}}))  # fmt: skip
+    assert manager.request_of(sid).tracker == {"map": {"window": 5, "enabled": True}}
+    stereo = manager.create(SessionCreate.model_validate({"camera": camera, "depth": "stereo",
+                                                         "stereo_baseline_m": 0.5}))  # fmt: skip
+    assert manager.request_of(stereo).tracker == {"map": {"enabled": False}}
+    manager.close()
     assert [a["pose"] for a in auto] == [a["pose"] for a in on] == [a["pose"] for a in said_auto]
     assert auto[0]["keyframe"] and sum(a["keyframe"] for a in auto) >= 2 and any(a["revisions"] for a in auto)
     assert not any(a["keyframe"] or a["revisions"] for a in off)

@@ -44,6 +44,20 @@ def test_run_with_the_local_map_writes_the_adjusted_trajectory_too(
     assert "local map:" in captured.out and "KB of checkpoint" in captured.out
     assert 0 < max(d["map_bytes"] for d in diag) < 200_000
     assert json.loads(captured.out.strip().splitlines()[-1])["none"]["ate"] < 0.05
+    # --no-map over a configuration that turns it on: the front end alone
+    config = tmp_path / "map.toml"
+    config.write_text("[map]\nenabled = true\n")
+    plain = tmp_path / "plain.txt"
+    assert main(["run", str(demo_root), "--out", str(plain), "--depth", "stereo", "--config", str(config), "--no-map",
+                 "--quiet"]) == 0  # fmt: skip
+    assert not (tmp_path / "plain.refined.txt").exists() and "local map:" not in capsys.readouterr().out
+    lines = plain.with_name("plain.frames.jsonl").read_text().splitlines()
+    assert not any(json.loads(line)["keyframe"] for line in lines)
+
+
+def test_demo_offline_tracks_in_process(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--offline", "--frames", "8", "--out", str(tmp_path / "demo"), "--quiet"]) == 0
+    assert len(read_trajectory(tmp_path / "demo" / "trajectory.txt")) == 8
 
 
 def test_run_defaults_to_the_shipped_depth_network(

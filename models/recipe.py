@@ -199,7 +199,7 @@ def config_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
 def map_for(recipe: SourceRecipe, config: DfvoConfig) -> DfvoConfig:
     """``[map] enabled = "auto"`` decided by the depth: on for a depth camera's images, where the
     windowed adjustment measured best (TUM fr1/rpy 0.096 → 0.032 m, fr1/xyz 0.0139 → 0.0134 m), off for
-    stereo and a depth network, where it measured worse (KITTI 06 stereo 0.035 → 0.240 m), and without
+    stereo and a depth network, where it measured worse (KITTI 06 stereo 0.035 → 0.239 m), and without
     depth, where it has nothing to start its points from (README: The local map)."""
     if config.map.enabled != "auto":
         return config

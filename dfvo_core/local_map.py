@@ -229,7 +229,8 @@ def _depth_at(depth_hw: F32, uv_n2: F64) -> F32:
     out = np.full(len(uv_n2), np.nan, np.float32)
     ok = np.isfinite(uv_n2[:, 0])
     z = sample_depth_bilinear(depth_hw, uv_n2[ok])
-    out[np.flatnonzero(ok)[z > 0]] = z[z > 0]
+    hit = z > 0
+    out[np.flatnonzero(ok)[hit]] = z[hit]
     return out
 
 

@@ -21,34 +21,35 @@ def has_openvino() -> bool:
 
 
 @functools.cache
-def _cpuinfo() -> tuple[str, frozenset[str]]:
-    """(model name, feature flags) of this machine's CPU (x86 ``flags``, ARM ``Features``), read once."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        info = ""
-    lines = info.splitlines()
-    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in lines if line.startswith(("flags", "Features"))), [])
-    return model, frozenset(flags)
-
-
-@functools.cache
-def _cpu_generation() -> tuple[str, int, int]:
-    """(vendor, family, model) of this machine's x86 CPU (``""``, 0, 0 where /proc/cpuinfo does not say)."""
+def _cpu_fields() -> dict[str, str]:
+    """Each field's first value in /proc/cpuinfo (the first processor's; empty where it cannot be read),
+    read once."""
     try:
         lines = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
-        return "", 0, 0
+        return {}
+    fields: dict[str, str] = {}
+    for line in lines:
+        name, _, value = line.partition(":")
+        fields.setdefault(name.strip(), value.strip())
+    return fields
 
-    def field(name: str) -> str:
-        return next((line.split(":", 1)[1].strip() for line in lines if line.split(":", 1)[0].strip() == name), "")
+
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    """(model name, feature flags) of this machine's CPU (x86 ``flags``, ARM ``Features``)."""
+    fields = _cpu_fields()
+    return fields.get("model name", ""), frozenset((fields.get("flags") or fields.get("Features") or "").split())
+
+
+def _cpu_generation() -> tuple[str, int, int]:
+    """(vendor, family, model) of this machine's x86 CPU (``""``, 0, 0 where /proc/cpuinfo does not say)."""
+    fields = _cpu_fields()
 
     def number(name: str) -> int:
-        value = field(name)
+        value = fields.get(name, "")
         return int(value) if value.isdigit() else 0
 
-    return field("vendor_id"), number("cpu family"), number("model")
+    return fields.get("vendor_id", ""), number("cpu family"), number("model")
 
 
 def int8_gains_nothing() -> str | None:

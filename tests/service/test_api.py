@@ -460,6 +460,7 @@ def test_a_depth_camera_session_keeps_a_local_map_by_default(store: SessionStore
     off ("auto" decided by the session's depth), the same poses as asking for it, keyframes and revisions
     in the answers; with it off, the front end's poses and no keyframe."""
     from dfvo_core.synthetic import RoomScene, handheld_trajectory
+    from service.api.schemas import CameraIn
     from tests.conftest import CAMERA as ROOM_CAMERA
 
     scene = RoomScene(seed=2)
@@ -468,8 +469,7 @@ def test_a_depth_camera_session_keeps_a_local_map_by_default(store: SessionStore
         image, depth = scene.render(ROOM_CAMERA, T)
         mm = np.round(np.nan_to_num(depth, nan=0.0) * 5000).clip(0, 65535).astype(np.uint16)
         frames.append((cv2.imencode(".png", image)[1].tobytes(), cv2.imencode(".png", mm)[1].tobytes()))
-    camera = {"fx": ROOM_CAMERA.fx, "fy": ROOM_CAMERA.fy, "cx": ROOM_CAMERA.cx, "cy": ROOM_CAMERA.cy,
-              "width": ROOM_CAMERA.width, "height": ROOM_CAMERA.height}  # fmt: skip
+    camera = CameraIn.of(ROOM_CAMERA).model_dump()
 
     def track(c: TestClient, tracker: dict[str, Any]) -> list[dict]:
         body = {"camera": camera, "depth": "image", "depth_scale": 5000.0, "tracker": tracker}

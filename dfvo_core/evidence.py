@@ -34,7 +34,7 @@ from dfvo_core.se3 import se3_inverse
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import Correspondences
 
-__all__ = ["MotionEvidence", "score_motions", "translation_given_rotation"]
+__all__ = ["MotionEvidence", "choose_motion", "score_motions", "translation_given_rotation"]
 
 F64 = NDArray[np.float64]
 Key = TypeVar("Key")
@@ -126,6 +126,14 @@ def score_motions(
         )
         for h, key in enumerate(keys)
     }  # fmt: skip
+
+
+def choose_motion(scores: Mapping[Key, MotionEvidence], prefer: Key, margin: float) -> tuple[Key, str]:
+    """The hypothesis the evidence supports: the lowest cost, where any but ``prefer`` must be lower by
+    ``margin`` to win (a tie goes to ``prefer``). Returns it and the tally ``"<key> <cost>, …"`` that a
+    frame's reason quotes."""
+    best = min(scores, key=lambda k: (scores[k].cost + (0.0 if k == prefer else margin), k != prefer))
+    return best, ", ".join(f"{k} {v.cost:.2f}" for k, v in scores.items())
 
 
 def translation_given_rotation(

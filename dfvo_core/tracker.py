@@ -13,13 +13,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.camera import Intrinsics
+from dfvo_core.choice import Motion, choose_against_rotation, choose_with_essential
 from dfvo_core.config import DfvoConfig, ModelChoice, TrackingMode
 from dfvo_core.correspondences import check_flow_pair, fb_inconsistency_px, select_correspondences
 from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
 from dfvo_core.essential import EssentialResult, pose_from_essential
-from dfvo_core.evidence import score_motions, translation_given_rotation
-from dfvo_core.pnp import pose_from_pnp, pose_from_pnp_guided, refine_pnp
+from dfvo_core.pnp import pose_from_pnp
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
 from dfvo_core.se3 import se3_from_rt
@@ -57,15 +57,6 @@ class FrameObservation:
     depth_checked: bool = False
 
 
-@dataclass(frozen=True)
-class _Motion:
-    T_ref_cur: F64
-    method: TrackingMethod
-    scale: float | None
-    scale_source: ScaleSource
-    reason: str | None = None
-
-
 class Tracker:
     """Frame-to-frame DF-VO tracking for one camera at the working resolution."""
 
@@ -86,7 +77,7 @@ class Tracker:
         counts: dict[str, int | float | None] = {}
         depth = obs.depth_hw if obs.depth_checked or obs.depth_hw is None else self.valid_depth(obs.depth_hw)
         if not state.started:
-            motion = _Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE)
+            motion = Motion(np.eye(4), TrackingMethod.INITIAL, None, ScaleSource.NONE)
             return self._finish(state, obs, depth, motion, counts, clock)
         assert obs.flow is not None
         # Select correspondences
@@ -101,7 +92,7 @@ class Tracker:
             counts["median_flow_px"] = median
             if median < self.config.tracking.no_motion_flow_px:
                 reason = f"median flow {median:.3f} px"
-                motion = _Motion(np.eye(4), TrackingMethod.NO_MOTION, None, ScaleSource.NONE, reason)
+                motion = Motion(np.eye(4), TrackingMethod.NO_MOTION, None, ScaleSource.NONE, reason)
             else:
                 # Essential matrix with GRIC → scale from depth → PnP fallback → pure rotation
                 motion = self._with_hint(self._track(state, obs, corr, depth, clock, counts), obs, state)
@@ -115,7 +106,7 @@ class Tracker:
         depth: NDArray[np.float32] | None,
         clock: StageClock,
         counts: dict[str, int | float | None],
-    ) -> _Motion:
+    ) -> Motion:
         mode = self.config.tracking.mode
         rng = np.random.default_rng([self.config.seed, obs.frame_index])
         # OpenCV's RANSAC samplers draw from a per-thread RNG: seed it per frame so that results do not
@@ -145,27 +136,32 @@ class Tracker:
                 else:
                     candidate = scaled or self._with_previous_scale(ess, state, reason)
                     if candidate is not None:
-                        return self._choose(candidate, ess, state, corr, depth, rng, clock, counts)
+                        depth_ref = state.reference_depth_hw
+                        assert depth_ref is not None
+                        return choose_with_essential(candidate, ess, corr, depth_ref, depth, self.K, self.config,
+                                                     self._pnp_source(state), rng, clock, counts)  # fmt: skip
         depth_ref = state.reference_depth_hw
         if mode is not TrackingMode.ESSENTIAL and depth_ref is not None:
             with clock.stage("pnp"):
                 pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng)
             counts["num_pnp_inliers"] = pnp.num_inliers
             if pnp.T_ref_cur is not None:
-                source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
-                return _Motion(pnp.T_ref_cur, TrackingMethod.PNP, None, source, reason)
+                motion = Motion(pnp.T_ref_cur, TrackingMethod.PNP, None, self._pnp_source(state), reason)
+                if ess is None or not self._competes(state, obs):
+                    return motion
+                return choose_against_rotation(motion, corr, depth_ref, depth, self.K, self.config, rng, clock, counts)
             reason = f"{reason}; {pnp.failure}" if reason else pnp.failure
         if ess is not None and ess.R_ref_cur is not None and ess.t_ref_cur is not None:
             # E without a scale of its own: keep the previous one
             source = ScaleSource.PREVIOUS if state.scale else ScaleSource.UNKNOWN
             T = se3_from_rt(ess.R_ref_cur, (state.scale or 1.0) * ess.t_ref_cur)
-            return _Motion(T, TrackingMethod.ESSENTIAL, state.scale, source, reason)
+            return Motion(T, TrackingMethod.ESSENTIAL, state.scale, source, reason)
         if self.config.tracking.rotation_fallback:
             with clock.stage("rotation"):
                 rot = rotation_from_bearings(corr, self.K, self.config.pnp.reprojection_px, rng)
             if rot.R_ref_cur is not None:
                 T = se3_from_rt(rot.R_ref_cur, np.zeros(3))
-                return _Motion(T, TrackingMethod.ROTATION_ONLY, None, ScaleSource.NONE, reason)
+                return Motion(T, TrackingMethod.ROTATION_ONLY, None, ScaleSource.NONE, reason)
         return self._constant_motion(state, reason or "no tracker succeeded")
 
     def _competes(self, state: TrackerState, obs: FrameObservation) -> bool:
@@ -180,73 +176,20 @@ class Tracker:
         )
 
     @staticmethod
-    def _with_previous_scale(ess: EssentialResult, state: TrackerState, reason: str | None) -> _Motion | None:
+    def _pnp_source(state: TrackerState) -> ScaleSource:
+        return ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
+
+    @staticmethod
+    def _with_previous_scale(ess: EssentialResult, state: TrackerState, reason: str | None) -> Motion | None:
         """E whose scale failed this frame, at the previous frame's scale (None without one)."""
         if state.scale is None or ess.R_ref_cur is None or ess.t_ref_cur is None:
             return None
         T = se3_from_rt(ess.R_ref_cur, state.scale * ess.t_ref_cur)
-        return _Motion(T, TrackingMethod.ESSENTIAL, state.scale, ScaleSource.PREVIOUS, reason)
-
-    def _choose(
-        self,
-        scaled: _Motion,
-        ess: EssentialResult,
-        state: TrackerState,
-        corr: Correspondences,
-        depth: NDArray[np.float32] | None,
-        rng: np.random.Generator,
-        clock: StageClock,
-        counts: dict[str, int | float | None],
-    ) -> _Motion:
-        """E+scale against PnP on the same correspondences and depth (:mod:`dfvo_core.evidence`)."""
-        depth_ref = state.reference_depth_hw
-        assert depth_ref is not None
-        source = ScaleSource.PNP if state.depth_ref_hw is not None else ScaleSource.RELATIVE
-        t = self.config.tracking
-        sample = corr.spread(t.evidence_points)
-        with clock.stage("pnp"):
-            # seeded by E+scale where that already explains the depth, else RANSAC; refined on the sample
-            # for the competition (a full refinement follows if it wins)
-            pnp = pose_from_pnp_guided(scaled.T_ref_cur, corr, depth_ref, self.K, self.config.pnp, len(sample))
-            if pnp is None:
-                pnp = pose_from_pnp(corr, depth_ref, self.K, self.config.pnp, rng, refine=False)
-                if pnp.T_ref_cur is not None and self.config.pnp.refine:
-                    pnp = replace(pnp, T_ref_cur=refine_pnp(pnp.T_ref_cur, sample, depth_ref, self.K, self.config.pnp))
-        counts["num_pnp_inliers"] = pnp.num_inliers
-        if pnp.T_ref_cur is None:
-            return replace(scaled, reason=f"essential: {pnp.failure}")
-        T_pnp = pnp.T_ref_cur
-        evidence = ess.evidence
-        hypotheses = {TrackingMethod.PNP: T_pnp}
-        direction_ok = evidence is None or evidence.t_sigma_deg <= t.max_direction_sigma_deg
-        if direction_ok:
-            hypotheses[TrackingMethod.ESSENTIAL] = scaled.T_ref_cur
-        with clock.stage("evidence"):
-            assert ess.R_ref_cur is not None
-            T_rot = translation_given_rotation(ess.R_ref_cur, sample, depth_ref, self.K, t.evidence_px)
-            if T_rot is not None:
-                hypotheses[TrackingMethod.ESSENTIAL_ROTATION] = T_rot
-            scores = score_motions(hypotheses, sample, depth_ref, depth, self.K, t.evidence_sigma_floor_px,
-                                   t.evidence_truncation)  # fmt: skip
-        margin = {m: 0.0 if m is TrackingMethod.ESSENTIAL else t.evidence_margin for m in scores}
-        best = min(scores, key=lambda m: (scores[m].cost + margin[m], m is not TrackingMethod.ESSENTIAL))
-        counts["evidence_cost"] = scores[best].cost
-        tally = ", ".join(f"{m} {v.cost:.2f}" for m, v in scores.items())
-        why = f"{best}: cost {tally}"
-        if not direction_ok:
-            assert evidence is not None
-            why += f"; E's translation direction ±{evidence.t_sigma_deg:.1f}° (parallax {evidence.parallax_px:.2f} px)"
-        if best is TrackingMethod.ESSENTIAL:
-            return replace(scaled, reason=why)
-        T = hypotheses[best]
-        if best is TrackingMethod.PNP and self.config.pnp.refine:  # only the winner is refined
-            with clock.stage("pnp"):
-                T = refine_pnp(T, corr, depth_ref, self.K, self.config.pnp)
-        return _Motion(T, best, None, source, why)
+        return Motion(T, TrackingMethod.ESSENTIAL, state.scale, ScaleSource.PREVIOUS, reason)
 
     @staticmethod
-    def _constant_motion(state: TrackerState, reason: str) -> _Motion:
-        return _Motion(state.T_ref_prev, TrackingMethod.CONSTANT_MOTION, state.scale, ScaleSource.PREVIOUS, reason)
+    def _constant_motion(state: TrackerState, reason: str) -> Motion:
+        return Motion(state.T_ref_prev, TrackingMethod.CONSTANT_MOTION, state.scale, ScaleSource.PREVIOUS, reason)
 
     def _scaled_essential(
         self,
@@ -256,7 +199,7 @@ class Tracker:
         obs: FrameObservation,
         state: TrackerState,
         counts: dict[str, int | float | None],
-    ) -> tuple[_Motion | None, str | None]:
+    ) -> tuple[Motion | None, str | None]:
         """E with a scale: ground truth, cur depth, or (monocular) the last frame's triangulated depth.
 
         None means "let PnP try": metric depth exists but gave no scale this frame.
@@ -265,12 +208,12 @@ class Tracker:
         R, t = ess.R_ref_cur, ess.t_ref_cur
         if obs.translation_norm_m is not None:
             T = se3_from_rt(R, t)
-            return _Motion(T, TrackingMethod.ESSENTIAL, obs.translation_norm_m, ScaleSource.GROUND_TRUTH), None
+            return Motion(T, TrackingMethod.ESSENTIAL, obs.translation_norm_m, ScaleSource.GROUND_TRUTH), None
         if depth is None and state.depth_ref_hw is not None:
             return None, "no depth for this frame"
         if depth is None and state.mono_depth_ref_hw is None:
             # monocular and nothing triangulated yet: this translation defines the unit
-            return _Motion(se3_from_rt(R, t), TrackingMethod.ESSENTIAL, 1.0, ScaleSource.UNKNOWN), None
+            return Motion(se3_from_rt(R, t), TrackingMethod.ESSENTIAL, 1.0, ScaleSource.UNKNOWN), None
         inliers = corr.subset(ess.inlier_mask_n)
         if depth is not None:
             z_tri, z_depth = depth_pairs_for_scale(inliers, R, t, self.K, depth)
@@ -283,10 +226,10 @@ class Tracker:
         if sc.scale is None:
             return None, sc.failure
         source = ScaleSource.DEPTH if depth is not None else ScaleSource.RELATIVE
-        return _Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, source), None
+        return Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, source), None
 
     @staticmethod
-    def _with_hint(motion: _Motion, obs: FrameObservation, state: TrackerState) -> _Motion:
+    def _with_hint(motion: Motion, obs: FrameObservation, state: TrackerState) -> Motion:
         """Apply a caller-given translation length (``--gt-scale``) to any measured motion."""
         norm = obs.translation_norm_m
         if norm is None or motion.method is TrackingMethod.CONSTANT_MOTION:
@@ -302,7 +245,7 @@ class Tracker:
         state: TrackerState,
         obs: FrameObservation,
         depth: NDArray[np.float32] | None,
-        motion: _Motion,
+        motion: Motion,
         counts: dict[str, int | float | None],
         clock: StageClock,
         corr: Correspondences | None = None,
@@ -347,7 +290,7 @@ class Tracker:
         state: TrackerState,
         obs: FrameObservation,
         depth: NDArray[np.float32] | None,
-        motion: _Motion,
+        motion: Motion,
         clock: StageClock,
     ) -> NDArray[np.float32] | None:
         """Without metric depth, triangulate this frame's depth so the next frame keeps the scale."""
@@ -355,7 +298,8 @@ class Tracker:
             return None
         if motion.method is TrackingMethod.NO_MOTION:
             return state.mono_depth_ref_hw  # same viewpoint, same depth
-        measured = (TrackingMethod.ESSENTIAL, TrackingMethod.PNP, TrackingMethod.ESSENTIAL_ROTATION)
+        measured = (TrackingMethod.ESSENTIAL, TrackingMethod.PNP, TrackingMethod.ESSENTIAL_ROTATION,
+                    TrackingMethod.ROTATION_DEPTH)  # fmt: skip
         if motion.method not in measured or not motion.scale_source.in_units:
             return None
         with clock.stage("mono_depth"):
@@ -385,7 +329,7 @@ class Tracker:
             raise InvalidInputError("translation_norm_m must be a finite non-negative number")
 
 
-def _explain(motion: _Motion, counts: dict[str, int | float | None]) -> str:
+def _explain(motion: Motion, counts: dict[str, int | float | None]) -> str:
     """Why this frame's model gave the pose, as ``"<method>: <evidence>"`` (every frame has one)."""
     why = motion.reason
     if why is None and motion.method is TrackingMethod.INITIAL:

@@ -38,7 +38,8 @@ class TrackingMethod(StrEnum):
     ROTATION_ONLY = "rotation_only"  # pure rotation fit: E rejected and no depth for PnP
     NO_MOTION = "no_motion"  # flow below the no-motion threshold: identity
     CONSTANT_MOTION = "constant_motion"  # correspondences failed: previous motion repeated
-    ESSENTIAL_ROTATION = "essential_rotation"  # E's rotation, translation from the reference depth (new values go last)
+    ESSENTIAL_ROTATION = "essential_rotation"  # E's rotation, translation from the reference depth
+    ROTATION_DEPTH = "rotation_depth"  # E rejected: a rotation fit, the reference depth's translation (new last)
 
 
 class TrackingState(StrEnum):

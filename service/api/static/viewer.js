@@ -9,7 +9,7 @@
 
   const METHOD_COLOURS = {
     initial: "#8a94a3", essential: "#2f6fde", pnp: "#e8820c", essential_rotation: "#8b47d6",
-    rotation_only: "#1c9c5a", no_motion: "#b0b7c2", constant_motion: "#d92d2d",
+    rotation_only: "#1c9c5a", no_motion: "#b0b7c2", constant_motion: "#d92d2d", rotation_depth: "#c2489a",
   };
   const STATE_COLOURS = { initialising: "#b0b7c2", tracking: "#2fa35a", lost: "#d92d2d" };
   const SOURCE_COLOURS = {

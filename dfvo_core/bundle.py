@@ -4,7 +4,8 @@ Unknowns: the camera-from-world poses of the window's keyframes after the first 
 and the world positions of the points a free keyframe sees. Residuals, whitened by their σ: each
 observation's reprojection (x and y, pixels / ``pixel_sigma_px``) and, where the keyframe had depth
 there, the point's depth against it (relative error / ``depth_sigma_rel``: the depth's weight by its
-source). A Huber loss at ``huber`` σ bounds what a wrong track costs. The Jacobian is analytic and
+source). A robust loss at ``huber`` σ bounds what a wrong track costs: Huber (linear beyond it) or
+Cauchy (``loss="cauchy"``, redescending: a track many σ off stops pulling at all). The Jacobian is analytic and
 sparse. A pose is updated as ``R = R(ω)·R₀, t = R(ω)·t₀ + v``; its ω-columns drop the left Jacobian
 of SO(3), an invertible factor, so the stationary points are the exact problem's.
 """
@@ -58,6 +59,7 @@ def adjust_bundle(
     odometry_sigma_rel: float = 0.05,
     odometry_sigma_deg: float = 0.5,
     huber: float = 2.0,
+    loss: str = "huber",
     max_evaluations: int = 12,
     rounds: int = 3,
 ) -> BundleResult:
@@ -190,14 +192,14 @@ def adjust_bundle(
         J_o = np.concatenate([J_o, np.zeros((len(J_o), shape[1] - n_pose))], axis=1)
         return vstack([J, csr_matrix(J_o)], format="csr")
 
-    # Huber as iteratively reweighted least squares: weights from the residuals at the start of each
+    # the robust loss as iteratively reweighted least squares: weights from the residuals at the start of each
     # round, a linear-loss solve within it (SciPy's own robust losses converge slowly from afar)
     x = np.concatenate([np.zeros(n_pose), X_w_p3[free_points].ravel()])
-    cost_before = cost_after = _huber_cost(residuals(x), m, huber)
+    cost_before = cost_after = _robust_cost(residuals(x), m, huber, loss)
     evaluations = 0
     rounds = max(1, min(rounds, max_evaluations // 2))  # a round needs 2 evaluations to take a step
     for _ in range(rounds):
-        sqrt_w = _huber_sqrt_weights(residuals(x), m, huber)
+        sqrt_w = _robust_sqrt_weights(residuals(x), m, huber, loss)
         solution = least_squares(
             lambda x_, w=sqrt_w: w * residuals(x_), x,
             jac=lambda x_, w=sqrt_w: jacobian(x_, w),
@@ -205,7 +207,7 @@ def adjust_bundle(
             ftol=1e-4, xtol=1e-7, gtol=1e-8, tr_options={"atol": 1e-3, "btol": 1e-3},
         )  # fmt: skip
         evaluations += int(solution.nfev)
-        cost = _huber_cost(residuals(solution.x), m, huber)
+        cost = _robust_cost(residuals(solution.x), m, huber, loss)
         if cost >= cost_after:
             break
         x, cost_after = solution.x, cost
@@ -228,13 +230,19 @@ def _per_residual_norm(res: F64, m: int) -> F64:
     return out
 
 
-def _huber_sqrt_weights(res: F64, m: int, huber: float) -> F64:
+def _robust_sqrt_weights(res: F64, m: int, c: float, loss: str) -> F64:
+    """√ of each residual's IRLS weight: Huber min(1, c/a), Cauchy 1/(1 + (a/c)²)."""
     a = _per_residual_norm(res, m)
-    return np.sqrt(np.minimum(1.0, huber / np.maximum(a, 1e-12)))
+    if loss == "cauchy":
+        return 1.0 / np.sqrt(1.0 + (a / c) ** 2)
+    return np.sqrt(np.minimum(1.0, c / np.maximum(a, 1e-12)))
 
 
-def _huber_cost(res: F64, m: int, huber: float) -> float:
-    """Σ Huber(‖r‖) over observations (reprojections as 2-vectors), whitened units."""
+def _robust_cost(res: F64, m: int, c: float, loss: str) -> float:
+    """Σ ρ(‖r‖) over observations (reprojections as 2-vectors), whitened units: Huber, or Cauchy
+    ``c²/2·log(1 + (a/c)²)``."""
     a = _per_residual_norm(res, m)
     a = np.concatenate([a[: 2 * m : 2], a[2 * m :]])
-    return float(np.sum(np.where(a <= huber, 0.5 * a * a, huber * (a - 0.5 * huber))))
+    if loss == "cauchy":
+        return float(np.sum(0.5 * c * c * np.log1p((a / c) ** 2)))
+    return float(np.sum(np.where(a <= c, 0.5 * a * a, c * (a - 0.5 * c))))

@@ -292,6 +292,10 @@ class MapConfig(_Frozen):
     )
     fb_threshold_px: float = Field(1.0, gt=0.0, description="forward-backward inconsistency that ends a track")
     refine_tracks: bool = Field(True, description="refine each hop of a track by Lucas–Kanade on the images")
+    seed_edge_margin_px: int = Field(
+        4, ge=1, le=16, description="new points this far from a depth edge at least (a moving depth camera's edges "
+        "lag its colour image by pixels, stereo's fatten; 2 px measured worse on TUM fr1/rpy, README: The local map)"
+    )
     seed_fb_threshold_px: float | None = Field(
         None, gt=0.0, description="new points only where the flow into the keyframe was this consistent"
     )
@@ -307,7 +311,11 @@ class MapConfig(_Frozen):
     odometry_prior: bool = Field(False, description="the tracker's motion between keyframes as a prior")
     odometry_sigma_rel: float = Field(0.05, gt=0.0, description="its translation's σ, relative to its length")
     odometry_sigma_deg: float = Field(0.5, gt=0.0, description="its rotation's σ")
-    huber_sigma: float = Field(2.0, gt=0.0, description="residuals beyond this many σ count linearly")
+    huber_sigma: float = Field(2.0, gt=0.0, description="the robust cost's scale, σ (huber: linear beyond it)")
+    robust_loss: Literal["huber", "cauchy"] = Field(
+        "huber", description="the adjustment's robust cost; cauchy (redescending) for stereo on driving, where wrong "
+        "tracks otherwise bend the window, huber for a depth camera (README: The local map)"
+    )
     max_evaluations: int = Field(6, ge=1, description="of the residuals, per adjustment")
     track_on_map: bool = Field(True, description="refine each frame's pose on the map points it sees")
     map_gate_px: float = Field(4.0, gt=0.0, description="reprojection within which a map point counts at first")

@@ -161,7 +161,8 @@ class LocalMap:
             backward = FlowPair(flow.backward_hw2, flow.forward_hw2)
             consistent = fb_inconsistency_px(backward, validate=False) < cfg.seed_fb_threshold_px
         seeds = seed_pixels(image_hw, depth_hw, uv[alive], cfg.grid, cfg.points_per_cell,
-                            cfg.max_points - int(alive.sum()), consistent_hw=consistent)  # fmt: skip
+                            cfg.max_points - int(alive.sum()), consistent_hw=consistent,
+                            edge_margin_px=cfg.seed_edge_margin_px)  # fmt: skip
         if len(seeds):
             z = depth_hw[seeds[:, 1].astype(np.intp), seeds[:, 0].astype(np.intp)].astype(np.float64)
             X_new = (T_w_cur[:3, :3] @ (bearings_from_pixels(seeds, self.K) * z[:, None]).T).T + T_w_cur[:3, 3]
@@ -193,7 +194,8 @@ class LocalMap:
                                depth_flat_m=self.depth_flat_m,
                                T_prev_cur_k44=state.T_prev_kf_k44 if cfg.odometry_prior else None,
                                odometry_sigma_rel=cfg.odometry_sigma_rel, odometry_sigma_deg=cfg.odometry_sigma_deg,
-                               huber=cfg.huber_sigma, max_evaluations=cfg.max_evaluations)  # fmt: skip
+                               huber=cfg.huber_sigma, loss=cfg.robust_loss,
+                               max_evaluations=cfg.max_evaluations)  # fmt: skip
         T_w_kf = se3_inverse(result.T_c_w_k44)
         outlier = ~result.inlier_kp & np.isfinite(state.obs_kp2[..., 0])
         obs, depth, uv = state.obs_kp2.copy(), state.depth_kp.copy(), state.uv_p2.copy()

@@ -73,11 +73,12 @@ def seed_pixels(
     at_most: int,
     max_depth_step: float = 0.05,
     consistent_hw: NDArray[np.bool_] | None = None,
+    edge_margin_px: int = 4,
 ) -> F64:
     """Up to ``per_cell`` pixels (x, y) in each grid cell holding fewer than ``per_cell`` tracks
     (``occupied_n2``): the strongest gradients with valid depth that varies by less than
-    ``max_depth_step`` (relative) around them, at most ``at_most`` in all, in cell order
-    (deterministic); ``consistent_hw``: only where it is True."""
+    ``max_depth_step`` (relative) within ``edge_margin_px`` of them, at most ``at_most`` in all, in cell
+    order (deterministic); ``consistent_hw``: only where it is True."""
     if at_most <= 0:
         return np.zeros((0, 2))
     h, w = depth_hw.shape
@@ -88,7 +89,7 @@ def seed_pixels(
     # valid depth, away from depth edges (an edge pixel's depth may be the other side's)
     valid = np.isfinite(depth_hw) & (depth_hw > 0)
     depth = np.where(valid, depth_hw, 0).astype(np.float32)
-    kernel = np.ones((5, 5), np.uint8)
+    kernel = np.ones((2 * edge_margin_px + 1,) * 2, np.uint8)
     big = np.float32(np.finfo(np.float32).max / 4)  # what an invalid pixel counts as nearest (never an edge)
     near, far = cv2.erode(np.where(valid, depth, big).astype(np.float32), kernel), cv2.dilate(depth, kernel)
     strength[~valid | (far > near * np.float32(1 + max_depth_step))] = -1.0

@@ -23,14 +23,16 @@ from scipy.spatial.transform import Rotation
 from dfvo_core.bundle import adjust_bundle
 from dfvo_core.se3 import se3_inverse
 
-__all__ = ["bench_bundle"]
+__all__ = ["bench_bundle", "synthetic_window"]
 
 F = 370.0
 K = np.array([[F, 0, 319.5], [0, F, 95.5], [0, 0, 1.0]])  # the KITTI working camera (640×192)
 PIXEL_SIGMA, DEPTH_SIGMA, HUBER = 0.5, 0.03, 2.0
 
 
-def _window(keyframes: int, points: int, seed: int) -> dict[str, Any]:
+def synthetic_window(keyframes: int, points: int, seed: int) -> dict[str, Any]:
+    """A KITTI-like window with its truth ``T_w``: 20 % of the observations missing, 2 % off by 25 px,
+    depth priors with 3 % noise, starting poses and points perturbed."""
     rng = np.random.default_rng(seed)
     T_w = np.tile(np.eye(4), (keyframes, 1, 1))
     for k in range(keyframes):
@@ -99,7 +101,7 @@ def _gtsam(w: dict[str, Any], iterations: int) -> tuple[float, float] | None:
 
 def bench_bundle(windows: int = 8, keyframes: int = 6, points: int = 250, evaluations: int = 6) -> dict[str, Any]:
     """Median ms and median pose error over ``windows`` synthetic windows, per solver (interleaved)."""
-    data = [_window(keyframes, points, seed) for seed in range(windows)]
+    data = [synthetic_window(keyframes, points, seed) for seed in range(windows)]
     _scipy(data[0], evaluations)  # warm-up
     scipy_runs = []
     gtsam_runs: list[tuple[float, float]] = []

@@ -15,6 +15,8 @@ from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources import DisFlow, SensorDepth
 from dfvo_core.synthetic import RoomScene, handheld_trajectory
 from dfvo_core.tracks import propagate_tracks, seed_pixels
+from service.bench.bundle import K as BENCH_K
+from service.bench.bundle import synthetic_window
 from tests.conftest import CAMERA, SyntheticSequence
 
 MAP = DfvoConfig().merged({"map": {"enabled": True}})
@@ -41,9 +43,11 @@ def test_seeds_avoid_depth_edges_and_cells_already_full() -> None:
     occupied = np.array([[5.0, 40.0]] * 4)  # the bottom-left cell is full
     seeds = seed_pixels(image, depth, occupied, (2, 2), per_cell=4, at_most=100)
     assert len(seeds) == 12
-    assert (seeds[:, 1] >= 16).all() and (np.abs(seeds[:, 0] - 31.5) > 2).all()
+    assert (seeds[:, 1] >= 16).all() and (np.abs(seeds[:, 0] - 31.5) > 4).all()  # the default margin, 4 px
     assert not ((seeds[:, 0] < 32) & (seeds[:, 1] >= 32)).any()
     assert np.array_equal(seeds, seed_pixels(image, depth, occupied, (2, 2), per_cell=4, at_most=100))
+    near = seed_pixels(image, depth, occupied, (2, 2), per_cell=4, at_most=100, edge_margin_px=1)
+    assert (np.abs(near[:, 0] - 31.5) > 1).all() and (np.abs(near[:, 0] - 31.5) < 4).any()
 
 
 def test_bundle_adjustment_recovers_perturbed_poses_and_flags_outliers() -> None:
@@ -75,6 +79,27 @@ def test_bundle_adjustment_recovers_perturbed_poses_and_flags_outliers() -> None
     seen = np.isfinite(obs[2, :10, 0])
     assert not r.inlier_kp[2, :10][seen].any()  # the wrong tracks are found out
     assert r.inlier_kp[np.isfinite(obs[..., 0])].mean() > 0.9
+
+
+def test_a_redescending_cost_lets_many_wrong_tracks_go() -> None:
+    """A fifth of the tracks sliding away, 5–30 px by the last keyframe (what wrong tracks do on a road),
+    in `dfvo bench bundle`'s windows: Huber still feels each of them, Cauchy lets them go and lands closer
+    to the truth (measured over three windows: 0.024 against 0.012 m, the worst keyframe's error)."""
+    errors: dict[str, list[float]] = {"huber": [], "cauchy": []}
+    for seed in range(3):
+        w = synthetic_window(5, 300, seed)
+        rng = np.random.default_rng(seed + 10)
+        n_kf, n_pts = w["obs"].shape[:2]
+        sliding = rng.random(n_pts) < 0.2
+        drift = rng.uniform(5, 30, n_pts)[:, None] * rng.choice([-1.0, 1.0], (n_pts, 2))
+        obs = w["obs"].copy()
+        obs[1:, sliding] += ((np.arange(1, n_kf)[:, None, None] / (n_kf - 1)) * drift[sliding][None]).astype(np.float32)
+        for loss, out in errors.items():
+            r = adjust_bundle(BENCH_K, w["start"], w["X0"], obs, w["depth"], pixel_sigma_px=0.5, depth_sigma_rel=0.03,
+                              loss=loss, max_evaluations=12)  # fmt: skip
+            worst = max(np.linalg.norm(se3_inverse(r.T_c_w_k44[k])[:3, 3] - w["T_w"][k, :3, 3]) for k in range(1, n_kf))
+            out.append(float(worst))
+    assert np.mean(errors["cauchy"]) < 0.6 * np.mean(errors["huber"])
 
 
 def test_refined_trajectory_moves_frames_with_their_keyframe() -> None:

@@ -78,6 +78,8 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, Any]]:
         body["stereo_baseline_m"] = seq.baseline_m
     if mode == "image":
         body["depth_scale"] = seq.depth_scale
+    if args.map is not None:  # else the service decides by the depth (on for depth images)
+        body["tracker"] = {"map": {"enabled": args.map}}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     answers: list[dict[str, Any]] = []
@@ -116,6 +118,8 @@ def _stream(seq: Sequence, args: argparse.Namespace) -> list[dict[str, Any]]:
             print(f"  warning: {len(answers) - len(good)} frames failed, so {out} is written as kitti-indexed "
                   "(frame index, then the 12 numbers: dfvo eval pairs it by index)", file=sys.stderr)  # fmt: skip
         print(f"  {len(good)} poses → {out} (session {sid})")
+        if keyframes := sum(1 for r in good if r.get("keyframe")):
+            print(f"  local map: {keyframes} keyframes (GET /sessions/{sid}/trajectory?kind=refined: the adjusted one)")
     return answers
 
 
@@ -226,6 +230,8 @@ def add_commands(sub: Any) -> None:
     st.add_argument("--flow", choices=FLOW_CHOICES, default="model", help=FLOW_HELP)
     st.add_argument("--model-set", default="default", help="a model set the service offers (GET /models)")
     st.add_argument("--intrinsics", type=intrinsics_arg, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
+    st.add_argument("--map", action=argparse.BooleanOptionalAction, default=None,
+                    help="keep the local map or not (default: the service decides by the depth, on for depth images)")
     st.add_argument("--api-key", help="sent as a Bearer token when the service requires keys (DFVO_API_KEYS)")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     st.set_defaults(func=cmd_stream)

@@ -259,6 +259,26 @@ def test_stream_reports_accuracy_and_keeps_frame_indices(
     assert "11 poses paired by frame index" in capsys.readouterr().out
 
 
+def test_stream_asks_the_service_for_the_map_or_not(
+    demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``dfvo stream --map`` on stereo (where the service would decide off) keeps a map: keyframes in the
+    answers; ``--no-map`` and the default keep none, with the same poses as each other."""
+    from service.demo import local_service
+
+    poses = {}
+    with local_service() as (url, _):
+        for flag in ("--map", "--no-map", None):
+            out = tmp_path / f"{flag}.txt"
+            args = ["stream", str(demo_root), "--url", url, "--depth", "stereo", "--flow", "dis", "--out", str(out),
+                    "--quiet", *([flag] if flag else [])]  # fmt: skip
+            assert main(args) == 0
+            printed = capsys.readouterr().out
+            assert ("local map:" in printed) == (flag == "--map"), printed
+            poses[flag] = out.read_text()
+    assert poses["--no-map"] == poses[None] != poses["--map"]
+
+
 def test_run_writes_indexed_kitti_lines(demo_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "traj.txt"
     args = ["run", str(demo_root), "--out", str(out), "--depth", "stereo", "--map", "--quiet", "--format",

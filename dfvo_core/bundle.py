@@ -13,7 +13,7 @@ of SO(3), an invertible factor, so the stationary points are the exact problem's
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +26,7 @@ from dfvo_core.triangulation import bearings_from_pixels
 __all__ = ["BundleResult", "adjust_bundle"]
 
 F64 = NDArray[np.float64]
+RobustLoss = Literal["huber", "cauchy"]
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,7 @@ def adjust_bundle(
     odometry_sigma_rel: float = 0.05,
     odometry_sigma_deg: float = 0.5,
     huber: float = 2.0,
-    loss: str = "huber",
+    loss: RobustLoss = "huber",
     max_evaluations: int = 12,
     rounds: int = 3,
 ) -> BundleResult:
@@ -230,7 +231,7 @@ def _per_residual_norm(res: F64, m: int) -> F64:
     return out
 
 
-def _robust_sqrt_weights(res: F64, m: int, c: float, loss: str) -> F64:
+def _robust_sqrt_weights(res: F64, m: int, c: float, loss: RobustLoss) -> F64:
     """√ of each residual's IRLS weight: Huber min(1, c/a), Cauchy 1/(1 + (a/c)²)."""
     a = _per_residual_norm(res, m)
     if loss == "cauchy":
@@ -238,7 +239,7 @@ def _robust_sqrt_weights(res: F64, m: int, c: float, loss: str) -> F64:
     return np.sqrt(np.minimum(1.0, c / np.maximum(a, 1e-12)))
 
 
-def _robust_cost(res: F64, m: int, c: float, loss: str) -> float:
+def _robust_cost(res: F64, m: int, c: float, loss: RobustLoss) -> float:
     """Σ ρ(‖r‖) over observations (reprojections as 2-vectors), whitened units: Huber, or Cauchy
     ``c²/2·log(1 + (a/c)²)``."""
     a = _per_residual_norm(res, m)

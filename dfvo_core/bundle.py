@@ -5,9 +5,10 @@ and the world positions of the points a free keyframe sees. Residuals, whitened 
 observation's reprojection (x and y, pixels / ``pixel_sigma_px``) and, where the keyframe had depth
 there, the point's depth against it (relative error / ``depth_sigma_rel``: the depth's weight by its
 source). A robust loss at ``huber`` σ bounds what a wrong track costs: Huber (linear beyond it) or
-Cauchy (``loss="cauchy"``, redescending: a track many σ off stops pulling at all). The Jacobian is analytic and
-sparse. A pose is updated as ``R = R(ω)·R₀, t = R(ω)·t₀ + v``; its ω-columns drop the left Jacobian
-of SO(3), an invertible factor, so the stationary points are the exact problem's.
+Cauchy (``loss="cauchy"``, redescending: a track many σ off stops pulling at all). The Jacobian is analytic
+and sparse, the optional prior from the tracker's motion between keyframes included. A pose is updated as
+``R = R(ω)·R₀, t = R(ω)·t₀ + v``; its ω-columns drop the left Jacobian of SO(3), an invertible factor, so
+the stationary points are the exact problem's.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from dfvo_core.triangulation import bearings_from_pixels
 
-__all__ = ["BundleResult", "adjust_bundle"]
+__all__ = ["BundleResult", "adjust_bundle", "odometry_residuals", "odometry_residuals_jacobian"]
 
 F64 = NDArray[np.float64]
 RobustLoss = Literal["huber", "cauchy"]
@@ -132,23 +133,13 @@ def adjust_bundle(
     def odometry(x: F64) -> F64:
         if T_prev_cur_k44 is None:
             return np.zeros(0)
-        R, t = poses(x)
-        R_ab = R[:-1] @ np.swapaxes(R[1:], 1, 2)  # camera k−1 from camera k
-        t_ab = t[:-1] - np.einsum("kij,kj->ki", R_ab, t[1:])
-        r_t = (t_ab - T_prev_cur_k44[1:, :3, 3]) / sigma_t[:, None]
-        dR = np.swapaxes(T_prev_cur_k44[1:, :3, :3], 1, 2) @ R_ab
-        r_R = Rotation.from_matrix(dR).as_rotvec() / np.deg2rad(odometry_sigma_deg)
-        return np.concatenate([r_t, r_R], axis=1).ravel()
+        return odometry_residuals(*poses(x), T_prev_cur_k44, sigma_t, odometry_sigma_deg)
 
     def odometry_jacobian(x: F64) -> F64:
-        """∂odometry/∂poses by forward differences (6 residuals a keyframe pair, few columns)."""
-        r0 = odometry(x)
-        J = np.zeros((len(r0), n_pose))
-        for c in range(n_pose):
-            x1 = x.copy()
-            x1[c] += 1e-7
-            J[:, c] = (odometry(x1) - r0) / 1e-7
-        return J
+        assert T_prev_cur_k44 is not None
+        v = np.zeros((n_kf, 3))
+        v[fixed:] = x[:n_pose].reshape(-1, 6)[:, 3:]
+        return odometry_residuals_jacobian(*poses(x), v, T_prev_cur_k44, sigma_t, odometry_sigma_deg, fixed)
 
     m, n_d = len(k_i), len(d_j)
 
@@ -222,6 +213,53 @@ def adjust_bundle(
     P_c = bearings_from_pixels(obs_kp2[k_s, p_s].astype(np.float64), K) * depth_kp[k_s, p_s].astype(np.float64)[:, None]
     X[p_s] = np.einsum("nji,nj->ni", R[k_s], P_c - t[k_s])  # R^T (P_c − t)
     return BundleResult(T, X, inlier, cost_before, cost_after, evaluations)
+
+
+def odometry_residuals(R_c_w_k33: F64, t_c_w_k3: F64, T_prev_cur_k44: F64, sigma_t_m: F64, sigma_deg: float) -> F64:
+    """The window's motion between consecutive keyframes against the tracker's (``T_prev_cur_k44[k]``:
+    camera k−1 from camera k, entry 0 unused), whitened: per pair, the translation's 3 residuals (σ
+    ``sigma_t_m[k−1]``), then the rotation's (the rotation vector of prior⁻¹ · adjusted, σ ``sigma_deg``)."""
+    R_ab = R_c_w_k33[:-1] @ np.swapaxes(R_c_w_k33[1:], 1, 2)  # camera k−1 from camera k
+    t_ab = t_c_w_k3[:-1] - np.einsum("kij,kj->ki", R_ab, t_c_w_k3[1:])
+    r_t = (t_ab - T_prev_cur_k44[1:, :3, 3]) / sigma_t_m[:, None]
+    dR = np.swapaxes(T_prev_cur_k44[1:, :3, :3], 1, 2) @ R_ab
+    r_R = Rotation.from_matrix(dR).as_rotvec() / np.deg2rad(sigma_deg)
+    return np.concatenate([r_t, r_R], axis=1).ravel()
+
+
+def odometry_residuals_jacobian(R_c_w_k33: F64, t_c_w_k3: F64, v_k3: F64, T_prev_cur_k44: F64, sigma_t_m: F64,
+                                sigma_deg: float, fixed: int) -> F64:  # fmt: skip
+    """(6(K−1), 6(K−fixed)) ∂ :func:`odometry_residuals` / ∂ the free poses, analytic, in the left
+    perturbations the reprojections' columns use: a pose's ω turns ``R`` and ``t − v`` (``v_k3``: its
+    translation update so far), its v moves ``t``. (The ω-columns so differ from the exact ones by SO(3)'s
+    left Jacobian, as the reprojections' do: the stationary points are the same.)"""
+    R, t, v = R_c_w_k33, t_c_w_k3, v_k3
+    n_kf = len(R)
+    R_ab = R[:-1] @ np.swapaxes(R[1:], 1, 2)
+    R_p_T = np.swapaxes(T_prev_cur_k44[1:, :3, :3], 1, 2)
+    J_inv = _so3_left_jacobian_inverse(Rotation.from_matrix(R_p_T @ R_ab).as_rotvec())
+    s_t, s_R = sigma_t_m[:, None, None], np.deg2rad(sigma_deg)
+    eye, zero = np.broadcast_to(np.eye(3), R_ab.shape), np.zeros_like(R_ab)
+    # (pair, 6, 6) blocks: rows (r_t, r_R), columns (ω, v) of keyframe k−1 (a) and of keyframe k (b)
+    d_t_ab_d_w_a = _skew_n33(np.einsum("kij,kj->ki", R_ab, t[1:])) - _skew_n33(t[:-1] - v[:-1])
+    block_a = np.block([[d_t_ab_d_w_a / s_t, eye / s_t], [J_inv @ R_p_T / s_R, zero]])
+    block_b = np.block([[-R_ab @ _skew_n33(v[1:]) / s_t, -R_ab / s_t], [-J_inv @ R_p_T @ R_ab / s_R, zero]])
+    J = np.zeros((6 * (n_kf - 1), 6 * (n_kf - fixed)))
+    for pair in range(n_kf - 1):
+        for block, pose in ((block_a, pair), (block_b, pair + 1)):
+            if pose >= fixed:
+                J[6 * pair : 6 * pair + 6, 6 * (pose - fixed) : 6 * (pose - fixed) + 6] = block[pair]
+    return J
+
+
+def _so3_left_jacobian_inverse(theta_n3: F64) -> F64:
+    """(N,3,3) the inverse of SO(3)'s left Jacobian at each rotation vector (its series near 0)."""
+    a = np.linalg.norm(theta_n3, axis=1)[:, None, None]
+    W = _skew_n33(theta_n3)
+    small = a < 1e-5
+    safe = np.where(small, 1.0, a)
+    c = np.where(small, 1.0 / 12.0, 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+    return np.eye(3) - 0.5 * W + c * (W @ W)
 
 
 def _per_residual_norm(res: F64, m: int) -> F64:

@@ -7,7 +7,9 @@ poses after the first perturbed by 1 cm–5 cm and 0.5°. Timed: :func:`dfvo_cor
 gtsam``; BSD), GTSAM's Levenberg–Marquardt on the same factors (projection, range prior from the
 depth, Huber on both, the first pose fixed): the measurement that chose the solver. Budgets:
 ``iterations`` evaluations for SciPy (in 3 reweighted rounds, as the map runs it), ``iterations``
-Levenberg–Marquardt iterations for GTSAM.
+Levenberg–Marquardt iterations for GTSAM. ``scipy_motion_prior``: SciPy again with the map's optional
+prior from the tracker's motion between keyframes (here the truth's, its rotation 0.1° off; rotation only,
+as ``[map] odometry_sigma_rel`` = 10 makes it), which costs what its analytic Jacobian costs.
 """
 
 from __future__ import annotations
@@ -58,10 +60,22 @@ def _error_m(T_c_w: np.ndarray, T_w: np.ndarray) -> float:
     return float(np.median([np.linalg.norm(se3_inverse(T_c_w[k])[:3, 3] - T_w[k, :3, 3]) for k in range(1, len(T_w))]))
 
 
-def _scipy(w: dict[str, Any], evaluations: int) -> tuple[float, float]:
+def _motion_prior(w: dict[str, Any], seed: int) -> np.ndarray:
+    """(K,4,4) camera k−1 from camera k as the truth has it, each rotation 0.1° off."""
+    rng = np.random.default_rng(seed + 1000)
+    T_w = w["T_w"]
+    prior = np.tile(np.eye(4), (len(T_w), 1, 1))
+    for k in range(1, len(T_w)):
+        prior[k] = se3_inverse(T_w[k - 1]) @ T_w[k]
+        prior[k, :3, :3] = Rotation.from_rotvec(rng.normal(0, np.deg2rad(0.1), 3)).as_matrix() @ prior[k, :3, :3]
+    return prior
+
+
+def _scipy(w: dict[str, Any], evaluations: int, prior: np.ndarray | None = None) -> tuple[float, float]:
     start = time.perf_counter()
     r = adjust_bundle(K, w["start"], w["X0"], w["obs"], w["depth"], pixel_sigma_px=PIXEL_SIGMA,
-                      depth_sigma_rel=DEPTH_SIGMA, huber=HUBER, max_evaluations=evaluations)  # fmt: skip
+                      depth_sigma_rel=DEPTH_SIGMA, huber=HUBER, max_evaluations=evaluations, T_prev_cur_k44=prior,
+                      odometry_sigma_rel=10.0, odometry_sigma_deg=0.1)  # fmt: skip
     return (time.perf_counter() - start) * 1e3, _error_m(r.T_c_w_k44, w["T_w"])
 
 
@@ -103,10 +117,11 @@ def bench_bundle(windows: int = 8, keyframes: int = 6, points: int = 250, evalua
     """Median ms and median pose error over ``windows`` synthetic windows, per solver (interleaved)."""
     data = [synthetic_window(keyframes, points, seed) for seed in range(windows)]
     _scipy(data[0], evaluations)  # warm-up
-    scipy_runs = []
+    scipy_runs, prior_runs = [], []
     gtsam_runs: list[tuple[float, float]] = []
-    for w in data:
+    for seed, w in enumerate(data):
         scipy_runs.append(_scipy(w, evaluations))
+        prior_runs.append(_scipy(w, evaluations, _motion_prior(w, seed)))
         g = _gtsam(w, evaluations)
         if g is not None:
             gtsam_runs.append(g)
@@ -119,7 +134,9 @@ def bench_bundle(windows: int = 8, keyframes: int = 6, points: int = 250, evalua
                 "median_error_m": statistics.median(r[1] for r in runs)}  # fmt: skip
 
     out: dict[str, Any] = {"windows": windows, "keyframes": keyframes, "points": points, "iterations": evaluations,
-           "error_before_m": before, "scipy": summary(scipy_runs), "gtsam": summary(gtsam_runs)}  # fmt: skip
+           "error_before_m": before, "scipy": summary(scipy_runs), "scipy_motion_prior": summary(prior_runs),
+           "gtsam": summary(gtsam_runs)}  # fmt: skip
+    out["motion_prior_over_scipy_time"] = out["scipy_motion_prior"]["median_ms"] / out["scipy"]["median_ms"]
     if out["gtsam"] is not None and out["scipy"] is not None:
         out["gtsam_over_scipy_time"] = out["gtsam"]["median_ms"] / out["scipy"]["median_ms"]
     return out

@@ -42,12 +42,13 @@ def cmd_bench_bundle(args: argparse.Namespace) -> int:
         return 0
     print(f"dfvo bench bundle: {r['windows']} synthetic windows of {r['keyframes']} keyframes × {r['points']} points, "
           f"{r['iterations']} iterations; pose error before {r['error_before_m']:.4f} m (median)")
-    for name in ("scipy", "gtsam"):
+    for name in ("scipy", "scipy_motion_prior", "gtsam"):
         s = r[name]
         if s is None:
-            print(f"  {name:<6} not installed (pip install gtsam): not measured")
+            print(f"  {name:<18} not installed (pip install gtsam): not measured")
         else:
-            print(f"  {name:<6} median {s['median_ms']:.1f} ms a window, pose error {s['median_error_m']:.4f} m")
+            print(f"  {name:<18} median {s['median_ms']:.1f} ms a window, pose error {s['median_error_m']:.4f} m")
+    print(f"  the motion prior takes {r['motion_prior_over_scipy_time']:.2f}× SciPy's time without it")
     if "gtsam_over_scipy_time" in r:
         print(f"  GTSAM takes {r['gtsam_over_scipy_time']:.2f}× SciPy's time")
     return 0

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dfvo_core import DfvoConfig, FlowPair, Frame, OdometryState, StateError, VisualOdometry
-from dfvo_core.bundle import adjust_bundle
+from dfvo_core.bundle import adjust_bundle, odometry_residuals, odometry_residuals_jacobian
 from dfvo_core.errors import ConfigError
 from dfvo_core.local_map import MapState, refined_trajectory
 from dfvo_core.se3 import se3_inverse
@@ -100,6 +100,42 @@ def test_a_redescending_cost_lets_many_wrong_tracks_go() -> None:
             worst = max(np.linalg.norm(se3_inverse(r.T_c_w_k44[k])[:3, 3] - w["T_w"][k, :3, 3]) for k in range(1, n_kf))
             out.append(float(worst))
     assert np.mean(errors["cauchy"]) < 0.6 * np.mean(errors["huber"])
+
+
+def test_the_odometry_prior_s_jacobian_is_its_residuals_derivative() -> None:
+    """The analytic ∂(motion prior)/∂poses against central differences, in the left perturbations the
+    adjustment steps in (R ← Exp(δ)·R, t ← Exp(δ)·(t − v) + v; v moves t), with the window's poses and
+    updates away from the prior and from zero, two keyframes fixed or one."""
+    rng = np.random.default_rng(7)
+    n_kf = 5
+    R = Rotation.from_rotvec(rng.normal(0, 0.3, (n_kf, 3))).as_matrix()
+    t, v = rng.normal(0, 1.0, (n_kf, 3)), rng.normal(0, 0.2, (n_kf, 3))
+    prior = np.tile(np.eye(4), (n_kf, 1, 1))
+    prior[1:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.2, (n_kf - 1, 3))).as_matrix()
+    prior[1:, :3, 3] = rng.normal(0, 0.5, (n_kf - 1, 3))
+    sigma_t = rng.uniform(0.01, 0.05, n_kf - 1)
+    for fixed in (1, 2):
+        v_free = v.copy()
+        v_free[:fixed] = 0.0
+        J = odometry_residuals_jacobian(R, t, v_free, prior, sigma_t, 0.3, fixed)
+        assert J.shape == (6 * (n_kf - 1), 6 * (n_kf - fixed))
+        J_num = np.zeros_like(J)
+        h = 1e-6
+        for k in range(fixed, n_kf):
+            for c in range(6):
+                step = np.zeros(3)
+                step[c % 3] = h
+                out = []
+                for sign in (1.0, -1.0):
+                    R1, t1 = R.copy(), t.copy()
+                    if c < 3:
+                        dR = Rotation.from_rotvec(sign * step).as_matrix()
+                        R1[k], t1[k] = dR @ R[k], dR @ (t[k] - v_free[k]) + v_free[k]
+                    else:
+                        t1[k] = t[k] + sign * step
+                    out.append(odometry_residuals(R1, t1, prior, sigma_t, 0.3))
+                J_num[:, 6 * (k - fixed) + c] = (out[0] - out[1]) / (2 * h)
+        assert np.abs(J - J_num).max() < 1e-5 * np.abs(J_num).max()
 
 
 def test_refined_trajectory_moves_frames_with_their_keyframe() -> None:

@@ -25,6 +25,22 @@ def depth_kind(value: str) -> DepthKind | str:
     return DepthKind.IMAGE if value == "files" else (value if value == AUTO else DepthKind(value))
 
 
+def frames_arg(text: str) -> tuple[int, int | None, int]:
+    """``--frames``: ``START:STOP[:STEP]`` as a Python slice of the sequence's frames (``10:``, ``:200``,
+    ``0:300:2``); (start, stop or None, step)."""
+    expected = "expected START:STOP[:STEP] (frame positions, e.g. 100:400 or 0:300:2; either end may be left out)"
+    parts = text.strip().split(":")
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"{expected}, got {text!r}")
+    try:
+        start, stop, step = (int(p) if p.strip() else None for p in (*parts, "")[:3])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{expected}, got {text!r}") from exc
+    if (start is not None and start < 0) or (stop is not None and stop < 0) or (step is not None and step < 1):
+        raise argparse.ArgumentTypeError(f"START and STOP are ≥ 0 and STEP ≥ 1, got {text!r}")
+    return start or 0, stop, step or 1
+
+
 def intrinsics_arg(text: str) -> list[float]:
     """``--intrinsics``: fx,fy,cx,cy and up to five distortion values, all numbers."""
     expected = "expected fx,fy,cx,cy[,k1,k2,p1,p2,k3] (4 to 9 comma-separated numbers)"

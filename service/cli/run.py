@@ -23,12 +23,13 @@ from service.cli.common import (
     FORMAT_HELP,
     depth_kind,
     format_metrics,
+    frames_arg,
     intrinsics_arg,
     load_config,
     method_counts,
     progress_bar,
 )
-from service.io.datasets import Sequence
+from service.io.datasets import DatasetError, Sequence
 from service.io.trajectory import TrajectoryFormat, pairs_for_eval, read_trajectory
 
 if TYPE_CHECKING:
@@ -39,6 +40,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from service.io.datasets import open_sequence
 
     seq = open_sequence(args.source, args.intrinsics)
+    if args.frames is not None:
+        start, stop, step = args.frames
+        if TrajectoryFormat(args.format) is TrajectoryFormat.KITTI and (start, step) != (0, 1):
+            raise DatasetError(f"--frames {start}:{'' if stop is None else stop}:{step} with --format kitti: a plain "
+                               "KITTI file's line N is frame N; use --format kitti-indexed or tum")  # fmt: skip
+        seq = seq.sliced(start, stop, step)
     return track_and_report(seq, args)
 
 
@@ -193,6 +200,9 @@ def add_commands(sub: Any) -> None:
                    help="folder of extra model sets, one sub-folder each (default: $DFVO_MODEL_DIR)")
     r.add_argument("--config", help="TOML or JSON file overriding any part of the configuration")
     r.add_argument("--intrinsics", type=intrinsics_arg, help="fx,fy,cx,cy[,k1,k2,p1,p2,k3] at the native image size")
+    r.add_argument("--frames", type=frames_arg, metavar="START:STOP[:STEP]",
+                   help="track only these frames (a Python slice of the sequence: 100:400, 0:300:2); they keep "
+                   "their indices, and the evaluation covers them only")  # fmt: skip
     r.add_argument("--gt-scale", help="ground-truth trajectory: take each frame's translation length from it")
     r.add_argument("--gt", help="ground-truth trajectory for the final evaluation (else the dataset's own)")
     r.add_argument("--plot-align", choices=[a.value for a in Alignment], default="none",

@@ -287,3 +287,40 @@ def test_run_writes_indexed_kitti_lines(demo_root: Path, tmp_path: Path) -> None
     for path in (out, tmp_path / "traj.refined.txt"):
         lines = path.read_text().splitlines()
         assert [int(line.split()[0]) for line in lines] == list(range(12)) and len(lines[0].split()) == 13
+
+
+def test_run_tracks_a_range_of_frames_with_their_indices(
+    demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--frames 2:11:3`` tracks frames 2, 5, 8 (each with its own index, ground truth and stereo depth) and
+    scores them against their own ground truth; the same frames as a prefix keep a plain KITTI file."""
+    out = tmp_path / "part.txt"
+    args = ["run", str(demo_root), "--out", str(out), "--depth", "stereo", "--quiet", "--json", "--frames", "2:11:3",
+            "--format", "kitti-indexed"]  # fmt: skip
+    assert main(args) == 0
+    assert [int(line.split()[0]) for line in out.read_text().splitlines()] == [2, 5, 8]
+    diag = [json.loads(line) for line in out.with_name("part.frames.jsonl").read_text().splitlines()]
+    assert [d["frame"] for d in diag] == [2, 5, 8] and diag[0]["method"] == "initial"
+    assert all(d["method"] != "constant_motion" for d in diag[1:])  # each step of 3 frames is measured
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert metrics["none"]["num_frames"] == 3 and metrics["none"]["ate"] < 0.05
+    prefix = tmp_path / "prefix.txt"
+    assert main(["run", str(demo_root), "--out", str(prefix), "--depth", "stereo", "--quiet", "--frames", ":6"]) == 0
+    assert len(read_trajectory(prefix)) == 6
+
+
+def test_a_frame_range_that_cannot_be_tracked_or_written_is_an_error(
+    demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = str(tmp_path / "x.txt")
+    assert main(["run", str(demo_root), "--out", out, "--frames", "3:4", "--format", "tum"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"dfvo: error: frames 3:4:1 leave 1 of 12 frames of {demo_root.name}; tracking needs two at least"
+    )
+    assert main(["run", str(demo_root), "--out", out, "--frames", "3:"]) == 2
+    assert "a plain KITTI file's line N is frame N; use --format kitti-indexed or tum" in capsys.readouterr().err
+    for bad in ("3", "a:b", "1:2:0", "-1:5", "1:2:3:4"):
+        with pytest.raises(SystemExit) as exit_:
+            main(["run", str(demo_root), "--out", out, "--frames", bad])
+        assert exit_.value.code == 2
+        assert capsys.readouterr().err.splitlines()[-1].startswith("dfvo run: error: argument --frames: ")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -77,6 +77,30 @@ class Sequence:
     @property
     def has_depth(self) -> bool:
         return any(s.depth is not None for s in self.specs)
+
+    def sliced(self, start: int = 0, stop: int | None = None, step: int = 1) -> Sequence:
+        """The frames at positions ``start:stop:step`` (Python's slice, ``start`` ≥ 0, ``step`` ≥ 1), each
+        keeping its index, timestamp and ground truth: ``dfvo run --frames``. DatasetError when it leaves
+        fewer than two."""
+        if start < 0 or step < 1 or (stop is not None and stop < 0):
+            raise DatasetError(f"a frame range needs start ≥ 0, stop ≥ 0 and step ≥ 1, got {start}:{stop}:{step}")
+        specs = self.specs[start:stop:step]
+        if len(specs) < 2:
+            raise DatasetError(f"frames {start}:{'' if stop is None else stop}:{step} leave {len(specs)} of "
+                               f"{len(self.specs)} frames of {self.name}; tracking needs two at least")  # fmt: skip
+        keep = {s.index for s in specs}
+        frame_iter = self.frame_iter
+
+        def frames() -> Iterator[Frame]:  # a decoder's frames: those the range keeps, up to its last
+            assert frame_iter is not None
+            last = max(keep)
+            for frame in frame_iter():
+                if frame.index > last:
+                    return
+                if frame.index in keep:
+                    yield frame
+
+        return replace(self, specs=specs, frame_iter=None if frame_iter is None else frames)
 
     def frames(self, right: bool = False, depth: bool = False) -> Iterator[Frame]:
         if self.frame_iter is not None:

@@ -260,7 +260,7 @@ def street_trajectory(n: int, step_m: float = 0.8, seed: int = 0) -> list[F64]:
 
 
 
-HANDHELD_MOTIONS = ("orbit", "turn", "sweep")
+HANDHELD_MOTIONS = ("orbit", "turn", "sweep", "fast-turn")
 
 
 def _look_at(position: F64, target: F64) -> F64:
@@ -288,12 +288,13 @@ def handheld_trajectory(n: int, motion: str = "orbit", seed: int = 0, fps: float
     ``orbit``: an object-centred arc of ~1.2 cm per frame around the table (starting and ending
     slowly); ``turn``: rotation-dominant roll, pitch and yaw (up to ~1.5°/frame) about a wrist 8 cm
     behind the camera, ~3 mm per frame; ``sweep``: side-to-side and up-and-down translation over the
-    desk with small rotations. All carry hand tremor (4–9 Hz, ~0.1° and ~0.5 mm).
+    desk with small rotations; ``fast-turn``: the turn at 2.2× its speed (2–4°/frame, as TUM fr1/rpy's
+    fastest turns). All carry hand tremor (4–9 Hz, ~0.1° and ~0.5 mm).
     """
     if motion not in HANDHELD_MOTIONS:
         raise ValueError(f"motion must be one of {HANDHELD_MOTIONS}, not {motion!r}")
     rng = np.random.default_rng(seed)
-    t = np.arange(n) / fps
+    t = np.arange(n) * (2.2 if motion == "fast-turn" else 1.0) / fps
     tremor_f = rng.uniform(4.0, 9.0, (6, 3))
     tremor_phase = rng.uniform(0, 2 * np.pi, (6, 3))
     poses = []
@@ -307,7 +308,7 @@ def handheld_trajectory(n: int, motion: str = "orbit", seed: int = 0, fps: float
             angle = (progress - 0.5) * 0.012 * n / 1.4
             position = target + np.array([1.4 * np.sin(angle), -0.5 + 0.05 * np.sin(t[k]), -1.4 * np.cos(angle)])
             R = _look_at(position, target)
-        elif motion == "turn":
+        elif motion in ("turn", "fast-turn"):
             roll, pitch, yaw = (a * np.sin(2 * np.pi * t[k] / p + ph) for a, p, ph in
                                 ((0.25, 3.1, 0.3), (0.2, 2.3, 1.1), (0.35, 3.7, 2.0)))  # fmt: skip
             R = _rot(pitch, yaw, roll)

@@ -73,6 +73,7 @@ SUITE = (
     SuiteSequence("synthetic/handheld-orbit", "synthetic room, object-centred hand-held arc"),
     SuiteSequence("synthetic/handheld-turn", "synthetic room, rotation-dominant hand-held turns"),
     SuiteSequence("synthetic/handheld-sweep", "synthetic room, hand-held sweep over a desk"),
+    SuiteSequence("synthetic/handheld-fast-turn", "synthetic room, fast hand-held turns, motion blur"),
 )
 SYNTHETIC_FRAMES = 120
 MODES = (TrackingMode.HYBRID, TrackingMode.ESSENTIAL, TrackingMode.PNP)

@@ -3,7 +3,9 @@
 :class:`~dfvo_core.synthetic.RoomScene` seen along a :func:`~dfvo_core.synthetic.handheld_trajectory`,
 at 30 Hz, with a Kinect-like camera: ``rgb/`` (grey PNG), ``depth/`` (16-bit PNG, metres × 5000, exact
 to 0.2 mm), ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` (TUM rows, camera-to-world) and
-``camera.txt``. Any tool that reads TUM (``dfvo run``, ``dfvo bench suite``, evo) reads it unchanged.
+``camera.txt``. ``fast-turn`` frames are motion-blurred: each image is the mean of renders across its
+exposure (:data:`HANDHELD_EXPOSURE`), its depth and pose those of the exposure's middle. Any tool that
+reads TUM (``dfvo run``, ``dfvo bench suite``, evo) reads it unchanged.
 """
 
 from __future__ import annotations
@@ -17,11 +19,13 @@ from dfvo_core import Intrinsics
 from dfvo_core.synthetic import HANDHELD_MOTIONS, RoomScene, handheld_trajectory
 from service.io.trajectory import PoseEntry, TrajectoryFormat, write_trajectory
 
-__all__ = ["HANDHELD_CAMERA", "HANDHELD_FPS", "render_handheld_sequence"]
+__all__ = ["HANDHELD_CAMERA", "HANDHELD_EXPOSURE", "HANDHELD_FPS", "render_handheld_sequence"]
 
 HANDHELD_CAMERA = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
 HANDHELD_FPS = 30.0
+HANDHELD_EXPOSURE = {"fast-turn": 0.6}  # motion blur: the exposure in frames (none for the others)
 _DEPTH_SCALE = 5000.0
+_SUBFRAMES = 8  # renders a blurred frame averages over its exposure
 
 
 def render_handheld_sequence(
@@ -32,16 +36,28 @@ def render_handheld_sequence(
     if motion not in HANDHELD_MOTIONS:
         raise ValueError(f"motion must be one of {HANDHELD_MOTIONS}, not {motion!r}")
     size = f"{camera.width}x{camera.height}"
-    stamp = f"room seed {seed}, {motion}, {frames} frames, camera {camera.K.ravel().tolist()} {size}\n"
+    exposure = HANDHELD_EXPOSURE.get(motion, 0.0)
+    blur = f", exposure {exposure} frames" if exposure else ""
+    stamp = f"room seed {seed}, {motion}, {frames} frames, camera {camera.K.ravel().tolist()} {size}{blur}\n"
     if (root / "sequence.txt").is_file() and (root / "sequence.txt").read_text() == stamp:
         return root
     scene = RoomScene(seed)
-    poses = handheld_trajectory(frames, motion, seed, HANDHELD_FPS)
+    if exposure:  # each frame at the middle of its exposure, its image the mean of renders across it
+        S = _SUBFRAMES
+        dense = handheld_trajectory(frames * S + S, motion, seed, HANDHELD_FPS * S)
+        mids = [k * S + S // 2 for k in range(frames)]
+        poses = [dense[m] for m in mids]
+    else:
+        poses = handheld_trajectory(frames, motion, seed, HANDHELD_FPS)
     for sub in ("rgb", "depth"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     names = []
     for k, T_w_c in enumerate(poses):
         grey, depth = scene.render(camera, T_w_c)
+        if exposure:
+            offsets = np.unique(np.rint((np.arange(S) / (S - 1) - 0.5) * exposure * S).astype(int))
+            grey = np.mean([scene.render(camera, dense[mids[k] + j])[0].astype(np.float32) for j in offsets], axis=0)
+            grey = grey.round().astype(np.uint8)
         name = f"{k / HANDHELD_FPS:.6f}.png"
         cv2.imwrite(str(root / "rgb" / name), grey)
         cv2.imwrite(str(root / "depth" / name), np.clip(np.rint(depth * _DEPTH_SCALE), 0, 65535).astype(np.uint16))

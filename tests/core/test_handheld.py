@@ -56,6 +56,8 @@ def test_room_scene_and_handheld_trajectories() -> None:
         deg = np.median([so3_angle_deg(T[:3, :3]) for T in steps])
         if motion == "turn":  # rotation-dominant: ~1° and a few mm per frame
             assert deg > 0.5 and mm < 4.0
+        elif motion == "fast-turn":  # the same at 2.2×: 2–4°/frame, as TUM fr1/rpy's fastest
+            assert 1.5 < deg < 4.0 and mm < 10.0
         else:
             assert 5.0 < mm < 25.0
     with pytest.raises(ValueError):

@@ -114,3 +114,29 @@ def test_kitti_raw_drive(tmp_path: Path) -> None:
     assert seq.kind == "kitti_raw" and len(seq) == 3 and seq.has_right
     assert seq.baseline_m == pytest.approx((44.8 + 339) / 720)
     assert seq.specs[1].timestamp == pytest.approx(0.1033113, abs=1e-5)
+
+
+def test_the_fast_turn_is_rendered_with_motion_blur(tmp_path: Path) -> None:
+    """``synthetic/handheld-fast-turn``: each image is the mean of renders across 0.6 of a frame, its depth
+    and ground truth those of the exposure's middle; it reads back as a TUM folder, and a changed exposure
+    would re-render it (the folder's stamp names it)."""
+    from dfvo_core import Intrinsics
+    from dfvo_core.synthetic import RoomScene, handheld_trajectory
+    from service.io.handheld import HANDHELD_EXPOSURE, render_handheld_sequence
+
+    camera = Intrinsics(131.25, 131.25, 79.5, 59.5, 160, 120)
+    root = render_handheld_sequence(tmp_path / "fast", "fast-turn", frames=4, camera=camera)
+    assert "exposure 0.6 frames" in (root / "sequence.txt").read_text() and HANDHELD_EXPOSURE["fast-turn"] == 0.6
+    seq = open_sequence(root)
+    frames = list(seq.frames(depth=True))
+    assert len(frames) == 4 and seq.ground_truth is not None
+    dense = handheld_trajectory(4 * 8 + 8, "fast-turn", 0, 30.0 * 8)
+    scene = RoomScene(0)
+    for frame in frames[1:]:
+        middle = dense[frame.index * 8 + 4]
+        assert np.allclose(seq.ground_truth[frame.index], middle, atol=1e-5)
+        sharp, depth = scene.render(camera, middle)
+        assert frame.depth_m is not None and np.allclose(frame.depth_m, np.rint(depth * 5000) / 5000, atol=1e-4)
+        energy = [float(np.mean(np.abs(cv2.Sobel(im.astype(np.float32), cv2.CV_32F, 1, 0))))
+                  for im in (frame.image, sharp)]  # fmt: skip
+        assert energy[0] < 0.9 * energy[1]  # blurred: less gradient than the sharp render at the same pose

@@ -47,17 +47,19 @@ def render_handheld_sequence(
         dense = handheld_trajectory(frames * S + S, motion, seed, HANDHELD_FPS * S)
         mids = [k * S + S // 2 for k in range(frames)]
         poses = [dense[m] for m in mids]
+        offsets = np.unique(np.rint((np.arange(S) / (S - 1) - 0.5) * exposure * S).astype(int))
     else:
         poses = handheld_trajectory(frames, motion, seed, HANDHELD_FPS)
     for sub in ("rgb", "depth"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     names = []
     for k, T_w_c in enumerate(poses):
-        grey, depth = scene.render(camera, T_w_c)
-        if exposure:
-            offsets = np.unique(np.rint((np.arange(S) / (S - 1) - 0.5) * exposure * S).astype(int))
-            grey = np.mean([scene.render(camera, dense[mids[k] + j])[0].astype(np.float32) for j in offsets], axis=0)
-            grey = grey.round().astype(np.uint8)
+        if exposure:  # the middle's render gives the depth, and its image joins the mean
+            renders = {int(j): scene.render(camera, dense[mids[k] + j]) for j in sorted({0, *offsets})}
+            depth = renders[0][1]
+            grey = np.mean([renders[int(j)][0].astype(np.float32) for j in offsets], axis=0).round().astype(np.uint8)
+        else:
+            grey, depth = scene.render(camera, T_w_c)
         name = f"{k / HANDHELD_FPS:.6f}.png"
         cv2.imwrite(str(root / "rgb" / name), grey)
         cv2.imwrite(str(root / "depth" / name), np.clip(np.rint(depth * _DEPTH_SCALE), 0, 65535).astype(np.uint16))

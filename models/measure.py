@@ -5,9 +5,10 @@ service track whatever a measurer gives them (``VisualOdometry.measurement`` →
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,21 +46,33 @@ class InThreadMeasurer:
     def __init__(self, depth_source: DepthSource | None, flow_source: FlowSource) -> None:
         self.depth_source, self.flow_source = depth_source, flow_source
 
+    def depth(self, frame: PreparedFrame, want: bool = True) -> tuple[NDArray[np.float32] | None, dict[str, float]]:
+        """The frame's depth (None without a depth source or when not wanted) and its timing."""
+        clock = StageClock()
+        if self.depth_source is None or not want:
+            return None, {}
+        with clock.stage("depth"):
+            depth = self.depth_source.depth(frame)
+        return depth, clock.ms
+
+    def flow(
+        self, frame: PreparedFrame, image_ref_work: NDArray[np.uint8] | None
+    ) -> tuple[FlowPair | None, dict[str, float]]:
+        """Flow from the reference image to the frame and back (None for a stream's first frame), timed."""
+        clock = StageClock()
+        if image_ref_work is None:
+            return None, {}
+        with clock.stage("flow"):
+            flow = self.flow_source.flow_pair(image_ref_work, frame.image_work)
+        return flow, clock.ms
+
     def submit(
         self, stream: str, frame: PreparedFrame, image_ref_work: NDArray[np.uint8] | None, want_depth: bool = True
     ) -> Future[InferenceResult]:
         future: Future[InferenceResult] = Future()
-        clock = StageClock()
         try:
-            depth = None
-            if self.depth_source is not None and want_depth:
-                with clock.stage("depth"):
-                    depth = self.depth_source.depth(frame)
-            flow = None
-            if image_ref_work is not None:
-                with clock.stage("flow"):
-                    flow = self.flow_source.flow_pair(image_ref_work, frame.image_work)
-            future.set_result(InferenceResult(depth, flow, clock.ms))
+            (depth, depth_ms), (flow, flow_ms) = self.depth(frame, want_depth), self.flow(frame, image_ref_work)
+            future.set_result(InferenceResult(depth, flow, {**depth_ms, **flow_ms}))
         except Exception as exc:  # raised where the result is read, as a pool's failure would be
             future.set_exception(exc)
         return future
@@ -69,21 +82,43 @@ class InThreadMeasurer:
 
 
 class AheadMeasurer:
-    """An in-thread measurer's calls, made in order on one thread of their own: depth and flow of the
-    next frames run while the caller tracks this one (``dfvo run`` in one process). Same calls, same
-    order, so the same results as :class:`InThreadMeasurer`."""
+    """An in-thread measurer's calls on two threads of their own, one for depth and one for flow: depth and
+    flow of the next frames run while the caller tracks this one, and beside each other (``dfvo run`` in
+    one process; a pool worker runs them the same way). Each source is still called in order from one
+    thread, so the results are those of :class:`InThreadMeasurer`, bit for bit. On two cores, the lanes
+    made kitti/07 ~1.2x faster end to end than one measuring thread (README, issue 18)."""
 
     def __init__(self, inner: InThreadMeasurer) -> None:
         self.inner = inner
-        self._thread = ThreadPoolExecutor(1, thread_name_prefix="dfvo-measure")
+        self._depth = ThreadPoolExecutor(1, thread_name_prefix="dfvo-depth")
+        self._flow = ThreadPoolExecutor(1, thread_name_prefix="dfvo-flow")
 
     def submit(
         self, stream: str, frame: PreparedFrame, image_ref_work: NDArray[np.uint8] | None, want_depth: bool = True
     ) -> Future[InferenceResult]:
-        return self._thread.submit(lambda: self.inner.submit(stream, frame, image_ref_work, want_depth).result())
+        depth_f = self._depth.submit(self.inner.depth, frame, want_depth)
+        flow_f = self._flow.submit(self.inner.flow, frame, image_ref_work)
+        out: Future[InferenceResult] = Future()
+        lock, finished = threading.Lock(), [0]
+
+        def joined(_: Future[Any]) -> None:
+            with lock:  # both lanes may finish at once: the second to finish sets the result
+                finished[0] += 1
+                if finished[0] < 2:
+                    return
+            try:
+                (depth, depth_ms), (flow, flow_ms) = depth_f.result(), flow_f.result()
+                out.set_result(InferenceResult(depth, flow, {**depth_ms, **flow_ms}))
+            except BaseException as exc:  # a lane's failure (or its cancelling at close) is the frame's
+                out.set_exception(exc)
+
+        depth_f.add_done_callback(joined)
+        flow_f.add_done_callback(joined)
+        return out
 
     def close(self) -> None:
-        self._thread.shutdown(wait=True, cancel_futures=True)
+        self._depth.shutdown(wait=True, cancel_futures=True)
+        self._flow.shutdown(wait=True, cancel_futures=True)
 
 
 class Lookahead:

@@ -20,7 +20,7 @@ from dfvo_core.evaluation import Alignment, OdometryMetrics, evaluate_odometry
 from dfvo_core.local_map import refined_trajectory
 from dfvo_core.sources.base import FlowSource
 from models.measure import AheadMeasurer, InThreadMeasurer, Lookahead
-from models.recipe import DepthKind, FlowKind, SourceRecipe, build_sources, config_for
+from models.recipe import DepthKind, FlowKind, NetworkCache, SourceRecipe, build_sources, config_for
 from models.registry import ModelSet
 from service.io.datasets import DatasetError, Sequence
 from service.io.datasets.tum import associate
@@ -81,10 +81,10 @@ def recipe_for(
 
 
 def build_odometry(seq: Sequence, recipe: SourceRecipe, config: DfvoConfig,
-                   flow: FlowSource | None = None) -> VisualOdometry:  # fmt: skip
+                   flow: FlowSource | None = None, threads: int | None = None) -> VisualOdometry:  # fmt: skip
     """The recipe's pipeline for ``seq``; ``flow``: another flow source in place of the recipe's (what
-    ``dfvo bench flows`` compares)."""
-    depth_source, flow_source = build_sources(recipe)
+    ``dfvo bench flows`` compares); ``threads``: the networks' intra-op threads (None: every core)."""
+    depth_source, flow_source = build_sources(recipe, NetworkCache(recipe.precision, threads))
     return VisualOdometry(seq.camera, flow or flow_source, depth_source, config_for(recipe, config))
 
 
@@ -226,7 +226,7 @@ def run_sequence(
     frames = read_ahead(frames, 2)  # decoding the next images overlaps the tracking too
     results: list[FrameResult] = []
     with out.open("w") as traj, diag.open("w") as dj:
-        # in one process, depth and flow of the next frames run on a thread of their own (AheadMeasurer)
+        # in one process, depth and flow of the next frames run on threads of their own (AheadMeasurer)
         measurer = pool or AheadMeasurer(InThreadMeasurer(vo.depth_source, vo.flow_source))
         try:
             for result in measured_results(vo, frames, measurer):

@@ -77,7 +77,13 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
     config = load_config(args.config)
     if args.map is not None:  # --map / --no-map over the configuration (auto: on for depth images)
         config = config.merged({"map": {"enabled": args.map}})
-    vo = build_odometry(seq, recipe, config)
+    threads = None
+    if not args.workers:  # depth, flow and tracking run beside each other: each gets a share of the cores
+        import cv2  # (the pool's rule, cores / 2): nested threads oversubscribed two cores (README, issue 18)
+
+        threads = max(1, (os.cpu_count() or 1) // 2)
+        cv2.setNumThreads(threads)
+    vo = build_odometry(seq, recipe, config, threads=threads)
     depth, flow_name = recipe.depth, recipe.flow_source_name
     gt_norms = translation_norms_from_gt(seq, Path(args.gt_scale)) if args.gt_scale else None
     cam = vo.camera_work
@@ -103,7 +109,7 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         pool = InferencePool(recipe, workers=args.workers, max_pending=4 * args.workers)
         print(f"  inference in {args.workers} worker process(es), {pool.threads} thread(s) each", file=sys.stderr)
     bar = progress_bar(len(seq), args.quiet)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     try:
         summary = run_sequence(
             seq, vo, depth, out, TrajectoryFormat(args.format), gt_norms, lambda r: bar.update(), pool
@@ -113,7 +119,7 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         if pool is not None:
             pool.close()
     results = summary.results
-    wall_s = time.perf_counter() - start
+    wall_s, cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
     ms = np.median([sum(r.timings_ms.values()) for r in results[1:]]) if len(results) > 1 else 0.0
     metric = any(r.metric for r in results)
     relative = any(r.scale_source is ScaleSource.RELATIVE for r in results)
@@ -133,8 +139,10 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         marked = sum(r.metric for r in results)
         scale += f"; metres {verdict} at the end ({marked} of {len(results)} frames marked metric)"
     print(f"  methods: {method_counts(results)}; median {ms:.1f} ms/frame of work; scale {scale}")
-    print(f"  {len(results)} frames in {wall_s:.2f} s: {len(results) / wall_s:.2f} frames/s end to end (reading, "
-          "depth and flow on a thread of their own, tracking, writing)")
+    lanes = "worker processes" if pool else "two threads"
+    print(f"  {len(results)} frames in {wall_s:.2f} s ({cpu_s:.2f} s of CPU in this process, {os.cpu_count()} "
+          f"cores): {len(results) / wall_s:.2f} frames/s end to end (reading, depth and flow on {lanes} of their "
+          "own, tracking, writing)")  # fmt: skip
     gt = seq.ground_truth
     if args.gt:
         gt = {int(e.key): e.T_w_c for e in read_trajectory(args.gt)}

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from dfvo_core import Frame, Intrinsics, VisualOdometry
+from dfvo_core.frames import PreparedFrame
 from dfvo_core.sources import DisFlow
 from dfvo_core.synthetic import StreetScene, street_trajectory
+from dfvo_core.types import FlowPair
 from models.measure import AheadMeasurer, InThreadMeasurer
 from service.runner import measured_results, read_ahead
 
@@ -68,3 +70,40 @@ def test_measuring_ahead_gives_the_same_poses() -> None:
             measurer.close()
 
     assert all(np.array_equal(a, b) for a, b in zip(run(False), run(True), strict=True))
+
+
+def test_measuring_ahead_runs_depth_beside_flow_and_reports_a_lane_s_failure() -> None:
+    """Depth and flow of a frame run on two threads at once; a failing lane fails that frame's future
+    (the other frames still measure), with the lane's own error."""
+    both_running = threading.Barrier(2, timeout=5)  # only passes when depth and flow run at the same time
+    image = np.zeros((16, 16), np.uint8)
+
+    class Depth:
+        name = "slow"
+
+        def depth(self, frame: object) -> np.ndarray:
+            both_running.wait()
+            if frame.index == 1:  # type: ignore[attr-defined]
+                raise RuntimeError("depth network failed on frame 1")
+            return np.ones((16, 16), np.float32)
+
+    class Flow:
+        name = "slow"
+
+        def flow_pair(self, a: np.ndarray, b: np.ndarray) -> FlowPair:
+            both_running.wait()
+            return FlowPair(np.ones((16, 16, 2), np.float32), np.zeros((16, 16, 2), np.float32))
+
+    measurer = AheadMeasurer(InThreadMeasurer(Depth(), Flow()))
+    try:
+        cam = Intrinsics(10.0, 10.0, 8.0, 8.0, 16, 16)
+        frames = [PreparedFrame(k, 0.0, image, image, None, None, cam, cam) for k in range(3)]
+        futures = [measurer.submit("s", f, image) for f in frames]
+        first = futures[0].result(timeout=10)
+        assert first.flow is not None and first.flow.forward_hw2[0, 0, 0] == 1.0 and first.depth_hw is not None
+        assert set(first.timings_ms) == {"depth", "flow"}
+        with pytest.raises(RuntimeError, match="depth network failed on frame 1"):
+            futures[1].result(timeout=10)
+        assert futures[2].result(timeout=10).depth_hw is not None
+    finally:
+        measurer.close()

@@ -318,6 +318,8 @@ class MapConfig(_Frozen):
     )
     max_evaluations: int = Field(6, ge=1, description="of the residuals, per adjustment")
     track_on_map: bool = Field(True, description="refine each frame's pose on the map points it sees")
+    previous_frame_points: float = Field(0.25, ge=0.0, le=4.0, description="the previous frame's points, carried by "
+        "the flow, joined to that refinement, as a share of the map's points (0: none; README: The local map)")
     map_gate_px: float = Field(4.0, gt=0.0, description="reprojection within which a map point counts at first")
     min_points: int = Field(30, ge=6, description="map points a frame must see to be refined on them")
 

@@ -25,7 +25,7 @@ from dfvo_core.scale import sample_depth_bilinear
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.tracks import propagate_tracks, seed_pixels
 from dfvo_core.triangulation import bearings_from_pixels
-from dfvo_core.types import FlowPair
+from dfvo_core.types import FlowPair, spread_indices
 
 __all__ = ["LocalMap", "MapState", "MapUpdate"]
 
@@ -96,10 +96,13 @@ class LocalMap:
 
     def step(self, state: MapState, frame_index: int, T_w_cur: F64, flow: FlowPair | None,
              depth_hw: F32 | None, image_hw: NDArray[np.uint8], measured: bool,
-             image_ref_hw: NDArray[np.uint8] | None = None) -> tuple[MapState, MapUpdate]:  # fmt: skip
+             image_ref_hw: NDArray[np.uint8] | None = None,
+             previous: tuple[F64, F64] | None = None) -> tuple[MapState, MapUpdate]:  # fmt: skip
         """The map after this frame and the frame's pose. ``measured``: the tracker measured the pose
         (not extrapolated): only such frames become keyframes or move the map. ``image_ref_hw``: the
-        previous frame's image (the tracks are refined on the images)."""
+        previous frame's image (the tracks are refined on the images). ``previous``: the previous frame's
+        points in the world and their pixels in this frame (:func:`~dfvo_core.tracks.previous_frame_points`),
+        a share of which (``previous_frame_points``) joins the map's points when the pose is refined."""
         cfg = self.config
         if state.empty:
             if depth_hw is None:  # the map's points start from depth: none yet, no map yet
@@ -115,7 +118,11 @@ class LocalMap:
         state = replace(state, uv_p2=uv)
         refined = False
         if cfg.track_on_map and measured and alive.sum() >= cfg.min_points:
-            T_new = self._refine_on_map(T_w_cur, state.X_w_p3[alive], uv[alive])
+            X_n3, uv_n2 = state.X_w_p3[alive], uv[alive]
+            if previous is not None and cfg.previous_frame_points > 0 and len(previous[0]):
+                pick = spread_indices(len(previous[0]), int(cfg.previous_frame_points * len(X_n3)))
+                X_n3, uv_n2 = np.concatenate([X_n3, previous[0][pick]]), np.concatenate([uv_n2, previous[1][pick]])
+            T_new = self._refine_on_map(T_w_cur, X_n3, uv_n2)
             refined = T_new is not None
             T_w_cur = T_new if T_new is not None else T_w_cur
         if measured and depth_hw is not None and self._is_keyframe(state, frame_index, alive, T_w_cur):

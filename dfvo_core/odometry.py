@@ -23,6 +23,7 @@ from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
 from dfvo_core.tracker import FrameObservation, Tracker
+from dfvo_core.tracks import previous_frame_points
 from dfvo_core.types import FlowPair, FrameResult, MetricVerdict, StageClock, TrackingState
 
 __all__ = ["Measurement", "OdometryState", "VisualOdometry"]
@@ -167,10 +168,14 @@ class VisualOdometry:
         """The local map after this frame; the tracker chains from the pose it gives."""
         assert self.local_map is not None
         p = measured.prepared
+        previous = None  # the previous frame's points, carried into this one by the flow
+        depth_prev = state.tracker.depth_ref_hw
+        if self.config.map.previous_frame_points > 0 and depth_prev is not None and measured.flow is not None:
+            previous = previous_frame_points(state.tracker.T_w_ref, depth_prev, measured.flow, self.tracker.K)
         local_map, update = self.local_map.step(state.map, p.index, result.T_w_cur, measured.flow,
                                                 measured.depth_work_hw, p.image_work,
                                                 result.state is TrackingState.TRACKING,
-                                                state.image_ref_work)  # fmt: skip
+                                                state.image_ref_work, previous)  # fmt: skip
         T_ref_cur = se3_inverse(state.tracker.T_w_ref) @ update.T_w_cur if state.tracker.started else result.T_ref_cur
         tracker_state = replace(tracker_state, T_w_ref=update.T_w_cur)
         result = replace(result, T_w_cur=update.T_w_cur, T_ref_cur=T_ref_cur, keyframe=update.keyframe,

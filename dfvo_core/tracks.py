@@ -12,9 +12,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.frames import to_gray
+from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import FlowPair
 
-__all__ = ["propagate_tracks", "seed_pixels"]
+__all__ = ["previous_frame_points", "propagate_tracks", "seed_pixels"]
 
 F64 = NDArray[np.float64]
 
@@ -62,6 +63,25 @@ def propagate_tracks(uv_ref_n2: F64, flow: FlowPair, fb_threshold_px: float, bor
     ok = inside & np.isfinite(fb) & (fb < fb_threshold_px) & refined_ok
     uv_cur[~ok] = np.nan
     return uv_cur
+
+
+def previous_frame_points(T_w_prev: F64, depth_prev_hw: NDArray[np.floating], flow: FlowPair, K: F64,
+                          step_px: int = 8, fb_threshold_px: float = 0.5) -> tuple[F64, F64]:  # fmt: skip
+    """The previous frame's pixels on a ``step_px`` grid, lifted by its depth into the world (``X_w`` (M,3),
+    by its pose ``T_w_prev``), and where the forward flow puts them now (M,2): those with depth whose
+    forward–backward inconsistency is below ``fb_threshold_px``. Frame-to-frame constraints beside the
+    map's points: on exact depth the motion-only refinement on ~230 map points alone wandered along the
+    rotation–translation ambiguity by 0.8 mm a frame on a turn, against 0.16 mm for the front end's
+    frame-to-frame PnP (``dfvo bench tracks``)."""
+    h, w = depth_prev_hw.shape
+    ys, xs = np.mgrid[step_px // 2 : h : step_px, step_px // 2 : w : step_px]
+    px = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    z = depth_prev_hw[ys.ravel(), xs.ravel()].astype(np.float64)
+    now = px + flow.forward_hw2[ys.ravel(), xs.ravel()].astype(np.float64)
+    fb = np.linalg.norm(now + _sample(flow.backward_hw2, now) - px, axis=1)  # NaN outside the image
+    ok = (z > 0) & np.isfinite(z) & (fb < fb_threshold_px)
+    X_prev = bearings_from_pixels(px[ok], K) * z[ok, None]
+    return X_prev @ T_w_prev[:3, :3].T + T_w_prev[:3, 3], now[ok]
 
 
 def seed_pixels(

@@ -11,12 +11,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from dfvo_core.synthetic import HANDHELD_MOTIONS
 from models.runtime import machine
 from service.cli.bench_tracking import (
     cmd_bench_bundle,
     cmd_bench_geometry,
     cmd_bench_limits,
     cmd_bench_suite,
+    cmd_bench_tracks,
     suite_modes,
 )
 from service.cli.common import sizes_arg
@@ -297,6 +299,12 @@ def add_commands(sub: Any) -> None:
     bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")
     bli.add_argument("--json", action="store_true", help="print the report as JSON")
     bli.set_defaults(func=_on_this_machine(cmd_bench_limits))
+    bt = bsub.add_parser("tracks", help="the local map against exact ground truth on the synthetic hand-held scenes")
+    bt.add_argument("--only", help=f"comma-separated motions ({', '.join(HANDHELD_MOTIONS)}; default: all)")
+    bt.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
+    bt.add_argument("--config", help="TOML or JSON file the configuration starts from (A/B a change)")
+    bt.add_argument("--json", action="store_true", help="print the report as JSON")
+    bt.set_defaults(func=_on_this_machine(cmd_bench_tracks))
     bm = bsub.add_parser("models", help="flow EPE, depth abs-rel and ms per frame: default models and DIS")
     bm.add_argument("--data", default="../shared/data", help="the shared datasets folder")
     bm.add_argument("--model-set", default="default", help="the model set whose depth network to measure")

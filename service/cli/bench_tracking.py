@@ -1,4 +1,4 @@
-"""``dfvo bench geometry|bundle|suite|limits``: the tracker's speed and accuracy benchmarks."""
+"""``dfvo bench geometry|bundle|suite|limits|tracks``: the tracker's speed and accuracy benchmarks."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ from typing import Any
 from dfvo_core.config import TrackingMode
 from models.runtime import machine
 
-__all__ = ["cmd_bench_bundle", "cmd_bench_geometry", "cmd_bench_limits", "cmd_bench_suite", "suite_modes"]
+__all__ = [
+    "cmd_bench_bundle", "cmd_bench_geometry", "cmd_bench_limits", "cmd_bench_suite", "cmd_bench_tracks", "suite_modes",
+]  # fmt: skip
 
 
 def cmd_bench_geometry(args: argparse.Namespace) -> int:
@@ -51,6 +53,29 @@ def cmd_bench_bundle(args: argparse.Namespace) -> int:
     print(f"  the motion prior takes {r['motion_prior_over_scipy_time']:.2f}× SciPy's time without it")
     if "gtsam_over_scipy_time" in r:
         print(f"  GTSAM takes {r['gtsam_over_scipy_time']:.2f}× SciPy's time")
+    return 0
+
+
+def cmd_bench_tracks(args: argparse.Namespace) -> int:
+    from dfvo_core import DfvoConfig
+    from service.bench.tracks import bench_tracks
+
+    motions = [m for m in (args.only or "").split(",") if m] or None
+    config = DfvoConfig.from_file(args.config) if args.config else None
+    r = bench_tracks(motions, Path(args.cache), config)
+    if args.json:
+        print(json.dumps(r | {"machine": machine()}))
+        return 0
+    for name, s in r["scenes"].items():
+        print(f"  {name}: {s['frames']} frames, {s['keyframes']} keyframes; frame-to-frame error against the "
+              "ground truth, median (sum):")  # fmt: skip
+        for run in ("front_end", "map"):
+            e, label = s[run], run.replace("_", " ")
+            print(f"    {label:<9} rotation {e['step_rot_deg_p50']:.3f}° ({e['step_rot_deg_sum']:.2f}°), "
+                  f"translation {e['step_trans_mm_p50']:.2f} mm ({e['step_trans_mm_sum']:.1f} mm)")  # fmt: skip
+        tracks = ", ".join(f"{key}: {t['error_px_p50']:.3f} / {t['error_px_p90']:.3f} px ({t['tracks']})"
+                           for key, t in s["map"]["tracks"].items())  # fmt: skip
+        print(f"    the map's tracks against the ground truth, by frames since their keyframe (median / p90): {tracks}")
     return 0
 
 

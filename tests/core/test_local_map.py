@@ -13,8 +13,8 @@ from dfvo_core.errors import ConfigError
 from dfvo_core.local_map import MapState, refined_trajectory
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources import DisFlow, SensorDepth
-from dfvo_core.synthetic import RoomScene, handheld_trajectory
-from dfvo_core.tracks import propagate_tracks, seed_pixels
+from dfvo_core.synthetic import RoomScene, exact_flow_pair, handheld_trajectory
+from dfvo_core.tracks import previous_frame_points, propagate_tracks, seed_pixels
 from service.bench.bundle import K as BENCH_K
 from service.bench.bundle import synthetic_window
 from tests.conftest import CAMERA, SyntheticSequence
@@ -316,3 +316,42 @@ def test_a_tracked_point_takes_no_depth_prior_across_a_depth_edge() -> None:
     assert np.isnan(z[1]) and np.isnan(z[3]) and np.isnan(z[4])
     slope = 1.0 / np.linspace(0.5, 0.6, 8, dtype=np.float32)[None, :].repeat(8, axis=0)  # inverse depth affine in x
     assert _depth_at(slope, np.array([[2.5, 3.0]]))[0] == pytest.approx(1.0 / 0.5357142857, rel=1e-5)
+
+
+def test_the_previous_frame_s_points_are_lifted_by_its_depth_and_carried_by_the_flow() -> None:
+    K = CAMERA.K
+    depth = np.full((CAMERA.height, CAMERA.width), 2.0)
+    depth[:, :40] = 0.0  # no depth on the left: no points there
+    T_w_prev = np.eye(4)
+    T_w_prev[:3, 3] = (0.3, -0.1, 0.05)
+    T_prev_cur = np.eye(4)
+    T_prev_cur[:3, :3] = Rotation.from_rotvec([0.0, np.deg2rad(1.5), 0.0]).as_matrix()
+    T_prev_cur[:3, 3] = (0.02, 0.0, 0.01)
+    flow = exact_flow_pair(depth, depth, K, T_prev_cur)  # a wall 2 m ahead of both frames
+    flow.backward_hw2[:, -60:] += 3.0  # the backward flow disagrees where the right of the wall lands
+    X_w, uv = previous_frame_points(T_w_prev, depth, flow, K)
+    assert len(X_w) > 100
+    T_cur_w = se3_inverse(T_w_prev @ T_prev_cur)
+    X_cur = X_w @ T_cur_w[:3, :3].T + T_cur_w[:3, 3]
+    proj = (X_cur @ K.T)[:, :2] / (X_cur @ K.T)[:, 2:]
+    assert np.abs(proj - uv).max() < 0.05  # where the flow carried them is where the pose puts them
+    X_prev = X_w - T_w_prev[:3, 3]
+    px_prev = (X_prev @ K.T)[:, :2] / (X_prev @ K.T)[:, 2:]
+    assert px_prev[:, 0].min() >= 40 and uv[:, 0].max() < CAMERA.width - 60 + 3.0
+
+
+def test_the_previous_frame_s_points_steady_the_map_s_poses_on_a_turn() -> None:
+    """On a hand-held turn with exact depth, the motion-only refinement on the map's points alone
+    wanders along the rotation–translation ambiguity; with a share of the previous frame's points it
+    errs less from frame to frame (``dfvo bench tracks``: 123 → 57 mm summed over 120 frames)."""
+    scene = RoomScene(seed=0)
+    poses = handheld_trajectory(24, "turn", seed=0)
+    frames = [Frame(k, img, k / 30, depth_m=d) for k, (img, d) in enumerate(scene.render(CAMERA, T) for T in poses)]
+    step_mm = {}
+    for share in (0.0, 0.25):
+        vo = VisualOdometry(CAMERA, DisFlow(), SensorDepth(), MAP.merged({"map": {"previous_frame_points": share}}))
+        est = [r.T_w_cur for r in vo.run(frames)]
+        steps = [(se3_inverse(poses[k - 1]) @ poses[k], se3_inverse(est[k - 1]) @ est[k]) for k in range(1, len(est))]
+        errs = [np.linalg.norm((se3_inverse(true) @ got)[:3, 3]) for true, got in steps]
+        step_mm[share] = 1e3 * float(np.sum(errs))
+    assert step_mm[0.25] < 0.85 * step_mm[0.0], step_mm  # 32 against 43 mm when written

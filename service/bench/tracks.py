@@ -1,0 +1,143 @@
+"""``dfvo bench tracks``: the local map against exact ground truth, on the synthetic hand-held scenes.
+
+Each scene is tracked twice from the same measurements (its exact depth images, DIS flow): by the front
+end alone and with the local map. Reported per run: the frame-to-frame pose error against the ground
+truth (rotation and translation of ``T_prev_cur``; median and sum over the sequence, the sum being what a
+trajectory accumulates), and for the map the error of its tracks: where each live point is in the frame
+against where the ground truth puts it, from its newest keyframe observation lifted by that keyframe's
+exact depth. So the error since that keyframe, grouped by the frames since it. This tells a drifting
+track (the error grows with the frames since the keyframe) from a map whose keyframe poses or points
+disagree with each other (small track error, larger pose error): which one limits the map on a motion.
+"""
+
+from __future__ import annotations
+
+import itertools
+import statistics
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dfvo_core import DfvoConfig
+from dfvo_core.local_map import MapState
+from dfvo_core.odometry import OdometryState, VisualOdometry
+from dfvo_core.se3 import relative_se3, se3_inverse, so3_angle_deg
+from dfvo_core.synthetic import HANDHELD_MOTIONS
+from models.recipe import DepthKind, FlowKind
+from models.registry import resolve_model_set
+from service.bench.suite import SYNTHETIC_FRAMES
+from service.io.datasets import open_sequence
+from service.io.handheld import render_handheld_sequence
+from service.runner import build_odometry, recipe_for
+
+__all__ = ["bench_tracks", "track_errors_px"]
+
+F64 = NDArray[np.float64]
+HOPS_CAP = 4  # frames since the keyframe: 1, 2, 3 and "4 or more"
+
+
+def track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floating]],
+                    T_w_gt: dict[int, F64], frame: int) -> tuple[int, F64] | None:  # fmt: skip
+    """(frames since the newest keyframe, each live track's error in px, in the points' order) in
+    ``frame``: its position against the ground truth's projection of the pixel it had in its newest
+    keyframe observation, lifted by that keyframe's exact depth. None when the map has no live track
+    with such an observation."""
+    uv = state.uv_p2
+    seen = np.isfinite(state.obs_kp2[..., 0])  # (K,P)
+    live = np.isfinite(uv[:, 0]) & seen.any(axis=0)
+    if state.empty or not live.any():
+        return None
+    newest = len(state.frames_k) - 1 - np.argmax(seen[::-1], axis=0)  # each point's newest keyframe
+    K_inv = np.linalg.inv(K)
+    T_cur_w = se3_inverse(T_w_gt[frame])
+    errors = np.full(len(uv), np.nan)
+    for k in np.unique(newest[live]):
+        kf = int(state.frames_k[k])
+        sel = np.flatnonzero(live & (newest == k))
+        px = state.obs_kp2[k, sel].astype(np.float64)
+        depth = depth_of[kf]
+        rows = np.clip(np.rint(px[:, 1]).astype(np.intp), 0, depth.shape[0] - 1)
+        cols = np.clip(np.rint(px[:, 0]).astype(np.intp), 0, depth.shape[1] - 1)
+        z = depth[rows, cols].astype(np.float64)
+        ok = z > 0
+        X_kf = (np.column_stack([px[ok], np.ones(ok.sum())]) @ K_inv.T) * z[ok, None]
+        T_cur_kf = T_cur_w @ T_w_gt[kf]
+        X_cur = X_kf @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
+        proj = X_cur @ K.T
+        errors[sel[ok]] = np.linalg.norm(proj[:, :2] / proj[:, 2:] - uv[sel[ok]], axis=1)
+    hops = frame - int(state.frames_k[-1])
+    return hops, errors[np.isfinite(errors)]
+
+
+def _step_errors(poses: dict[int, F64], gt: dict[int, F64]) -> dict[str, float]:
+    """Frame-to-frame error against the ground truth: rotation (deg) and translation (mm) of ``T_prev_cur``."""
+    frames = sorted(set(poses) & set(gt))
+    rot, trans = [], []
+    for a, b in itertools.pairwise(frames):
+        err = relative_se3(relative_se3(gt[a], gt[b]), relative_se3(poses[a], poses[b]))
+        rot.append(so3_angle_deg(err[:3, :3]))
+        trans.append(1e3 * float(np.linalg.norm(err[:3, 3])))
+    return {"step_rot_deg_p50": statistics.median(rot), "step_rot_deg_sum": float(np.sum(rot)),
+            "step_trans_mm_p50": statistics.median(trans), "step_trans_mm_sum": float(np.sum(trans))}  # fmt: skip
+
+
+def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
+    seq = open_sequence(root)
+    assert seq.ground_truth is not None, "a synthetic scene has ground truth"
+    recipe = recipe_for(seq, DepthKind.IMAGE, FlowKind.MODEL, resolve_model_set("default"))
+    runs: dict[str, VisualOdometry] = {
+        "front_end": build_odometry(seq, recipe, config.merged({"map": {"enabled": False}})),
+        "map": build_odometry(seq, recipe, config.merged({"map": {"enabled": True}})),
+    }
+    measuring = runs["front_end"]  # both runs track the same measurements
+    K = measuring.camera_work.K
+    states = {name: OdometryState() for name in runs}
+    poses: dict[str, dict[int, F64]] = {name: {} for name in runs}
+    depth_of: dict[int, NDArray[np.floating]] = {}
+    by_hops: dict[int, list[float]] = {}
+    keyframes, image_ref = 0, None
+    for frame in seq.frames(depth=True):
+        prepared = measuring.preparer.prepare(frame)
+        assert measuring.depth_source is not None
+        depth = measuring.depth_source.depth(prepared)
+        flow = None if image_ref is None else measuring.flow_source.flow_pair(image_ref, prepared.image_work)
+        image_ref = prepared.image_work
+        for name, vo in runs.items():
+            measured = vo.measurement(prepared, depth, flow)
+            states[name], result = vo.track(states[name], measured)
+            poses[name][frame.index] = result.T_w_cur
+        assert measured.depth_work_hw is not None  # the map's run came last
+        depth_of[frame.index] = measured.depth_work_hw
+        keyframes += bool(result.keyframe)
+        found = None if result.keyframe else track_errors_px(states["map"].map, K, depth_of, seq.ground_truth,
+                                                              frame.index)  # fmt: skip
+        if found is not None:
+            hops, errors = found
+            by_hops.setdefault(min(hops, HOPS_CAP), []).extend(errors.tolist())
+    tracks = {
+        f"{h}{'+' if h == HOPS_CAP else ''}": {"frames_since_keyframe": h, "tracks": len(e),
+                                                "error_px_p50": float(np.median(e)),
+                                                "error_px_p90": float(np.percentile(e, 90))}
+        for h, e in sorted(by_hops.items())
+    }  # fmt: skip
+    out = {name: _step_errors(poses[name], seq.ground_truth) for name in runs}
+    return {"frames": len(poses["map"]), "keyframes": keyframes, "front_end": out["front_end"],
+            "map": out["map"] | {"tracks": tracks}}  # fmt: skip
+
+
+def bench_tracks(motions: list[str] | None = None, cache: Path = Path("runs/cache"),
+                 config: DfvoConfig | None = None, frames: int = SYNTHETIC_FRAMES) -> dict[str, Any]:  # fmt: skip
+    """Every synthetic hand-held scene (or ``motions``), rendered once into ``cache`` as the suite does
+    (``frames``: fewer than the suite's 120, for a quick look)."""
+    config = config or DfvoConfig()
+    chosen = motions or list(HANDHELD_MOTIONS)
+    wrong = [m for m in chosen if m not in HANDHELD_MOTIONS]
+    if wrong:
+        raise ValueError(f"unknown motion {', '.join(wrong)}; choose from {', '.join(HANDHELD_MOTIONS)}")
+    scenes = {}
+    for motion in chosen:
+        root = render_handheld_sequence(cache / f"synthetic/handheld-{motion}", motion, frames)
+        scenes[f"synthetic/handheld-{motion}"] = _scene(root, config)
+    return {"scenes": scenes}

@@ -169,8 +169,9 @@ class VisualOdometry:
         assert self.local_map is not None
         p = measured.prepared
         previous = None  # the previous frame's points, carried into this one by the flow
-        depth_prev = state.tracker.depth_ref_hw
-        if self.config.map.previous_frame_points > 0 and depth_prev is not None and measured.flow is not None:
+        depth_prev, cfg = state.tracker.depth_ref_hw, self.config.map
+        wanted = cfg.track_on_map and cfg.previous_frame_points > 0 and not state.map.empty
+        if wanted and depth_prev is not None and measured.flow is not None:
             previous = previous_frame_points(state.tracker.T_w_ref, depth_prev, measured.flow, self.tracker.K)
         local_map, update = self.local_map.step(state.map, p.index, result.T_w_cur, measured.flow,
                                                 measured.depth_work_hw, p.image_work,

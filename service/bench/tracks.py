@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from dfvo_core import DfvoConfig
 from dfvo_core.local_map import MapState
-from dfvo_core.odometry import OdometryState, VisualOdometry
+from dfvo_core.odometry import OdometryState
 from dfvo_core.se3 import relative_se3, se3_inverse, so3_angle_deg
 from dfvo_core.synthetic import HANDHELD_MOTIONS
 from models.recipe import DepthKind, FlowKind
@@ -87,28 +87,26 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
     seq = open_sequence(root)
     assert seq.ground_truth is not None, "a synthetic scene has ground truth"
     recipe = recipe_for(seq, DepthKind.IMAGE, FlowKind.MODEL, resolve_model_set("default"))
-    runs: dict[str, VisualOdometry] = {
-        "front_end": build_odometry(seq, recipe, config.merged({"map": {"enabled": False}})),
-        "map": build_odometry(seq, recipe, config.merged({"map": {"enabled": True}})),
-    }
-    measuring = runs["front_end"]  # both runs track the same measurements
-    K = measuring.camera_work.K
-    states = {name: OdometryState() for name in runs}
-    poses: dict[str, dict[int, F64]] = {name: {} for name in runs}
+    front_end = build_odometry(seq, recipe, config.merged({"map": {"enabled": False}}))
+    with_map = build_odometry(seq, recipe, config.merged({"map": {"enabled": True}}))
+    K = front_end.camera_work.K
+    states = {"front_end": OdometryState(), "map": OdometryState()}
+    poses: dict[str, dict[int, F64]] = {"front_end": {}, "map": {}}
     depth_of: dict[int, NDArray[np.floating]] = {}
     by_hops: dict[int, list[float]] = {}
     keyframes, image_ref = 0, None
-    for frame in seq.frames(depth=True):
-        prepared = measuring.preparer.prepare(frame)
-        assert measuring.depth_source is not None
-        depth = measuring.depth_source.depth(prepared)
-        flow = None if image_ref is None else measuring.flow_source.flow_pair(image_ref, prepared.image_work)
+    for frame in seq.frames(depth=True):  # measured once, tracked by both
+        prepared = front_end.preparer.prepare(frame)
+        assert front_end.depth_source is not None
+        depth = front_end.depth_source.depth(prepared)
+        flow = None if image_ref is None else front_end.flow_source.flow_pair(image_ref, prepared.image_work)
         image_ref = prepared.image_work
-        for name, vo in runs.items():
-            measured = vo.measurement(prepared, depth, flow)
-            states[name], result = vo.track(states[name], measured)
-            poses[name][frame.index] = result.T_w_cur
-        assert measured.depth_work_hw is not None  # the map's run came last
+        states["front_end"], result = front_end.track(states["front_end"], front_end.measurement(prepared, depth, flow))
+        poses["front_end"][frame.index] = result.T_w_cur
+        measured = with_map.measurement(prepared, depth, flow)
+        states["map"], result = with_map.track(states["map"], measured)
+        poses["map"][frame.index] = result.T_w_cur
+        assert measured.depth_work_hw is not None
         depth_of[frame.index] = measured.depth_work_hw
         keyframes += bool(result.keyframe)
         found = None if result.keyframe else track_errors_px(states["map"].map, K, depth_of, seq.ground_truth,
@@ -122,7 +120,7 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
                                                 "error_px_p90": float(np.percentile(e, 90))}
         for h, e in sorted(by_hops.items())
     }  # fmt: skip
-    out = {name: _step_errors(poses[name], seq.ground_truth) for name in runs}
+    out = {name: _step_errors(poses[name], seq.ground_truth) for name in poses}
     return {"frames": len(poses["map"]), "keyframes": keyframes, "front_end": out["front_end"],
             "map": out["map"] | {"tracks": tracks}}  # fmt: skip
 

@@ -19,6 +19,7 @@ from service.cli.bench_tracking import (
     cmd_bench_limits,
     cmd_bench_suite,
     cmd_bench_tracks,
+    handheld_motions,
     suite_modes,
 )
 from service.cli.common import sizes_arg
@@ -300,7 +301,8 @@ def add_commands(sub: Any) -> None:
     bli.add_argument("--json", action="store_true", help="print the report as JSON")
     bli.set_defaults(func=_on_this_machine(cmd_bench_limits))
     bt = bsub.add_parser("tracks", help="the local map against exact ground truth on the synthetic hand-held scenes")
-    bt.add_argument("--only", help=f"comma-separated motions ({', '.join(HANDHELD_MOTIONS)}; default: all)")
+    bt.add_argument("--only", type=handheld_motions,
+                    help=f"comma-separated motions ({', '.join(HANDHELD_MOTIONS)}; default: all)")  # fmt: skip
     bt.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
     bt.add_argument("--config", help="TOML or JSON file the configuration starts from (A/B a change)")
     bt.add_argument("--json", action="store_true", help="print the report as JSON")

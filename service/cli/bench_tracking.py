@@ -12,7 +12,8 @@ from dfvo_core.config import TrackingMode
 from models.runtime import machine
 
 __all__ = [
-    "cmd_bench_bundle", "cmd_bench_geometry", "cmd_bench_limits", "cmd_bench_suite", "cmd_bench_tracks", "suite_modes",
+    "cmd_bench_bundle", "cmd_bench_geometry", "cmd_bench_limits", "cmd_bench_suite", "cmd_bench_tracks",
+    "handheld_motions", "suite_modes",
 ]  # fmt: skip
 
 
@@ -60,7 +61,7 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
     from dfvo_core import DfvoConfig
     from service.bench.tracks import bench_tracks
 
-    motions = [m for m in (args.only or "").split(",") if m] or None
+    motions = list(args.only) if args.only else None
     config = DfvoConfig.from_file(args.config) if args.config else None
     r = bench_tracks(motions, Path(args.cache), config)
     if args.json:
@@ -77,6 +78,17 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
                            for key, t in s["map"]["tracks"].items())  # fmt: skip
         print(f"    the map's tracks against the ground truth, by frames since their keyframe (median / p90): {tracks}")
     return 0
+
+
+def handheld_motions(text: str) -> tuple[str, ...]:
+    from dfvo_core.synthetic import HANDHELD_MOTIONS
+
+    chosen = tuple(m for m in text.split(",") if m)
+    wrong = [m for m in chosen if m not in HANDHELD_MOTIONS]
+    if wrong:
+        known = ", ".join(HANDHELD_MOTIONS)
+        raise argparse.ArgumentTypeError(f"unknown motion {', '.join(wrong)}; choose from {known}")
+    return chosen
 
 
 def suite_modes(text: str) -> tuple[TrackingMode, ...]:

@@ -5,10 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from dfvo_core.local_map import MapState
 from dfvo_core.se3 import se3_from_rt, se3_inverse
 from service.bench.tracks import bench_tracks, track_errors_px
+from service.cli import main
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -56,3 +58,11 @@ def test_the_bench_tracks_a_short_scene_with_and_without_the_map(tmp_path: Path)
     assert tracks and all(t["tracks"] > 0 and 0.0 <= t["error_px_p50"] <= t["error_px_p90"] < 2.0
                           for t in tracks.values())  # fmt: skip
     assert tracks[min(tracks)]["frames_since_keyframe"] == 1
+
+
+def test_an_unknown_motion_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["bench", "tracks", "--only", "turn,spin"])
+    assert "unknown motion spin; choose from orbit, turn, sweep, fast-turn" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown motion spin"):
+        bench_tracks(["spin"])

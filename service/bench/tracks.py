@@ -32,7 +32,7 @@ from service.io.datasets import open_sequence
 from service.io.handheld import render_handheld_sequence
 from service.runner import build_odometry, recipe_for
 
-__all__ = ["bench_tracks", "track_errors_px"]
+__all__ = ["bench_tracks", "map_residuals_px", "track_errors_px"]
 
 F64 = NDArray[np.float64]
 HOPS_CAP = 4  # frames since the keyframe: 1, 2, 3 and "4 or more"
@@ -71,6 +71,27 @@ def track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floa
     return hops, errors[np.isfinite(errors)]
 
 
+def map_residuals_px(state: MapState, K: F64, T_w_cur: F64, T_w_gt: dict[int, F64],
+                     frame: int) -> tuple[float, float] | None:  # fmt: skip
+    """How well the map's live points fit the frame: their median reprojection residual (px) under the
+    map's pose ``T_w_cur``, and under the pose ground truth implies, the newest keyframe's estimate moved
+    by the true motion since it. Both well above the tracks' own error: the points disagree with each
+    other (seeded in keyframes whose poses differ), and no pose fits them better. None without live points."""
+    live = np.isfinite(state.uv_p2[:, 0])
+    if state.empty or not live.any():
+        return None
+    kf = int(state.frames_k[-1])
+    T_w_truth = state.T_w_kf_k44[-1] @ se3_inverse(T_w_gt[kf]) @ T_w_gt[frame]
+    X_w, uv = state.X_w_p3[live], state.uv_p2[live]
+
+    def residual(T_w_c: F64) -> float:
+        T_c_w = se3_inverse(T_w_c)
+        proj = (X_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]) @ K.T
+        return float(np.median(np.linalg.norm(proj[:, :2] / proj[:, 2:] - uv, axis=1)))
+
+    return residual(T_w_cur), residual(T_w_truth)
+
+
 def _step_errors(poses: dict[int, F64], gt: dict[int, F64]) -> dict[str, float]:
     """Frame-to-frame error against the ground truth: rotation (deg) and translation (mm) of ``T_prev_cur``."""
     frames = sorted(set(poses) & set(gt))
@@ -94,6 +115,7 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
     poses: dict[str, dict[int, F64]] = {"front_end": {}, "map": {}}
     depth_of: dict[int, NDArray[np.floating]] = {}
     by_hops: dict[int, list[float]] = {}
+    residuals: list[tuple[float, float]] = []
     keyframes, image_ref = 0, None
     for frame in seq.frames(depth=True):  # measured once, tracked by both
         prepared = front_end.preparer.prepare(frame)
@@ -114,6 +136,9 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
         if found is not None:
             hops, errors = found
             by_hops.setdefault(min(hops, HOPS_CAP), []).extend(errors.tolist())
+            fit = map_residuals_px(states["map"].map, K, result.T_w_cur, seq.ground_truth, frame.index)
+            if fit is not None:
+                residuals.append(fit)
     tracks = {
         f"{h}{'+' if h == HOPS_CAP else ''}": {"frames_since_keyframe": h, "tracks": len(e),
                                                 "error_px_p50": float(np.median(e)),
@@ -121,8 +146,11 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
         for h, e in sorted(by_hops.items())
     }  # fmt: skip
     out = {name: _step_errors(poses[name], seq.ground_truth) for name in poses}
+    fits = np.array(residuals).reshape(-1, 2)
+    points = {"points_residual_px_p50": float(np.median(fits[:, 0])) if len(fits) else None,
+              "points_residual_truth_pose_px_p50": float(np.median(fits[:, 1])) if len(fits) else None}  # fmt: skip
     return {"frames": len(poses["map"]), "keyframes": keyframes, "front_end": out["front_end"],
-            "map": out["map"] | {"tracks": tracks}}  # fmt: skip
+            "map": out["map"] | {"tracks": tracks} | points}  # fmt: skip
 
 
 def bench_tracks(motions: list[str] | None = None, cache: Path = Path("runs/cache"),

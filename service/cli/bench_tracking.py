@@ -77,6 +77,10 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
         tracks = ", ".join(f"{key}: {t['error_px_p50']:.3f} / {t['error_px_p90']:.3f} px ({t['tracks']})"
                            for key, t in s["map"]["tracks"].items())  # fmt: skip
         print(f"    the map's tracks against the ground truth, by frames since their keyframe (median / p90): {tracks}")
+        m = s["map"]
+        if m["points_residual_px_p50"] is not None:
+            print(f"    the map's points fit a frame to {m['points_residual_px_p50']:.3f} px under its pose and "
+                  f"{m['points_residual_truth_pose_px_p50']:.3f} px under the pose ground truth implies (median)")
     return 0
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from dfvo_core.local_map import MapState
 from dfvo_core.se3 import se3_from_rt, se3_inverse
-from service.bench.tracks import bench_tracks, track_errors_px
+from service.bench.tracks import bench_tracks, map_residuals_px, track_errors_px
 from service.cli import main
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -58,6 +58,8 @@ def test_the_bench_tracks_a_short_scene_with_and_without_the_map(tmp_path: Path)
     assert tracks and all(t["tracks"] > 0 and 0.0 <= t["error_px_p50"] <= t["error_px_p90"] < 2.0
                           for t in tracks.values())  # fmt: skip
     assert tracks[min(tracks)]["frames_since_keyframe"] == 1
+    assert 0.0 <= scene["map"]["points_residual_px_p50"] < 2.0
+    assert 0.0 <= scene["map"]["points_residual_truth_pose_px_p50"] < 2.0
 
 
 def test_an_unknown_motion_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
@@ -66,3 +68,20 @@ def test_an_unknown_motion_is_a_clear_error(capsys: pytest.CaptureFixture[str]) 
     assert "unknown motion spin; choose from orbit, turn, sweep, fast-turn" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown motion spin"):
         bench_tracks(["spin"])
+
+
+def test_map_residuals_compare_the_map_s_pose_with_the_one_ground_truth_implies() -> None:
+    rng = np.random.default_rng(3)
+    X_w = np.column_stack([rng.uniform(-1, 1, 40), rng.uniform(-0.5, 0.5, 40), rng.uniform(2, 4, 40)])
+    T_w_kf = se3_from_rt(np.eye(3), np.array([0.1, 0.0, 0.0]))  # the keyframe as the map has it
+    gt = {0: np.eye(4), 3: T_w_kf, 5: T_w_kf @ se3_from_rt(np.eye(3), np.array([0.03, 0.0, 0.01]))}
+    T_c_w = se3_inverse(gt[5])
+    proj = (X_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]) @ K.T
+    uv = proj[:, :2] / proj[:, 2:]
+    state = MapState(np.array([0, 3], np.int64), np.stack([np.eye(4), T_w_kf]), np.stack([np.eye(4)] * 2), T_w_kf,
+                     X_w, np.zeros((2, 40, 2), np.float32), np.ones((2, 40), np.float32), uv)  # fmt: skip
+    off = gt[5] @ se3_from_rt(np.eye(3), np.array([0.01, 0.0, 0.0]))  # the map's pose 1 cm off
+    found = map_residuals_px(state, K, off, gt, 5)
+    assert found is not None
+    under_map, under_truth = found
+    assert under_truth < 1e-9 and under_map > 0.5

@@ -23,8 +23,10 @@ from numpy.typing import NDArray
 from dfvo_core import DfvoConfig
 from dfvo_core.local_map import MapState
 from dfvo_core.odometry import OdometryState
+from dfvo_core.scale import sample_depth_nearest
 from dfvo_core.se3 import relative_se3, se3_inverse, so3_angle_deg
 from dfvo_core.synthetic import HANDHELD_MOTIONS
+from dfvo_core.triangulation import bearings_from_pixels
 from models.recipe import DepthKind, FlowKind
 from models.registry import resolve_model_set
 from service.bench.suite import SYNTHETIC_FRAMES
@@ -50,23 +52,16 @@ def track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floa
     if state.empty or not live.any():
         return None
     newest = len(state.frames_k) - 1 - np.argmax(seen[::-1], axis=0)  # each point's newest keyframe
-    K_inv = np.linalg.inv(K)
     T_cur_w = se3_inverse(T_w_gt[frame])
     errors = np.full(len(uv), np.nan)
     for k in np.unique(newest[live]):
         kf = int(state.frames_k[k])
         sel = np.flatnonzero(live & (newest == k))
         px = state.obs_kp2[k, sel].astype(np.float64)
-        depth = depth_of[kf]
-        rows = np.clip(np.rint(px[:, 1]).astype(np.intp), 0, depth.shape[0] - 1)
-        cols = np.clip(np.rint(px[:, 0]).astype(np.intp), 0, depth.shape[1] - 1)
-        z = depth[rows, cols].astype(np.float64)
+        z = sample_depth_nearest(depth_of[kf], px)
         ok = z > 0
-        X_kf = (np.column_stack([px[ok], np.ones(ok.sum())]) @ K_inv.T) * z[ok, None]
-        T_cur_kf = T_cur_w @ T_w_gt[kf]
-        X_cur = X_kf @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
-        proj = X_cur @ K.T
-        errors[sel[ok]] = np.linalg.norm(proj[:, :2] / proj[:, 2:] - uv[sel[ok]], axis=1)
+        X_kf = bearings_from_pixels(px[ok], K) * z[ok, None]
+        errors[sel[ok]] = np.linalg.norm(_project(T_cur_w @ T_w_gt[kf], X_kf, K) - uv[sel[ok]], axis=1)
     hops = frame - int(state.frames_k[-1])
     return hops, errors[np.isfinite(errors)]
 
@@ -75,8 +70,9 @@ def map_residuals_px(state: MapState, K: F64, T_w_cur: F64, T_w_gt: dict[int, F6
                      frame: int) -> tuple[float, float] | None:  # fmt: skip
     """How well the map's live points fit the frame: their median reprojection residual (px) under the
     map's pose ``T_w_cur``, and under the pose ground truth implies, the newest keyframe's estimate moved
-    by the true motion since it. Both well above the tracks' own error: the points disagree with each
-    other (seeded in keyframes whose poses differ), and no pose fits them better. None without live points."""
+    by the true motion since it. Both well above the tracks' own error mean the points disagree with each
+    other (seeded in keyframes whose poses differ); both alike, that the fit cannot tell the two poses
+    apart. None without live points."""
     live = np.isfinite(state.uv_p2[:, 0])
     if state.empty or not live.any():
         return None
@@ -85,11 +81,15 @@ def map_residuals_px(state: MapState, K: F64, T_w_cur: F64, T_w_gt: dict[int, F6
     X_w, uv = state.X_w_p3[live], state.uv_p2[live]
 
     def residual(T_w_c: F64) -> float:
-        T_c_w = se3_inverse(T_w_c)
-        proj = (X_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]) @ K.T
-        return float(np.median(np.linalg.norm(proj[:, :2] / proj[:, 2:] - uv, axis=1)))
+        return float(np.median(np.linalg.norm(_project(se3_inverse(T_w_c), X_w, K) - uv, axis=1)))
 
     return residual(T_w_cur), residual(T_w_truth)
+
+
+def _project(T_c_x: F64, X_x_n3: F64, K: F64) -> F64:
+    """(N,2) pixels of points given in frame x, seen by the camera ``T_c_x``."""
+    p = (X_x_n3 @ T_c_x[:3, :3].T + T_c_x[:3, 3]) @ K.T
+    return p[:, :2] / p[:, 2:]
 
 
 def _step_errors(poses: dict[int, F64], gt: dict[int, F64]) -> dict[str, float]:
@@ -129,7 +129,9 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
         states["map"], result = with_map.track(states["map"], measured)
         poses["map"][frame.index] = result.T_w_cur
         assert measured.depth_work_hw is not None
-        depth_of[frame.index] = measured.depth_work_hw
+        if result.keyframe:  # the exact depth of the window's keyframes, where the tracks start from
+            window = set(states["map"].map.frames_k.tolist())
+            depth_of = {k: d for k, d in depth_of.items() if k in window} | {frame.index: measured.depth_work_hw}
         keyframes += bool(result.keyframe)
         found = None if result.keyframe else track_errors_px(states["map"].map, K, depth_of, seq.ground_truth,
                                                               frame.index)  # fmt: skip

@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from dfvo_core.errors import ConfigError
+from dfvo_core.revisit_config import RevisitConfig
 
 __all__ = [
     "DepthConfig",
@@ -322,6 +323,7 @@ class MapConfig(_Frozen):
         "the flow, joined to that refinement, as a share of the map's points (0: none; README: The local map)")
     map_gate_px: float = Field(4.0, gt=0.0, description="reprojection within which a map point counts at first")
     min_points: int = Field(30, ge=6, description="map points a frame must see to be refined on them")
+    revisit: RevisitConfig = RevisitConfig()
 
     @property
     def on(self) -> bool:

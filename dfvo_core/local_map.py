@@ -21,9 +21,10 @@ from dfvo_core.bundle import adjust_bundle
 from dfvo_core.config import MapConfig
 from dfvo_core.correspondences import fb_inconsistency_px
 from dfvo_core.errors import StateError
+from dfvo_core.revisit import KeyframeArchive, Revisit, find_revisit
 from dfvo_core.scale import sample_depth_bilinear
 from dfvo_core.se3 import se3_inverse
-from dfvo_core.tracks import propagate_tracks, seed_pixels
+from dfvo_core.tracks import propagate_tracks, seed_pixels, seed_strength
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import FlowPair, spread_indices
 
@@ -50,6 +51,7 @@ class MapState:
     obs_kp2: F32 = field(default_factory=lambda: np.zeros((0, 0, 2), np.float32))
     depth_kp: F32 = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     uv_p2: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    archive: KeyframeArchive = field(default_factory=KeyframeArchive)  # keyframes to return to
 
     @property
     def empty(self) -> bool:
@@ -57,10 +59,12 @@ class MapState:
 
     @property
     def nbytes(self) -> int:
-        return sum(getattr(self, name).nbytes for name in _ARRAYS)
+        return int(sum(getattr(self, name).nbytes for name in _ARRAYS)) + self.archive.nbytes
 
     def to_arrays(self) -> dict[str, NDArray[Any]]:
-        return {} if self.empty else {f"map_{name}": getattr(self, name) for name in _ARRAYS}
+        if self.empty:
+            return {}
+        return {**{f"map_{name}": getattr(self, name) for name in _ARRAYS}, **self.archive.to_arrays()}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, NDArray[Any]]) -> MapState:
@@ -69,7 +73,7 @@ class MapState:
             return cls()
         if len(present) != len(_ARRAYS):
             raise StateError(f"local map state is incomplete: has only {present}")
-        state = cls(**{name: arrays[f"map_{name}"] for name in _ARRAYS})
+        state = cls(**{name: arrays[f"map_{name}"] for name in _ARRAYS}, archive=KeyframeArchive.from_arrays(arrays))
         k, p = len(state.frames_k), len(state.X_w_p3)
         shapes = (state.T_w_kf_k44.shape, state.T_prev_kf_k44.shape, state.T_w_anchor_44.shape, state.obs_kp2.shape,
                   state.depth_kp.shape, state.uv_p2.shape)  # fmt: skip
@@ -85,6 +89,7 @@ class MapUpdate:
     tracked_points: int  # map points seen in this frame
     revisions: tuple[tuple[int, F64], ...] = ()  # (frame index, T_w_kf): the window's free keyframes, adjusted
     refined_on_map: bool = False  # the pose was refined on the map's points
+    revisited: int | None = None  # the older keyframe whose points joined this keyframe's adjustment
 
 
 class LocalMap:
@@ -167,9 +172,10 @@ class LocalMap:
         if flow is not None and cfg.seed_fb_threshold_px is not None:
             backward = FlowPair(flow.backward_hw2, flow.forward_hw2)
             consistent = fb_inconsistency_px(backward, validate=False) < cfg.seed_fb_threshold_px
+        strength = seed_strength(image_hw, depth_hw, edge_margin_px=cfg.seed_edge_margin_px)  # shared with the archive
         seeds = seed_pixels(image_hw, depth_hw, uv[alive], cfg.grid, cfg.points_per_cell,
                             cfg.max_points - int(alive.sum()), consistent_hw=consistent,
-                            edge_margin_px=cfg.seed_edge_margin_px)  # fmt: skip
+                            strength_hw=strength)  # fmt: skip
         if len(seeds):
             z = depth_hw[seeds[:, 1].astype(np.intp), seeds[:, 0].astype(np.intp)].astype(np.float64)
             X_new = (T_w_cur[:3, :3] @ (bearings_from_pixels(seeds, self.K) * z[:, None]).T).T + T_w_cur[:3, 3]
@@ -184,32 +190,52 @@ class LocalMap:
             uv = np.concatenate([uv, seeds], axis=0)
         if len(frames) > cfg.window:  # the oldest keyframe leaves the window
             frames, poses, motions, obs, depth = frames[1:], poses[1:], motions[1:], obs[1:], depth[1:]
-        new = MapState(frames, poses, motions, T_w_cur, X, obs, depth, uv)
+        new = MapState(frames, poses, motions, T_w_cur, X, obs, depth, uv, state.archive)
         revisions: tuple[tuple[int, F64], ...] = ()
+        revisit = None
         if cfg.bundle_adjustment and not first and len(frames) >= 2:
-            new, revisions = self._adjust(new)
+            if cfg.revisit.enabled:
+                revisit = find_revisit(state.archive, T_w_cur, image_hw, self.K, frames, cfg.revisit)
+            new, revisions = self._adjust(new, revisit, depth_hw)
         new = _prune(new, cfg.max_map_points)
         T_w = new.T_w_kf_k44[-1].copy()
-        new = replace(new, T_w_anchor_44=T_w.copy())
-        return new, MapUpdate(T_w, True, int(alive.sum()), revisions, refined)
+        archive = new.archive.follow(new.frames_k, new.T_w_kf_k44)
+        if cfg.revisit.enabled:
+            archive = archive.keep(frame_index, T_w, image_hw, depth_hw, new.frames_k, cfg.revisit, strength)
+        new = replace(new, T_w_anchor_44=T_w.copy(), archive=archive)
+        revisited = None if revisit is None else revisit.frame
+        return new, MapUpdate(T_w, True, int(alive.sum()), revisions, refined, revisited)
 
-    def _adjust(self, state: MapState) -> tuple[MapState, tuple[tuple[int, F64], ...]]:
+    def _adjust(self, state: MapState, revisit: Revisit | None = None,
+                depth_hw: F32 | None = None) -> tuple[MapState, tuple[tuple[int, F64], ...]]:  # fmt: skip
+        """Adjust the window (its oldest keyframe fixed). With ``revisit``, the older keyframe goes first,
+        fixed too, and the points found again in the newest keyframe join with their pixels and depth in
+        both: the window is pulled back to where that keyframe was."""
         cfg = self.config
         T_c_w = se3_inverse(state.T_w_kf_k44)
-        result = adjust_bundle(self.K, T_c_w, state.X_w_p3, state.obs_kp2, state.depth_kp, fixed=1,
+        X, obs, depth, motions, fixed = state.X_w_p3, state.obs_kp2, state.depth_kp, state.T_prev_kf_k44, 1
+        if revisit is not None and depth_hw is not None:
+            T_c_w, X, obs, depth, motions = _with_revisit(state, revisit, depth_hw, self.K, cfg.revisit.adjust_points)
+            fixed = 2
+        result = adjust_bundle(self.K, T_c_w, X, obs, depth, fixed=fixed,
                                pixel_sigma_px=cfg.pixel_sigma_px, depth_sigma_rel=self.depth_sigma_rel,
                                depth_flat_m=self.depth_flat_m,
-                               T_prev_cur_k44=state.T_prev_kf_k44 if cfg.odometry_prior else None,
+                               T_prev_cur_k44=motions if cfg.odometry_prior else None,
                                odometry_sigma_rel=cfg.odometry_sigma_rel, odometry_sigma_deg=cfg.odometry_sigma_deg,
                                huber=cfg.huber_sigma, loss=cfg.robust_loss,
                                max_evaluations=cfg.max_evaluations)  # fmt: skip
+        if fixed == 2:  # the older keyframe and its points leave again
+            p = state.depth_kp.shape[1]
+            result = replace(result, T_c_w_k44=result.T_c_w_k44[1:], X_w_p3=result.X_w_p3[:p],
+                             inlier_kp=result.inlier_kp[1:, :p])  # fmt: skip
         T_w_kf = se3_inverse(result.T_c_w_k44)
         outlier = ~result.inlier_kp & np.isfinite(state.obs_kp2[..., 0])
         obs, depth, uv = state.obs_kp2.copy(), state.depth_kp.copy(), state.uv_p2.copy()
         obs[outlier] = np.nan
         depth[outlier] = np.nan
         uv[outlier[-1]] = np.nan  # a track that disagrees with the map in the newest keyframe ends
-        new = MapState(state.frames_k, T_w_kf, state.T_prev_kf_k44, state.T_w_anchor_44, result.X_w_p3, obs, depth, uv)
+        new = MapState(state.frames_k, T_w_kf, state.T_prev_kf_k44, state.T_w_anchor_44, result.X_w_p3, obs, depth, uv,
+                       state.archive)  # fmt: skip
         revisions = tuple((int(f), T.copy()) for f, T in zip(state.frames_k[1:], T_w_kf[1:], strict=True))
         return new, revisions
 
@@ -229,6 +255,27 @@ class LocalMap:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
         return se3_inverse(T)
+
+
+def _with_revisit(state: MapState, revisit: Revisit, depth_hw: F32, K: F64,
+                  at_most: int) -> tuple[F64, F64, NDArray[np.floating], NDArray[np.floating], F64]:  # fmt: skip
+    """The window's (T_c_w (K+1,4,4), X_w (P+M,3), pixels (K+1,P+M,2), depths (K+1,P+M), motions
+    (K+1,4,4)) with the older keyframe first and ``at_most`` of its points found again (evenly spread):
+    seen there with their depth, and in the newest keyframe with the depth there."""
+    pick = spread_indices(len(revisit.px_m2), at_most)
+    px, z, uv = revisit.px_m2[pick], revisit.z_m[pick], revisit.uv_m2[pick]
+    k, p = state.depth_kp.shape
+    m = len(px)
+    T_w_a = revisit.T_w_a44
+    X_a = (bearings_from_pixels(px, K) * z[:, None]) @ T_w_a[:3, :3].T + T_w_a[:3, 3]
+    obs = np.full((k + 1, p + m, 2), np.nan, np.float32)
+    depth = np.full((k + 1, p + m), np.nan, np.float32)
+    obs[1:, :p], depth[1:, :p] = state.obs_kp2, state.depth_kp
+    obs[0, p:], depth[0, p:] = px, z
+    obs[-1, p:], depth[-1, p:] = uv, _depth_at(depth_hw, uv)
+    T_c_w = se3_inverse(np.concatenate([T_w_a[None], state.T_w_kf_k44]))
+    motions = np.concatenate([np.eye(4)[None], state.T_prev_kf_k44])  # entry 1 joins two fixed poses: no effect
+    return T_c_w, np.concatenate([state.X_w_p3, X_a]), obs, depth, motions
 
 
 def _depth_at(depth_hw: F32, uv_n2: F64) -> F32:

@@ -181,7 +181,7 @@ class VisualOdometry:
         tracker_state = replace(tracker_state, T_w_ref=update.T_w_cur)
         result = replace(result, T_w_cur=update.T_w_cur, T_ref_cur=T_ref_cur, keyframe=update.keyframe,
                          map_points=update.tracked_points, map_bytes=local_map.nbytes,
-                         revisions=update.revisions)  # fmt: skip
+                         revisions=update.revisions, revisited_keyframe=update.revisited)  # fmt: skip
         return local_map, tracker_state, result
 
     def _judge_metres(self, evidence: MetricEvidence, measured: Measurement, result: FrameResult,

@@ -15,7 +15,7 @@ from dfvo_core.frames import to_gray
 from dfvo_core.triangulation import bearings_from_pixels
 from dfvo_core.types import FlowPair
 
-__all__ = ["previous_frame_points", "propagate_tracks", "seed_pixels"]
+__all__ = ["previous_frame_points", "propagate_tracks", "seed_pixels", "seed_strength"]
 
 F64 = NDArray[np.float64]
 
@@ -84,6 +84,26 @@ def previous_frame_points(T_w_prev: F64, depth_prev_hw: NDArray[np.floating], fl
     return X_prev @ T_w_prev[:3, :3].T + T_w_prev[:3, 3], now[ok]
 
 
+def seed_strength(image_hw: NDArray[np.uint8], depth_hw: NDArray[np.float32], max_depth_step: float = 0.05,
+                  edge_margin_px: int = 4) -> NDArray[np.float32]:  # fmt: skip
+    """(H,W) squared image gradient where a point may be seeded, -1 elsewhere: no valid depth, depth that
+    varies by more than ``max_depth_step`` (relative) within ``edge_margin_px`` (an edge pixel's depth may
+    be the other side's), or within 4 px of the border. What :func:`seed_pixels` picks from."""
+    gray = to_gray(image_hw)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    strength: NDArray[np.float32] = gx * gx + gy * gy
+    valid = np.isfinite(depth_hw) & (depth_hw > 0)
+    depth = np.where(valid, depth_hw, 0).astype(np.float32)
+    kernel = np.ones((2 * edge_margin_px + 1,) * 2, np.uint8)
+    big = np.float32(np.finfo(np.float32).max / 4)  # what an invalid pixel counts as nearest (never an edge)
+    near, far = cv2.erode(np.where(valid, depth, big).astype(np.float32), kernel), cv2.dilate(depth, kernel)
+    strength[~valid | (far > near * np.float32(1 + max_depth_step))] = -1.0
+    margin = 4
+    strength[:margin], strength[-margin:], strength[:, :margin], strength[:, -margin:] = -1, -1, -1, -1
+    return strength
+
+
 def seed_pixels(
     image_hw: NDArray[np.uint8],
     depth_hw: NDArray[np.float32],
@@ -94,29 +114,22 @@ def seed_pixels(
     max_depth_step: float = 0.05,
     consistent_hw: NDArray[np.bool_] | None = None,
     edge_margin_px: int = 4,
+    strength_hw: NDArray[np.float32] | None = None,
 ) -> F64:
     """Up to ``per_cell`` pixels (x, y) in each grid cell holding fewer than ``per_cell`` tracks
     (``occupied_n2``): the strongest gradients with valid depth that varies by less than
     ``max_depth_step`` (relative) within ``edge_margin_px`` of them, at most ``at_most`` in all, in cell
-    order (deterministic); ``consistent_hw``: only where it is True."""
+    order (deterministic); ``consistent_hw``: only where it is True. ``strength_hw``: :func:`seed_strength`
+    of the same image and depth, computed once for several calls (not modified)."""
     if at_most <= 0:
         return np.zeros((0, 2))
     h, w = depth_hw.shape
-    gray = to_gray(image_hw)
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    strength = gx * gx + gy * gy
-    # valid depth, away from depth edges (an edge pixel's depth may be the other side's)
-    valid = np.isfinite(depth_hw) & (depth_hw > 0)
-    depth = np.where(valid, depth_hw, 0).astype(np.float32)
-    kernel = np.ones((2 * edge_margin_px + 1,) * 2, np.uint8)
-    big = np.float32(np.finfo(np.float32).max / 4)  # what an invalid pixel counts as nearest (never an edge)
-    near, far = cv2.erode(np.where(valid, depth, big).astype(np.float32), kernel), cv2.dilate(depth, kernel)
-    strength[~valid | (far > near * np.float32(1 + max_depth_step))] = -1.0
+    if strength_hw is None:
+        strength = seed_strength(image_hw, depth_hw, max_depth_step, edge_margin_px)
+    else:
+        strength = strength_hw.copy()
     if consistent_hw is not None:  # where the flow into this frame was consistent (it tracks well here)
         strength[~consistent_hw] = -1.0
-    margin = 4
-    strength[:margin], strength[-margin:], strength[:, :margin], strength[:, -margin:] = -1, -1, -1, -1
     rows, cols = grid
     counts = np.zeros((rows, cols), dtype=np.int64)
     if len(occupied_n2):

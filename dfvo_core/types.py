@@ -143,6 +143,7 @@ class FrameResult:
     keyframe: bool = False
     map_points: int = 0
     map_bytes: int = 0  # the local map's arrays in the state after this frame (its part of the checkpoint)
+    revisited_keyframe: int | None = None  # the older keyframe whose points this keyframe's adjustment found again
     revisions: tuple[tuple[int, F64], ...] = field(default=(), repr=False, compare=False)
     timings_ms: dict[str, float] = field(default_factory=dict)
     # the selected ref↔cur correspondences in the working image's pixels (None on a first frame)
@@ -164,6 +165,7 @@ class FrameResult:
             "parallax_px": self.parallax_px,
             "scale_confidence": self.scale_confidence,
             "ground_height_m": self.ground_height_m,
+            "revisited_keyframe": self.revisited_keyframe,
             "reason": self.reason,
         }
 

@@ -128,7 +128,9 @@ def track_and_report(seq: Sequence, args: argparse.Namespace) -> int:
         keyframes = sum(r.keyframe for r in results)
         map_ms = np.median([r.timings_ms.get("map", 0.0) for r in results])
         kb = [r.map_bytes / 1024 for r in results]
-        print(f"  local map: {keyframes} keyframes, median {map_ms:.1f} ms/frame for the map and its adjustment, "
+        revisits = sum(r.revisited_keyframe is not None for r in results)
+        print(f"  local map: {keyframes} keyframes ({revisits} returned to an older one), median {map_ms:.1f} ms/frame "
+              "for the map and its adjustment, "
               f"{np.median(kb):.0f} KB of checkpoint a frame (at most {max(kb):.0f} KB); "
               f"the adjusted trajectory → {summary.refined_path}")
     depth_scaled = any(r.scale_source in (ScaleSource.DEPTH, ScaleSource.PNP) for r in results)

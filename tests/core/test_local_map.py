@@ -11,6 +11,7 @@ from dfvo_core import DfvoConfig, FlowPair, Frame, OdometryState, StateError, Vi
 from dfvo_core.bundle import adjust_bundle, odometry_residuals, odometry_residuals_jacobian
 from dfvo_core.errors import ConfigError
 from dfvo_core.local_map import MapState, refined_trajectory
+from dfvo_core.revisit import KeyframeArchive
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources import DisFlow, SensorDepth
 from dfvo_core.synthetic import RoomScene, exact_flow_pair, handheld_trajectory
@@ -177,7 +178,9 @@ def test_the_map_is_part_of_the_state_bounded_and_resumable(room: SyntheticSeque
     cfg = MAP.map
     sizes = [len(s.map.frames_k) for s in states]
     assert max(sizes) <= cfg.window and max(len(s.map.X_w_p3) for s in states) <= cfg.max_points + 16 * 8 * 3
-    assert states[-1].map.nbytes < 200_000
+    kept = states[-1].map.archive.nbytes  # the keyframes to return to: bounded by their number
+    assert 0 < kept <= KeyframeArchive.max_nbytes(cfg.revisit, CAMERA.height, CAMERA.width)
+    assert states[-1].map.nbytes - kept < 200_000
     # resumed from bytes at every frame, as a service does: the same poses, bit for bit
     state, resumed = OdometryState(), []
     for f in frames:

@@ -3,6 +3,7 @@ from pathlib import Path
 
 import pytest
 
+from dfvo_core import DfvoConfig
 from service.cli import main
 from service.demo import render_demo_sequence
 from service.io.trajectory import read_trajectory
@@ -42,7 +43,9 @@ def test_run_with_the_local_map_writes_the_adjusted_trajectory_too(
     assert diag[0]["keyframe"] and sum(d["keyframe"] for d in diag) >= 3 and all(d["map_points"] for d in diag[1:])
     captured = capsys.readouterr()
     assert "local map:" in captured.out and "KB of checkpoint" in captured.out
-    assert 0 < max(d["map_bytes"] for d in diag) < 200_000
+    # the map's own arrays, and the keyframes kept to return to (each its working image, 640x192, and points)
+    kept = min(sum(d["keyframe"] for d in diag), DfvoConfig().map.revisit.keyframes)
+    assert 0 < max(d["map_bytes"] for d in diag) < 200_000 + kept * (640 * 192 + 5000)
     assert json.loads(captured.out.strip().splitlines()[-1])["none"]["ate"] < 0.05
     # --no-map over a configuration that turns it on: the front end alone
     config = tmp_path / "map.toml"

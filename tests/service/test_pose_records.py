@@ -67,3 +67,20 @@ def test_the_local_maps_keyframe_and_revisions_round_trip_and_version_5_still_re
                           0, 600, 1, 1, 0, 1) + b"essential: GRIC E 10 < H 12"  # fmt: skip
     body = PoseRecord.from_compact("s1", v5).result
     assert not body["keyframe"] and body["revisions"] == [] and body["diagnostics"]["reason"].startswith("essential")
+
+
+def test_the_revisited_keyframe_round_trips_and_version_6_still_reads() -> None:
+    from dataclasses import replace
+
+    for revisited in (None, 12):
+        r = replace(_result(), keyframe=True, revisions=((3, np.eye(4)),), revisited_keyframe=revisited)
+        back = PoseRecord.from_compact("s1", PoseRecord.of_result("s1", r).to_compact()).result
+        assert back["diagnostics"]["revisited_keyframe"] == revisited and back["keyframe"]
+        assert [v["frame_index"] for v in back["revisions"]] == [3]
+        assert back["diagnostics"]["reason"].startswith("essential_rotation: cost")
+    T = np.eye(4)[:3].ravel().tolist()
+    v6 = _LAYOUTS[6].pack(6, 4, 0.5, *T, *T, 0.8, 1.0, 10.0, 12.0, 0.5, 2.0, 1.1, 0.9, 1.6, 42.0, 2000, 900, 880,
+                          0, 600, 1, 1, 0, 1, 1, 0) + b"essential: GRIC E 10 < H 12"  # fmt: skip
+    body = PoseRecord.from_compact("s1", v6).result
+    assert body["keyframe"] and body["revisions"] == [] and body["diagnostics"]["revisited_keyframe"] is None
+    assert body["method"] == "essential" and body["diagnostics"]["reason"].startswith("essential")

@@ -94,6 +94,7 @@ class PoseRecord:
             _METHODS.index(r["method"]), _STATES.index(r["tracking_state"]), _SOURCES.index(r["scale_source"]),
             int(bool(r["metric"])) | (_VERDICTS.index(r.get("metric_verdict")) << 1),
             int(bool(r.get("keyframe"))), len(r.get("revisions") or ()),
+            -1 if d.get("revisited_keyframe") is None else int(d["revisited_keyframe"]),
         )  # fmt: skip
         revisions = b"".join(_REVISION.pack(v["frame_index"], *(x for row in v["T_w_c"][:3] for x in row))
                              for v in r.get("revisions") or ())  # fmt: skip
@@ -122,10 +123,12 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
     floats = dict(zip(names, values[28 : 28 + len(names)], strict=True))
     pipeline_ms = floats.pop("pipeline_ms", float("nan"))
     scale = values[27]
-    enums = values[-6:-2] if data[0] >= 6 else values[-4:]
+    tail = 1 if data[0] >= 7 else 0  # the revisited keyframe (-1: none) ends the layout from version 7
+    enums = values[-6 - tail : -2 - tail] if data[0] >= 6 else values[-4:]
     counts = dict(zip(_COUNTS, values[28 + len(names) : 28 + len(names) + len(_COUNTS)], strict=True))
     method, state, source, metric = enums
-    keyframe, n_revisions = (bool(values[-2]), int(values[-1])) if data[0] >= 6 else (False, 0)
+    keyframe, n_revisions = (bool(values[-2 - tail]), int(values[-1 - tail])) if data[0] >= 6 else (False, 0)
+    revisited = int(values[-1]) if tail and values[-1] >= 0 else None
     revisions = []
     for k in range(n_revisions):
         f, *row_major = _REVISION.unpack_from(data, layout.size + k * _REVISION.size)
@@ -143,16 +146,18 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
         "tracking_state": _STATES[state], "method": _METHODS[method], "scale": _opt(scale),
         "scale_source": _SOURCES[source], "metric": bool(metric & 1), "metric_verdict": _VERDICTS[metric >> 1],
         "diagnostics": {**{k: int(counts.get(k, 0)) for k in _COUNTS},
-                        **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS_NOW}, "reason": reason},
+                        **{k: _opt(floats.get(k, float("nan"))) for k in _FLOATS_NOW},
+                        "revisited_keyframe": revisited, "reason": reason},
         "timings_ms": {} if math.isnan(pipeline_ms) else {"pipeline": pipeline_ms},
         "keyframe": keyframe, "revisions": revisions,
     }  # fmt: skip
 
 
-_COMPACT_VERSION = 6
+_COMPACT_VERSION = 7
 # version, frame index, timestamp, 24 pose values, scale, the float diagnostics (and the pipeline's ms),
 # 5 counts, 4 enum bytes (the last: bit 0 metric, bits 1–2 the session's metric verdict); from version 6
-# a keyframe byte and the number of revisions that follow the layout (each a frame index and 12 float64)
+# a keyframe byte and the number of revisions that follow the layout (each a frame index and 12 float64); from
+# version 7 the older keyframe the local map returned to (int32, -1: none)
 _FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
 _FLOATS_NOW = (*_FLOATS, "scale_confidence", "ground_height_m")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
@@ -161,9 +166,11 @@ _FLOAT_NAMES = {
     3: _FLOATS,  # before the pipeline's time
     4: (*_FLOATS, "pipeline_ms"),  # before the evidence for the metres
     5: (*_FLOATS_NOW, "pipeline_ms"),  # before the local map
+    6: (*_FLOATS_NOW, "pipeline_ms"),  # before the map returned to older keyframes
     _COMPACT_VERSION: (*_FLOATS_NOW, "pipeline_ms"),
 }
-_LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B" + ("BH" if v >= 6 else ""))
+_LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B" + ("BH" if v >= 6 else "")
+                             + ("i" if v >= 7 else ""))
             for v, names in _FLOAT_NAMES.items()}  # fmt: skip
 _REVISION = struct.Struct("<q12d")
 _COMPACT = _LAYOUTS[_COMPACT_VERSION]

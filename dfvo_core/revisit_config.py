@@ -25,6 +25,6 @@ class RevisitConfig(BaseModel):
     max_distance_m: float = Field(0.15, gt=0.0, description="an older keyframe this close to the new one, at most")
     max_angle_deg: float = Field(12.0, gt=0.0, le=90.0, description="and looking this close to its direction")
     points: int = Field(400, ge=20, le=2000, description="points kept in each keyframe (gradient, away from edges)")
-    adjust_points: int = Field(200, ge=10, le=2000, description="of those found again, joined to the adjustment")
+    adjust_points: int = Field(300, ge=10, le=2000, description="of those found again, joined to the adjustment")
     min_points: int = Field(50, ge=6, description="found again at least, else the older keyframe is not used")
     fb_threshold_px: float = Field(0.5, gt=0.0, description="Lucas–Kanade forward–backward disagreement, at most")

@@ -21,6 +21,7 @@ from dfvo_core.bundle import adjust_bundle
 from dfvo_core.config import MapConfig
 from dfvo_core.correspondences import fb_inconsistency_px
 from dfvo_core.errors import StateError
+from dfvo_core.frames import to_gray
 from dfvo_core.revisit import KeyframeArchive, Revisit, find_revisit
 from dfvo_core.scale import sample_depth_bilinear
 from dfvo_core.se3 import se3_inverse
@@ -172,7 +173,8 @@ class LocalMap:
         if flow is not None and cfg.seed_fb_threshold_px is not None:
             backward = FlowPair(flow.backward_hw2, flow.forward_hw2)
             consistent = fb_inconsistency_px(backward, validate=False) < cfg.seed_fb_threshold_px
-        strength = seed_strength(image_hw, depth_hw, edge_margin_px=cfg.seed_edge_margin_px)  # shared with the archive
+        gray = to_gray(image_hw)
+        strength = seed_strength(gray, depth_hw, edge_margin_px=cfg.seed_edge_margin_px)  # shared with the archive
         seeds = seed_pixels(image_hw, depth_hw, uv[alive], cfg.grid, cfg.points_per_cell,
                             cfg.max_points - int(alive.sum()), consistent_hw=consistent,
                             strength_hw=strength)  # fmt: skip
@@ -195,13 +197,13 @@ class LocalMap:
         revisit = None
         if cfg.bundle_adjustment and not first and len(frames) >= 2:
             if cfg.revisit.enabled:
-                revisit = find_revisit(state.archive, T_w_cur, image_hw, self.K, frames, cfg.revisit)
+                revisit = find_revisit(state.archive, T_w_cur, gray, self.K, frames, cfg.revisit)
             new, revisions = self._adjust(new, revisit, depth_hw)
         new = _prune(new, cfg.max_map_points)
         T_w = new.T_w_kf_k44[-1].copy()
         archive = new.archive.follow(new.frames_k, new.T_w_kf_k44)
         if cfg.revisit.enabled:
-            archive = archive.keep(frame_index, T_w, image_hw, depth_hw, new.frames_k, cfg.revisit, strength)
+            archive = archive.keep(frame_index, T_w, gray, depth_hw, new.frames_k, cfg.revisit, strength)
         new = replace(new, T_w_anchor_44=T_w.copy(), archive=archive)
         revisited = None if revisit is None else revisit.frame
         return new, MapUpdate(T_w, True, int(alive.sum()), revisions, refined, revisited)

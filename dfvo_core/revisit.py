@@ -25,9 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfvo_core.errors import StateError
-from dfvo_core.frames import to_gray
 from dfvo_core.revisit_config import RevisitConfig
-from dfvo_core.se3 import se3_inverse, so3_angle_deg
+from dfvo_core.scale import sample_depth_nearest
+from dfvo_core.se3 import se3_inverse
 from dfvo_core.tracks import seed_pixels
 from dfvo_core.triangulation import bearings_from_pixels
 
@@ -98,43 +98,28 @@ class KeyframeArchive:
                 T[a] = T_w_kf_k44[where[int(f)]]
         return replace(self, T_w_a44=T)
 
-    def keep(self, frame: int, T_w: F64, image_hw: NDArray[np.uint8], depth_hw: F32, window_frames: NDArray[np.int64],
+    def keep(self, frame: int, T_w: F64, gray_hw: NDArray[np.uint8], depth_hw: F32, window_frames: NDArray[np.int64],
              config: RevisitConfig, strength_hw: F32) -> KeyframeArchive:  # fmt: skip
-        """With this keyframe kept, its points the strongest of ``strength_hw`` (:func:`seed_strength`);
-        beyond ``config.keyframes`` the kept keyframe outside the window that is nearest another one
-        (position and direction, :func:`_distance`) leaves."""
-        gray = to_gray(image_hw)
-        if not self.empty and self.image_ahw.shape[1:] != gray.shape:
-            raise StateError(f"kept keyframes are {self.image_ahw.shape[1:]}, this frame {gray.shape}")
-        px = seed_pixels(gray, depth_hw, np.zeros((0, 2)), _GRID, 3, config.points, strength_hw=strength_hw)
-        z = depth_hw[px[:, 1].astype(np.intp), px[:, 0].astype(np.intp)] if len(px) else np.zeros(0, np.float32)
+        """With this keyframe (its grey working image ``gray_hw``) kept, its points the strongest of
+        ``strength_hw`` (:func:`seed_strength`); beyond ``config.keyframes`` the kept keyframe outside the
+        window that is nearest another one (position and direction, :func:`_apart`) leaves."""
+        if not self.empty and self.image_ahw.shape[1:] != gray_hw.shape:
+            raise StateError(f"kept keyframes are {self.image_ahw.shape[1:]}, this frame {gray_hw.shape}")
+        frames = np.append(self.frames_a, np.int64(frame))
+        poses = np.concatenate([self.T_w_a44, T_w[None]])
+        stay = np.arange(len(self.frames_a))  # the kept keyframes that stay, then this one
+        if len(frames) > config.keyframes:
+            stay = stay[stay != _most_redundant(frames, poses, window_frames)]
+        px = seed_pixels(gray_hw, depth_hw, np.zeros((0, 2)), _GRID, 3, config.points, strength_hw=strength_hw)
         n = max(len(px), 0 if self.empty else self.z_an.shape[1])
-        px_new = np.full((len(self.frames_a) + 1, n, 2), np.nan, np.float32)
-        z_new = np.full((len(self.frames_a) + 1, n), np.nan, np.float32)
+        px_new = np.full((len(stay) + 1, n, 2), np.nan, np.float32)
+        z_new = np.full((len(stay) + 1, n), np.nan, np.float32)
         if not self.empty:
-            px_new[:-1, : self.z_an.shape[1]], z_new[:-1, : self.z_an.shape[1]] = self.px_an2, self.z_an
-        px_new[-1, : len(px)], z_new[-1, : len(px)] = px, z
-        out = KeyframeArchive(
-            np.append(self.frames_a, np.int64(frame)),
-            np.concatenate([self.T_w_a44, T_w[None]]),
-            np.concatenate([self.image_ahw.reshape(-1, *gray.shape), gray[None]]),
-            px_new,
-            z_new,
-        )
-        if len(out.frames_a) <= config.keyframes:
-            return out
-        return out._without(out._most_redundant(window_frames))
-
-    def _most_redundant(self, window_frames: NDArray[np.int64]) -> int:
-        outside = np.flatnonzero(~np.isin(self.frames_a, window_frames))
-        candidates = outside if len(outside) else np.arange(len(self.frames_a) - 1)  # the newest is always kept
-        d = _distances(self.T_w_a44)
-        np.fill_diagonal(d, np.inf)
-        return int(candidates[np.argmin(d[candidates].min(axis=1))])  # ties: the oldest leaves
-
-    def _without(self, a: int) -> KeyframeArchive:
-        keep = np.arange(len(self.frames_a)) != a
-        return KeyframeArchive(*(getattr(self, name)[keep] for name in _ARRAYS))
+            px_new[:-1, : self.z_an.shape[1]], z_new[:-1, : self.z_an.shape[1]] = self.px_an2[stay], self.z_an[stay]
+        px_new[-1, : len(px)], z_new[-1, : len(px)] = px, sample_depth_nearest(depth_hw, px)
+        images = np.concatenate([self.image_ahw[stay].reshape(-1, *gray_hw.shape), gray_hw[None]])
+        return KeyframeArchive(frames[np.append(stay, len(frames) - 1)], poses[np.append(stay, len(frames) - 1)],
+                               images, px_new, z_new)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -152,39 +137,37 @@ class Revisit:
 _METRES, _DEGREES = 0.02, 5.0  # how far two poses are apart: this much position weighs as much as this angle
 
 
-def _distance(T_a: F64, T_b: F64) -> float:
-    """How far two poses are apart, ``_METRES`` of position weighing as much as ``_DEGREES`` of direction."""
-    apart_m = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
-    return apart_m / _METRES + so3_angle_deg(T_a[:3, :3].T @ T_b[:3, :3]) / _DEGREES
-
-
-def _distances(T_a44: F64) -> F64:
-    """(A,A) :func:`_distance` between every two of the poses."""
-    apart_m = np.linalg.norm(T_a44[:, None, :3, 3] - T_a44[None, :, :3, 3], axis=-1)
-    cos = (np.einsum("aji,bji->ab", T_a44[:, :3, :3], T_a44[:, :3, :3]) - 1.0) / 2.0  # (trace(Ra^T Rb) - 1) / 2
+def _apart(T_a44: F64, T_b44: F64) -> tuple[F64, F64, F64]:
+    """(A,B) metres and degrees between every pose of ``T_a44`` (A,4,4) and of ``T_b44`` (B,4,4), and the
+    distance that weighs them together (``_METRES`` as much as ``_DEGREES``)."""
+    metres = np.linalg.norm(T_a44[:, None, :3, 3] - T_b44[None, :, :3, 3], axis=-1)
+    cos = (np.einsum("aij,bij->ab", T_a44[:, :3, :3], T_b44[:, :3, :3]) - 1.0) / 2.0  # (trace(Ra^T Rb) - 1) / 2
     degrees = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    out: F64 = apart_m / _METRES + degrees / _DEGREES
-    return out
+    return metres, degrees, metres / _METRES + degrees / _DEGREES
 
 
-def find_revisit(archive: KeyframeArchive, T_w_cur: F64, image_hw: NDArray[np.uint8], K: F64,
+def _most_redundant(frames_a: NDArray[np.int64], T_w_a44: F64, window_frames: NDArray[np.int64]) -> int:
+    """The kept keyframe outside the window (else any but the newest) nearest another one; ties: the oldest."""
+    outside = np.flatnonzero(~np.isin(frames_a, window_frames))
+    candidates = outside if len(outside) else np.arange(len(frames_a) - 1)
+    d = _apart(T_w_a44, T_w_a44)[2]
+    np.fill_diagonal(d, np.inf)
+    return int(candidates[np.argmin(d[candidates].min(axis=1))])
+
+
+def find_revisit(archive: KeyframeArchive, T_w_cur: F64, gray_hw: NDArray[np.uint8], K: F64,
                  window_frames: NDArray[np.int64], config: RevisitConfig) -> Revisit | None:  # fmt: skip
     """The nearest kept keyframe outside the window within ``max_distance_m`` and ``max_angle_deg`` of
-    ``T_w_cur``, with its points found again in ``image_hw``; None when there is none, or too few are
-    found."""
-    best, best_d = None, np.inf
-    for a, f in enumerate(archive.frames_a):
-        if f in window_frames:
-            continue
-        T_a = archive.T_w_a44[a]
-        far = np.linalg.norm(T_a[:3, 3] - T_w_cur[:3, 3]) > config.max_distance_m
-        if far or so3_angle_deg(T_a[:3, :3].T @ T_w_cur[:3, :3]) > config.max_angle_deg:
-            continue
-        d = _distance(T_a, T_w_cur)
-        if d < best_d:
-            best, best_d = a, d
-    if best is None:
+    ``T_w_cur``, with its points found again in the grey image ``gray_hw``; None when there is none, or
+    too few are found."""
+    if archive.empty:
         return None
+    metres, degrees, d = (x[:, 0] for x in _apart(archive.T_w_a44, T_w_cur[None]))
+    near = ~np.isin(archive.frames_a, window_frames) & (metres <= config.max_distance_m)
+    near &= degrees <= config.max_angle_deg
+    if not near.any():
+        return None
+    best = int(np.argmin(np.where(near, d, np.inf)))
     valid = np.isfinite(archive.z_an[best])
     px, z = archive.px_an2[best][valid].astype(np.float64), archive.z_an[best][valid].astype(np.float64)
     if len(px) < config.min_points:
@@ -194,7 +177,7 @@ def find_revisit(archive: KeyframeArchive, T_w_cur: F64, image_hw: NDArray[np.ui
     ahead = X_cur[:, 2] > 1e-6
     guess = (X_cur[ahead] @ K.T)[:, :2] / X_cur[ahead, 2:3]
     px, z = px[ahead], z[ahead]
-    uv, ok = _lucas_kanade(archive.image_ahw[best], to_gray(image_hw), px, guess, config.fb_threshold_px)
+    uv, ok = _lucas_kanade(archive.image_ahw[best], gray_hw, px, guess, config.fb_threshold_px)
     if ok.sum() < config.min_points:
         return None
     return Revisit(int(archive.frames_a[best]), archive.T_w_a44[best].copy(), px[ok], z[ok], uv[ok])

@@ -19,6 +19,7 @@ from dfvo_core.errors import StateError
 from dfvo_core.frames import Frame, FramePreparer, PreparedFrame
 from dfvo_core.local_map import LocalMap, MapState
 from dfvo_core.metric_check import MetricEvidence, fit_ground, judge
+from dfvo_core.revisit import KEPT_IMAGE_PREFIX
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources.base import DepthSource, FlowSource
 from dfvo_core.state import TrackerState, decode_arrays, encode_arrays
@@ -36,21 +37,31 @@ class OdometryState:
     metric: MetricEvidence = field(default_factory=MetricEvidence)  # the evidence for the depth's metres
     map: MapState = field(default_factory=MapState)  # the local map (empty unless the map is enabled)
 
-    def _parts(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
+    def _parts(self, kept_apart: bool = False) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
         meta, arrays = self.tracker.to_parts()
         if self.image_ref_work is not None:
             arrays = {**arrays, "image_ref_work": self.image_ref_work}
         arrays = {**arrays, **self.map.to_arrays()}
+        if kept_apart:
+            arrays = {name: a for name, a in arrays.items() if not name.startswith(KEPT_IMAGE_PREFIX)}
         return {"tracker": meta, "ground_heights_m": list(self.metric.heights_m)}, arrays
 
-    def to_bytes(self) -> bytes:
-        return encode_arrays(*self._parts())
+    def to_bytes(self, kept_apart: bool = False) -> bytes:
+        """The whole state; ``kept_apart``: without the local map's kept keyframe images (:meth:`kept_images`,
+        which a store writes once each; ``encode_arrays({}, images) + this`` decodes to the whole state)."""
+        return encode_arrays(*self._parts(kept_apart))
 
-    def rest_bytes(self, stored: Mapping[str, NDArray[Any]]) -> bytes | None:
+    def kept_images(self) -> dict[str, NDArray[Any]]:
+        """The local map's kept keyframe images by name (``revisit_image_<frame>``): each unchanged as long as
+        its keyframe is kept, the bulk of a checkpoint with the map (~0.3 MB each at 640×480)."""
+        return {name: a for name, a in self.map.to_arrays().items() if name.startswith(KEPT_IMAGE_PREFIX)}
+
+    def rest_bytes(self, stored: Mapping[str, NDArray[Any]], kept_apart: bool = False) -> bytes | None:
         """This state's encoding less the arrays ``stored`` (a :meth:`Measurement.checkpoint_arrays`
         segment written before it): ``encode_arrays({}, stored) + rest`` decodes to this state. None
-        when this state does not hold exactly those arrays (the same objects): encode it whole."""
-        meta, arrays = self._parts()
+        when this state does not hold exactly those arrays (the same objects): encode it whole.
+        ``kept_apart``: also less the kept keyframe images (as :meth:`to_bytes`)."""
+        meta, arrays = self._parts(kept_apart)
         if any(arrays.get(name) is not value for name, value in stored.items()):
             return None
         return encode_arrays(meta, {name: a for name, a in arrays.items() if name not in stored})

@@ -31,11 +31,13 @@ from dfvo_core.se3 import se3_inverse
 from dfvo_core.tracks import seed_pixels
 from dfvo_core.triangulation import bearings_from_pixels
 
-__all__ = ["KeyframeArchive", "Revisit", "find_revisit"]
+__all__ = ["KEPT_IMAGE_PREFIX", "KeyframeArchive", "Revisit", "find_revisit"]
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 _ARRAYS = ("frames_a", "T_w_a44", "image_ahw", "px_an2", "z_an")
+_SMALL = ("frames_a", "T_w_a44", "px_an2", "z_an")  # stored as they are; the images one array per keyframe
+KEPT_IMAGE_PREFIX = "revisit_image_"  # + the kept keyframe's index: its image in a state's arrays, written once
 _GRID = (12, 16)  # cells the kept points are spread over (3 each, the strongest gradients)
 _LK_WINDOW = (21, 21)
 _LK_LEVELS = 2
@@ -69,16 +71,35 @@ class KeyframeArchive:
         return config.keyframes * (height * width + config.points * (2 * 4 + 4) + 8 + 16 * 8)
 
     def to_arrays(self) -> dict[str, NDArray[Any]]:
-        return {} if self.empty else {f"revisit_{name}": getattr(self, name) for name in _ARRAYS}
+        """The small arrays as they are, and each kept image as an array of its own named by its keyframe
+        (``KEPT_IMAGE_PREFIX`` + index): an image never changes while it is kept, so a store can write it
+        once rather than with every checkpoint (the service does)."""
+        if self.empty:
+            return {}
+        images = {f"{KEPT_IMAGE_PREFIX}{int(f)}": self.image_ahw[a] for a, f in enumerate(self.frames_a)}
+        return {**{f"revisit_{name}": getattr(self, name) for name in _SMALL}, **images}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, NDArray[Any]]) -> KeyframeArchive:
-        present = [name for name in _ARRAYS if f"revisit_{name}" in arrays]
+        """Inverse of :meth:`to_arrays`; also reads the images stacked in one array (``revisit_image_ahw``,
+        checkpoints before they were apart). Images of keyframes no longer kept are ignored."""
+        present = [name for name in _SMALL if f"revisit_{name}" in arrays]
         if not present:  # none kept, or a checkpoint from before keyframes were kept
             return cls()
-        if len(present) != len(_ARRAYS):
+        if len(present) != len(_SMALL):
             raise StateError(f"kept keyframes are incomplete: the state has only {present}")
-        out = cls(**{name: arrays[f"revisit_{name}"] for name in _ARRAYS})
+        small = {name: arrays[f"revisit_{name}"] for name in _SMALL}
+        stacked = arrays.get("revisit_image_ahw")
+        if stacked is None:
+            names = [f"{KEPT_IMAGE_PREFIX}{int(f)}" for f in small["frames_a"]]
+            missing = [n for n in names if n not in arrays]
+            if missing:
+                raise StateError(f"kept keyframes are incomplete: no image {missing[0]}")
+            shapes = {arrays[n].shape for n in names}
+            if len(shapes) > 1 or any(arrays[n].ndim != 2 or arrays[n].dtype != np.uint8 for n in names):
+                raise StateError("kept keyframes are inconsistent: their images differ in shape or type")
+            stacked = np.stack([arrays[n] for n in names]) if names else np.zeros((0, 0, 0), np.uint8)
+        out = cls(image_ahw=stacked, **small)
         a, n = len(out.frames_a), out.z_an.shape[1] if out.z_an.ndim == 2 else -1
         h, w = out.image_ahw.shape[1:] if out.image_ahw.ndim == 3 else (-1, -1)
         if (out.T_w_a44.shape, out.image_ahw.shape, out.px_an2.shape, out.z_an.shape) != (

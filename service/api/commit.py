@@ -3,7 +3,9 @@
 A frame's checkpoint is written in two parts (``FrameTxn``): its bulk (the frame's working image and
 depth, ~0.6 MB, known once it is measured) is staged while the geometry runs; the commit, a script,
 appends the few hundred bytes of the rest, adds the pose and releases the lock, only while the lock is
-still this holder's. Its round trip runs while the answer is built, in the same thread.
+still this holder's. Its round trip runs while the answer is built, in the same thread. The local map's
+kept keyframe images (up to 12 × 0.3 MB at 640×480) are not part of either: each is written once, with
+the commit of the frame that kept it, and dropped with the one that let it go (:class:`KeptChange`).
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ from dfvo_core.state import encode_arrays
 from service.api.errors import SessionBusy, SessionNotFound, StoreUnavailable
 from service.api.schemas import FramePublic, result_to_public
 from service.api.store import PoseRecord, StoreUnavailableError
-from service.api.store.base import FrameTxn, LockLostError, SessionMissingError
+from service.api.store.base import FrameTxn, KeptChange, LockLostError, SessionMissingError
 from service.api.view import encode_view
 
-__all__ = ["Committer", "held", "store_call"]
+__all__ = ["Committer", "held", "kept_change", "store_call"]
 
 T = TypeVar("T")
 log = logging.getLogger("dfvo.service")
@@ -54,6 +56,15 @@ def held(lock: AbstractContextManager[T]) -> Iterator[T]:
         lock.__exit__(None, None, None)
 
 
+def kept_change(before: OdometryState, after: OdometryState) -> KeptChange | None:
+    """The kept keyframe images ``after`` holds and ``before`` did not (encoded, to add), and those it
+    let go (to drop); None when they are the same (most frames)."""
+    old, new = before.kept_images(), after.kept_images()
+    add = {name: encode_arrays({}, {name: image}) for name, image in new.items() if name not in old}
+    drop = tuple(name for name in old if name not in new)
+    return KeptChange(add, drop) if add or drop else None
+
+
 class Committer:
     """Stages checkpoints and commits frames; two writer threads of its own (one session's staging does
     not hold up another's), shut down by :meth:`close`."""
@@ -70,16 +81,18 @@ class Committer:
 
     def commit(
         self, txn: FrameTxn, session_id: str, state: OdometryState, result: FrameResult, measured: Measurement,
-        staged: bool,
+        staged: bool, before: OdometryState,
     ) -> tuple[FramePublic, float]:  # fmt: skip
-        """Commit the frame (pose and the state after it) and build its answer meanwhile: (answer,
-        seconds spent building the trajectory entry). A lock lost in the meantime is 503 session_busy,
-        nothing written."""
+        """Commit the frame (pose and the state after it, ``before`` the one it was tracked from, whose kept
+        images the store holds) and build its answer meanwhile: (answer, seconds spent building the
+        trajectory entry). A lock lost in the meantime is 503 session_busy, nothing written."""
         start = time.perf_counter()
         record = PoseRecord.of_result(session_id, result)
+        kept = kept_change(before, state)
         record_s = time.perf_counter() - start
-        rest = state.rest_bytes(measured.checkpoint_arrays()) if staged else None  # a failed stage: whole
-        pending = store_call(lambda: txn.send_commit(record, rest, self.ttl_s)) if rest is not None else None
+        # a failed stage: the whole state
+        rest = state.rest_bytes(measured.checkpoint_arrays(), kept_apart=True) if staged else None
+        pending = store_call(lambda: txn.send_commit(record, rest, self.ttl_s, kept)) if rest is not None else None
         try:
             public = result_to_public(session_id, result)
         finally:
@@ -87,7 +100,7 @@ class Committer:
                 if pending is not None:
                     store_call(pending.wait)
                 else:
-                    store_call(lambda: txn.commit(record, state.to_bytes(), self.ttl_s))
+                    store_call(lambda: txn.commit(record, state.to_bytes(kept_apart=True), self.ttl_s, kept=kept))
             except LockLostError as exc:
                 raise SessionBusy(f"{exc}; the frame was not committed, send it again") from exc
         return public, record_s

@@ -216,12 +216,13 @@ class SessionManager:
             with _tracking_errors():
                 measured = self.frames.measure(session_id, options, state, frame)
                 staging = self.committer.stage(txn, measured)  # the checkpoint's bulk, while tracking
+                before = state  # what the store holds now (its kept images: the commit writes only the change)
                 try:
                     state, result = vo.track(state, measured, frame.translation_norm_m)
                 finally:
                     staged = staging.exception() is None  # waits: nothing staged outlives the lock
             t["tracked"] = time.perf_counter()
-            public, record_s = self.committer.commit(txn, session_id, state, result, measured, staged)
+            public, record_s = self.committer.commit(txn, session_id, state, result, measured, staged, before)
             if txn.watched:  # a viewer is open: the frame's image and correspondences for it
                 put = partial(self.store.set_view, session_id, frame_index=result.frame_index,
                               generation=txn.generation, ttl_s=VIEW_TTL_S)  # fmt: skip

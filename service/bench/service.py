@@ -12,7 +12,8 @@ Starts ``dfvo serve`` as a real process (a private ``redis-server``, or ``DFVO_R
   rest: the resumed trajectory against the uninterrupted one;
 * throughput of one WebSocket stream with two frames in flight (with ``DFVO_WORKERS`` > 0 the next
   frame's inference overlaps the current frame's geometry);
-* memory: the service's resident set, and per session the Redis bytes of the state and per frame;
+* memory: the service's resident set, and per session the Redis bytes of the state (and of the local
+  map's kept keyframe images beside it) and per frame; the checkpoint's bytes a frame in-process;
 * the decode floor: one frame's first image decoded on one thread here, as the service decodes it (the
   pipeline cannot start before it, so no service design takes that much off the overhead).
 """
@@ -37,14 +38,15 @@ import cv2
 import numpy as np
 
 from dfvo_core import DfvoConfig, Frame, OdometryState
-from models.recipe import DepthKind, FlowKind, SourceRecipe
+from models.recipe import DepthKind, FlowKind, SourceRecipe, config_for
+from service.api.commit import kept_change
 from service.api.decode import decode_image
 from service.api.protocol import StreamMessage
 from service.api.schemas import CameraIn
 from service.api.store.redis_keys import key
 from service.bench.local_redis import LocalRedis, free_port
 from service.client import DfvoClient
-from service.io.datasets import open_sequence
+from service.io.datasets import Sequence, open_sequence
 from service.runner import build_odometry
 
 __all__ = ["bench_service", "bench_store", "start_service"]
@@ -124,47 +126,80 @@ def _decode_floor_ms(images: list[bytes]) -> float:
     return statistics.median(times)
 
 
-def bench_service(source: str, kill_after: int = 25, encoding: str = "png") -> dict[str, Any]:
-    """``encoding``: ``png`` sends the dataset's own files as they are; ``jpeg`` re-encodes them."""
+def bench_service(source: str, kill_after: int = 25, encoding: str = "png",
+                  map_enabled: bool | None = None) -> dict[str, Any]:  # fmt: skip
+    """``encoding``: ``png`` sends the dataset's own files as they are; ``jpeg`` re-encodes them (the
+    colour or left image; depth images always go as the dataset's PNG). ``map_enabled``: the local map on
+    or off for both runs (None: as the service decides it by the depth, on for depth images)."""
     with bench_store() as (redis_url, port):
-        return _bench_service(source, kill_after, encoding, redis_url, port)
+        return _bench_service(source, kill_after, encoding, redis_url, port, map_enabled)
 
 
-def _bench_service(source: str, kill_after: int, encoding: str, redis_url: str | None, port: int) -> dict[str, Any]:
+def _depth_of(seq: Sequence) -> DepthKind:
+    """Metric depth the sequence carries: stereo, else its depth images, else none (monocular)."""
+    if seq.has_right and seq.baseline_m:
+        return DepthKind.STEREO
+    return DepthKind.IMAGE if seq.has_depth else DepthKind.NONE
+
+
+def _bench_service(source: str, kill_after: int, encoding: str, redis_url: str | None, port: int,
+                   map_enabled: bool | None) -> dict[str, Any]:  # fmt: skip
     seq = open_sequence(source)
-    depth = DepthKind.STEREO if seq.has_right and seq.baseline_m else DepthKind.NONE
+    depth = _depth_of(seq)
     baseline = seq.baseline_m if depth is DepthKind.STEREO else None
-    vo = build_odometry(seq, SourceRecipe(depth, FlowKind.DIS, stereo_baseline_m=baseline), DfvoConfig())
-    frames = list(seq.frames(right=depth is DepthKind.STEREO))
+    tracker = {} if map_enabled is None else {"map": {"enabled": map_enabled}}
+    recipe = SourceRecipe(depth, FlowKind.DIS, stereo_baseline_m=baseline)
+    config = DfvoConfig().merged(tracker)
+    vo = build_odometry(seq, recipe, config)
+    frames = list(seq.frames(right=depth is DepthKind.STEREO, depth=depth is DepthKind.IMAGE))
     sent: list[tuple[bytes, bytes | None]] | None = None
     if encoding == "jpeg":
         frames, sent = _as_jpeg(frames)
     elif encoding != "png":
         raise ValueError(f"encoding must be png or jpeg, not {encoding!r}")
     state, ref_xyz, pipeline_ms = OdometryState(), [], []
+    # a frame's checkpoint: the whole state, its map's part, and what the service writes of it (the state
+    # less the map's kept keyframe images, and those it kept this frame: each is written once)
+    checkpoint_bytes, map_bytes, written = [], [], []
     for f in frames:
         start = time.perf_counter()
+        before = state
         state, r = vo.process(state, f)
         pipeline_ms.append((time.perf_counter() - start) * 1e3)
         ref_xyz.append(r.T_w_cur[:3, 3])
+        checkpoint_bytes.append(len(state.to_bytes()))
+        map_bytes.append(r.map_bytes)
+        change = kept_change(before, state)
+        added = sum(map(len, change.add.values())) if change is not None else 0
+        written.append(len(state.to_bytes(kept_apart=True)) + added)
     ref = np.array(ref_xyz)
-    mode = "stereo" if depth is DepthKind.STEREO else "none"
+    mode = str(depth)
     cam = seq.camera
     body: dict[str, Any] = {"camera": CameraIn.of(cam).model_dump(), "depth": mode}
     if mode == "stereo":
         body["stereo_baseline_m"] = seq.baseline_m
+    if mode == "image":
+        body["depth_scale"] = seq.depth_scale
+    if tracker:
+        body["tracker"] = tracker
     if sent is None:
         sent = [
             (s.image.read_bytes(), s.right_image.read_bytes() if mode == "stereo" and s.right_image else None)  # type: ignore[union-attr]
             for s in seq.specs
         ]
+    depths = [s.depth.read_bytes() if mode == "image" and s.depth else None for s in seq.specs]
     messages = [
-        StreamMessage(s.index, s.timestamp, left, right if mode == "stereo" else None)
-        for s, (left, right) in zip(seq.specs, sent, strict=True)
+        StreamMessage(s.index, s.timestamp, left, right if mode == "stereo" else None, d)
+        for s, (left, right), d in zip(seq.specs, sent, depths, strict=True)
     ]
     url = f"http://127.0.0.1:{port}"
-    report: dict[str, Any] = {"source": source, "encoding": encoding, "frames": len(frames),
-                              "bytes_per_frame": statistics.median(len(a) + len(b or b"") for a, b in sent),
+    report: dict[str, Any] = {"source": source, "depth": mode, "map": config_for(recipe, config).map.on,
+                              "encoding": encoding, "frames": len(frames),
+                              "bytes_per_frame": statistics.median(len(m.image) + len(m.right or b"")
+                                                                   + len(m.depth or b"") for m in messages),
+                              "checkpoint_bytes_p50": statistics.median(checkpoint_bytes),
+                              "map_bytes_p50": statistics.median(map_bytes),
+                              "checkpoint_written_bytes_mean": statistics.mean(written),
                               "store": "redis" if redis_url else "memory",
                               "pipeline_ms_p50": statistics.median(pipeline_ms[1:]),
                               "decode_floor_ms_p50": _decode_floor_ms([left for left, _ in sent])}  # fmt: skip
@@ -231,6 +266,7 @@ def _bench_service(source: str, kill_after: int, encoding: str, redis_url: str |
                 state_bytes = rc.memory_usage(key(sid, "state")) or 0
                 traj_bytes = rc.memory_usage(key(sid, "traj")) or 0
                 report["redis_state_bytes"] = int(state_bytes)
+                report["redis_kept_bytes"] = int(rc.memory_usage(key(sid, "kept")) or 0)  # the map's kept images
                 report["redis_bytes_per_frame"] = traj_bytes / (kill_after + 1)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)

@@ -39,7 +39,7 @@ def _on_this_machine(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argp
 def cmd_bench_service(args: argparse.Namespace) -> int:
     from service.bench.service import bench_service
 
-    report = bench_service(args.source, args.kill_after, args.encoding)
+    report = bench_service(args.source, args.kill_after, args.encoding, args.map)
     report |= {"machine": machine()}
     print(json.dumps(report) if args.json else json.dumps(report, indent=2))
     return 0
@@ -238,7 +238,10 @@ def add_commands(sub: Any) -> None:
     bg.set_defaults(func=_on_this_machine(cmd_bench_geometry))
 
     bs = bsub.add_parser("service", help="service vs in-process pipeline: trajectories, overhead, restart, memory")
-    bs.add_argument("source", help="a sequence (KITTI with stereo for metric depth)")
+    bs.add_argument("source", help="a sequence (KITTI with stereo, or TUM RGB-D with its depth images, for metric "
+                    "depth)")
+    bs.add_argument("--map", action=argparse.BooleanOptionalAction, default=None,
+                    help="the local map on or off (default: as the service decides by the depth)")
     bs.add_argument("--kill-after", type=int, default=25, help="kill the service after this frame and resume")
     bs.add_argument("--encoding", choices=["png", "jpeg"], default="png",
                     help="send the dataset's PNG files, or JPEG (quality 95) re-encodings of them")  # fmt: skip

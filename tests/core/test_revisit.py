@@ -8,7 +8,7 @@ import pytest
 
 from dfvo_core import DfvoConfig, Frame, OdometryState, StateError, VisualOdometry
 from dfvo_core.local_map import MapState
-from dfvo_core.revisit import KeyframeArchive, find_revisit
+from dfvo_core.revisit import KEPT_IMAGE_PREFIX, KeyframeArchive, find_revisit
 from dfvo_core.revisit_config import RevisitConfig
 from dfvo_core.se3 import se3_inverse
 from dfvo_core.sources import DisFlow, SensorDepth
@@ -71,6 +71,30 @@ def test_kept_keyframes_are_bounded_restored_and_checked(scene: RoomScene) -> No
     # a checkpoint from before keyframes were kept has none
     old = {k: v for k, v in state.to_arrays().items() if not k.startswith("revisit_")}
     assert MapState.from_arrays(old).archive.empty
+
+
+def test_each_kept_image_is_an_array_of_its_own_and_the_stacked_layout_still_reads(scene: RoomScene) -> None:
+    """The kept images are stored one array per keyframe, named by its index (a store writes each once);
+    a checkpoint with them stacked in one array (before) reads the same; a missing one is an error, and
+    one of a keyframe no longer kept is ignored."""
+    archive = KeyframeArchive()
+    for k in range(3):
+        T = _look((0.03 * k, -0.3, 0.4))
+        image, depth = scene.render(CAMERA, T)
+        archive = archive.keep(10 + k, T, image, depth, np.array([10 + k]), CONFIG, seed_strength(image, depth))
+    arrays = archive.to_arrays()
+    names = [f"{KEPT_IMAGE_PREFIX}{f}" for f in (10, 11, 12)]
+    assert sorted(n for n in arrays if n.startswith(KEPT_IMAGE_PREFIX)) == names
+    assert "revisit_image_ahw" not in arrays and all(arrays[n].shape == (CAMERA.height, CAMERA.width) for n in names)
+    stacked = {k: v for k, v in arrays.items() if k not in names} | {"revisit_image_ahw": archive.image_ahw}
+    extra = arrays | {f"{KEPT_IMAGE_PREFIX}7": archive.image_ahw[0]}
+    for variant in (arrays, stacked, extra):
+        back = KeyframeArchive.from_arrays(variant)
+        assert np.array_equal(back.image_ahw, archive.image_ahw) and np.array_equal(back.frames_a, archive.frames_a)
+    with pytest.raises(StateError, match=f"no image {names[1]}"):
+        KeyframeArchive.from_arrays({k: v for k, v in arrays.items() if k != names[1]})
+    with pytest.raises(StateError, match="inconsistent"):
+        KeyframeArchive.from_arrays(arrays | {names[2]: archive.image_ahw[2, :-1]})
 
 
 def test_an_older_keyframe_s_points_are_found_where_the_truth_puts_them(scene: RoomScene) -> None:

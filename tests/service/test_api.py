@@ -502,3 +502,48 @@ def test_a_depth_camera_session_keeps_a_local_map_by_default(store: SessionStore
     assert not any(a["keyframe"] or a["revisions"] for a in off)
     assert any(a["pose"] != f["pose"] for a, f in zip(auto[1:], off[1:], strict=True))
     assert all(a["scale_source"] in ("depth", "pnp") and a["metric"] for a in auto[1:])
+
+
+def test_kept_keyframe_images_are_written_once_beside_the_checkpoint(
+    store: SessionStore, stereo_frames: list[tuple[bytes, bytes]]
+) -> None:
+    """With the local map, each kept keyframe's image is stored once, beside the checkpoint rather than in
+    it (a 12-keyframe archive would otherwise cross with every frame); the store hands the checkpoint back
+    whole; a reset and a delete drop them."""
+    from dfvo_core import OdometryState
+    from dfvo_core.revisit import KEPT_IMAGE_PREFIX
+    from dfvo_core.state import decode_arrays
+    from service.api.commit import kept_change
+    from service.api.store.redis_store import RedisStore
+
+    body = {"camera": CAMERA, "depth": "stereo", "stereo_baseline_m": DEMO_BASELINE_M,
+            "tracker": {"map": {"enabled": True, "revisit": {"keyframes": 3}}}}  # fmt: skip
+    with client_for(store) as c:
+        sid = c.post("/sessions", json=body).json()["id"]
+        answers = [post_stereo(c, sid, k, p) for k, p in enumerate(stereo_frames)]
+        assert sum(a["keyframe"] for a in answers) > 3  # more keyframes than are kept: some were let go
+        whole = store.state(sid)
+        assert whole is not None
+        state = OdometryState.from_bytes(whole)
+        kept = state.kept_images()
+        assert len(kept) == 3 and state.map.archive.frames_a.tolist() == [int(n[len(KEPT_IMAGE_PREFIX):]) for n in kept]
+        if isinstance(store, RedisStore):
+            checkpoint = store.r.get(key(sid, "state"))
+            assert sorted(store.r.hkeys(key(sid, "kept"))) == sorted(n.encode() for n in kept)
+            assert store.r.ttl(key(sid, "kept")) > 0  # expires with the session's other keys
+        else:
+            checkpoint = store._state[sid]
+        assert checkpoint is not None and not any(n.startswith(KEPT_IMAGE_PREFIX) for n in decode_arrays(checkpoint)[1])
+        assert len(whole) - len(checkpoint) > 3 * kept[next(iter(kept))].nbytes
+        # what a commit sends: only the images kept or let go since the state it was tracked from
+        assert kept_change(state, state) is None
+        change = kept_change(OdometryState(), state)
+        assert change is not None and sorted(change.add) == sorted(kept) and change.drop == ()
+        assert c.post(f"/sessions/{sid}/reset").status_code == 200
+        assert store.state(sid) is None
+        post_stereo(c, sid, 0, stereo_frames[0])
+        assert OdometryState.from_bytes(store.state(sid) or b"").kept_images().keys() <= {f"{KEPT_IMAGE_PREFIX}0"}
+        assert c.delete(f"/sessions/{sid}").status_code == 204
+        assert store.state(sid) is None
+        if isinstance(store, RedisStore):
+            assert not store.r.exists(key(sid, "kept"))

@@ -215,8 +215,8 @@ def test_an_error_reply_to_a_sent_commit_is_store_unavailable_and_the_connection
     for replies in ([e, 0] for e in errors):
         conn, pool = Conn(replies), Pool()
         with pytest.raises(StoreUnavailableError, match="refused the commit"):
-            _PendingCommit(txn, conn, pool, (None, b"rest", 60), 2).wait()
+            _PendingCommit(txn, conn, pool, (None, b"rest", 60, None), 2).wait()
         assert conn.replies == [] and pool.released == [conn]
     conn = Conn([1, redis.exceptions.ResponseError("ERR WAIT cannot be used with replica instances")])
     with pytest.raises(StoreUnavailableError):
-        _PendingCommit(txn, conn, Pool(), (None, b"rest", 60), 2).wait()
+        _PendingCommit(txn, conn, Pool(), (None, b"rest", 60, None), 2).wait()

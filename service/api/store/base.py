@@ -15,6 +15,7 @@ from dfvo_core.types import FrameResult, MetricVerdict, ScaleSource, TrackingMet
 
 __all__ = [
     "FrameTxn",
+    "KeptChange",
     "LockLostError",
     "PendingCommit",
     "PoseRecord",
@@ -34,6 +35,18 @@ class SessionMissingError(LookupError):
 
 class LockLostError(RuntimeError):
     """The session's lock expired and another holder may have it: the frame was not committed."""
+
+
+@dataclass(frozen=True)
+class KeptChange:
+    """The write-once parts of a checkpoint that a commit changes: the local map's kept keyframe images,
+    each an ``encode_arrays`` segment by its array's name (~0.3 MB at 640×480), written once when its
+    keyframe is kept (``add``) and dropped when it is not any more (``drop``), in the same atomic step as
+    the checkpoint they belong to. The store hands them back after the checkpoint
+    (:meth:`SessionStore.state`), so a 12-keyframe archive (3.7 MB) does not cross with every frame."""
+
+    add: dict[str, bytes] = field(default_factory=dict)
+    drop: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -217,9 +230,10 @@ class FrameTxn(Protocol):
         :class:`StoreUnavailableError` when they do not have it in time."""
         ...
 
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None: ...
-    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> PendingCommit:
-        """The staged commit (``commit(record, rest, ttl_s, staged=True)``) sent now and finished by
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False,
+               kept: KeptChange | None = None) -> None: ...  # fmt: skip
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int, kept: KeptChange | None = None) -> PendingCommit:
+        """The staged commit (``commit(record, rest, ttl_s, staged=True, kept=kept)``) sent now and finished by
         :meth:`PendingCommit.wait`: its round trip runs while the caller goes on in the same thread
         (building the answer), with no second thread to hand the work to. ``wait`` must be called."""
         ...
@@ -250,7 +264,10 @@ class SessionStore(Protocol):
         """The ids of the sessions alive, in no particular order."""
         ...
 
-    def state(self, session_id: str) -> bytes | None: ...
+    def state(self, session_id: str) -> bytes | None:
+        """The newest checkpoint, followed by the kept segments committed with it (:class:`KeptChange`)."""
+        ...
+
     def last(self, session_id: str) -> PoseRecord | None: ...
     def find(self, session_id: str, frame_index: int) -> PoseRecord | None: ...
     def trajectory(self, session_id: str) -> Iterator[PoseRecord]: ...

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
-from service.api.store.base import PoseRecord, RecordPage, SessionMissingError
+from service.api.store.base import KeptChange, PoseRecord, RecordPage, SessionMissingError
 
 __all__ = ["MemoryStore"]
 
@@ -19,6 +19,7 @@ class MemoryStore:
     def __init__(self) -> None:
         self._meta: dict[str, dict[str, Any]] = {}
         self._state: dict[str, bytes] = {}
+        self._kept: dict[str, dict[str, bytes]] = {}  # the checkpoint's write-once segments (KeptChange)
         self._poses: dict[str, list[PoseRecord]] = {}
         self._expiry: dict[str, float] = {}
         self._generation: dict[str, int] = {}
@@ -51,12 +52,20 @@ class MemoryStore:
         return list(self._meta)
 
     def state(self, session_id: str) -> bytes | None:
-        return self._state.get(session_id)
+        with self._guard:
+            state = self._state.get(session_id)
+            return None if state is None else state + b"".join(self._kept.get(session_id, {}).values())
 
-    def _commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int) -> None:
+    def _commit(self, session_id: str, record: PoseRecord, state: bytes, ttl_s: int,
+                kept: KeptChange | None = None) -> None:  # fmt: skip
         with self._guard:
             self._poses.setdefault(session_id, []).append(record)
             self._state[session_id] = state
+            if kept is not None:
+                segments = self._kept.setdefault(session_id, {})
+                segments.update(kept.add)
+                for name in kept.drop:
+                    segments.pop(name, None)
             self._expiry[session_id] = time.monotonic() + ttl_s
 
     def last(self, session_id: str) -> PoseRecord | None:
@@ -113,11 +122,13 @@ class MemoryStore:
             self._generation[session_id] = self._generation.get(session_id, 0) + 1
             self._poses[session_id] = []
             self._state.pop(session_id, None)
+            self._kept.pop(session_id, None)
 
     def delete(self, session_id: str) -> bool:
         with self._guard:
             existed = self._meta.pop(session_id, None) is not None
             self._state.pop(session_id, None)
+            self._kept.pop(session_id, None)
             self._poses.pop(session_id, None)
             self._expiry.pop(session_id, None)
             self._ground_truth.pop(session_id, None)
@@ -161,15 +172,16 @@ class _MemoryFrame:
     def stage(self, bulk: bytes) -> None:
         self._bulk = bulk
 
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False,
+               kept: KeptChange | None = None) -> None:  # fmt: skip
         if staged:
             if self._bulk is None:
                 raise ValueError("commit(staged=True) needs a stage() first")
             state = self._bulk + state
-        self.store._commit(self.session_id, record, state, ttl_s)
+        self.store._commit(self.session_id, record, state, ttl_s, kept)
 
-    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _Done:
-        self.commit(record, rest, ttl_s, staged=True)
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int, kept: KeptChange | None = None) -> _Done:
+        self.commit(record, rest, ttl_s, staged=True, kept=kept)
         return _Done()
 
 

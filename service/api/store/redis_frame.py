@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import redis
 
-from service.api.store.base import LockLostError, PoseRecord, StoreUnavailableError
+from service.api.store.base import KeptChange, LockLostError, PoseRecord, StoreUnavailableError
 from service.api.store.redis_keys import DOWN, key
 
 if TYPE_CHECKING:
@@ -29,9 +29,11 @@ def staged_key(session_id: str, token: str) -> str:
 # tracked, or just before this script on the same connection), which the script moves into place
 # (RENAME: no copy) only while the lock holds the token: a blob passed to a script as an argument is
 # copied twice (~1.5 ms more per frame). A staged bulk gets the checkpoint's rest appended (a few
-# hundred bytes).
-# KEYS: lock, traj, state, meta, staged state, ground truth, reset generation;
-# ARGV: token, record, ttl (s), rest ('' = none).
+# hundred bytes). The checkpoint's write-once segments (KeptChange: the local map's kept keyframe images)
+# live in a hash beside it, each written once, in the same step.
+# KEYS: lock, traj, state, meta, staged state, ground truth, reset generation, kept segments;
+# ARGV: token, record, ttl (s), rest ('' = none), n kept segments added, then n (name, segment) pairs,
+# then the names dropped.
 # 1 = committed, 0 = lock lost, -1 = the staged bulk is gone
 COMMIT_SCRIPT = """
 if redis.call('get', KEYS[1]) ~= ARGV[1] then
@@ -44,7 +46,10 @@ if ARGV[4] ~= '' then
 end
 redis.call('rename', KEYS[5], KEYS[3])
 redis.call('xadd', KEYS[2], '*', 'r', ARGV[2])
-for _, i in ipairs({2, 3, 4, 6, 7}) do redis.call('expire', KEYS[i], ARGV[3]) end
+local added = 5 + 2 * tonumber(ARGV[5])
+if added > 5 then redis.call('hset', KEYS[8], unpack(ARGV, 6, added)) end
+if #ARGV > added then redis.call('hdel', KEYS[8], unpack(ARGV, added + 1, #ARGV)) end
+for _, i in ipairs({2, 3, 4, 6, 7, 8}) do redis.call('expire', KEYS[i], ARGV[3]) end
 redis.call('del', KEYS[1])
 return 1
 """
@@ -65,7 +70,7 @@ class RedisFrame:
         self.staged_key = staged_key(session_id, token)
         # the commit script's keys
         self.keys = [key(session_id, what) for what in ("lock", "traj", "state", "meta")]
-        self.keys += [self.staged_key, key(session_id, "gt"), key(session_id, "gen")]
+        self.keys += [self.staged_key, key(session_id, "gt"), key(session_id, "gen"), key(session_id, "kept")]
         self.expiry_ms = expiry_ms
         self.committed = False
 
@@ -81,16 +86,20 @@ class RedisFrame:
                                                              "XX", "KEEPTTL")])  # fmt: skip
             self.store.check_replicated(acked, "the frame")
 
-    def _evalsha(self, record: PoseRecord, rest: bytes, ttl_s: int) -> tuple[Any, ...]:
+    def _evalsha(self, record: PoseRecord, rest: bytes, ttl_s: int, kept: KeptChange | None) -> tuple[Any, ...]:
         """The commit script (EVALSHA directly: a Script object in a pipeline costs a SCRIPT EXISTS round trip
         per call)."""
-        return ("EVALSHA", COMMIT_SHA, len(self.keys), *self.keys, self.token, record.to_compact(), ttl_s, rest)
+        kept = kept or KeptChange()
+        pairs = [part for name, segment in kept.add.items() for part in (name, segment)]
+        return ("EVALSHA", COMMIT_SHA, len(self.keys), *self.keys, self.token, record.to_compact(), ttl_s, rest,
+                len(kept.add), *pairs, *kept.drop)  # fmt: skip
 
-    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False) -> None:
+    def commit(self, record: PoseRecord, state: bytes, ttl_s: int, staged: bool = False,
+               kept: KeptChange | None = None) -> None:  # fmt: skip
         if staged and not state:
             raise ValueError("a staged commit needs the checkpoint's rest")
         commands = [] if staged else [("SET", self.staged_key, state, "PX", self.expiry_ms)]
-        commands.append(self._evalsha(record, state if staged else b"", ttl_s))
+        commands.append(self._evalsha(record, state if staged else b"", ttl_s, kept))
         replies, acked = self.store.on_node(self.session_id, commands, COMMIT_SCRIPT)
         self._check(replies[-1])
         self.store.check_replicated(acked, "the frame")
@@ -102,11 +111,12 @@ class RedisFrame:
             raise LockLostError(f"the lock of session {self.session_id} expired before its frame was committed")
         self.committed = True
 
-    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int) -> _PendingCommit:
+    def send_commit(self, record: PoseRecord, rest: bytes, ttl_s: int,
+                    kept: KeptChange | None = None) -> _PendingCommit:  # fmt: skip
         if not rest:
             raise ValueError("a staged commit needs the checkpoint's rest")
         store = self.store
-        commands = [self._evalsha(record, rest, ttl_s), *store.waits()]
+        commands = [self._evalsha(record, rest, ttl_s, kept), *store.waits()]
         try:
             pool = store.node(self.session_id).connection_pool
             conn = pool.get_connection()  # connects when the pool has none: may fail
@@ -115,27 +125,28 @@ class RedisFrame:
                 raise StoreUnavailableError(f"Redis at {store.url} is unreachable") from None
             # a primary gone: committed at wait() through the cluster's own retries (nothing was sent)
             store.refresh_topology()
-            return _PendingCommit(self, None, None, (record, rest, ttl_s), len(commands))
+            return _PendingCommit(self, None, None, (record, rest, ttl_s, kept), len(commands))
         try:
             store._call(conn.send_packed_command, conn.pack_commands(commands))  # type: ignore[no-untyped-call]
         except BaseException:
             pool.release(conn)
             raise
-        return _PendingCommit(self, conn, pool, (record, rest, ttl_s), len(commands))
+        return _PendingCommit(self, conn, pool, (record, rest, ttl_s, kept), len(commands))
 
 
 class _PendingCommit:
     """A commit (and its WAIT) sent on a connection taken from the session node's pool, the replies not
     read yet; ``conn`` None: nothing was sent, the commit runs at :meth:`wait`."""
 
-    def __init__(self, txn: RedisFrame, conn: Any, pool: Any, args: tuple[PoseRecord, bytes, int],
-                 replies: int) -> None:  # fmt: skip
+    def __init__(self, txn: RedisFrame, conn: Any, pool: Any,
+                 args: tuple[PoseRecord, bytes, int, KeptChange | None], replies: int) -> None:  # fmt: skip
         self.txn, self.conn, self.pool, self.args, self.replies = txn, conn, pool, args, replies
 
     def wait(self) -> None:
         store = self.txn.store
+        record, rest, ttl_s, kept = self.args
         if self.conn is None:
-            self.txn.commit(*self.args, staged=True)
+            self.txn.commit(record, rest, ttl_s, staged=True, kept=kept)
             return
         replies: list[Any] = []
         try:
@@ -154,7 +165,7 @@ class _PendingCommit:
         if isinstance(done, _NOT_RUN):  # a restarted Redis forgot the script, or the slot moved: nothing ran
             if isinstance(done, redis.exceptions.AskError):
                 store.refresh_topology()
-            self.txn.commit(*self.args, staged=True)  # loads it where needed and commits
+            self.txn.commit(record, rest, ttl_s, staged=True, kept=kept)  # loads it where needed and commits
             return
         for reply in replies:  # CLUSTERDOWN, TRYAGAIN, READONLY (a primary demoted), OOM, ...: a store problem
             if isinstance(reply, Exception):

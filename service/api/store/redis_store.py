@@ -52,10 +52,10 @@ redis.call('set', KEYS[1], ARGV[1], 'EX', ARGV[2])
 redis.call('del', KEYS[2], KEYS[3])
 return 1
 """
-# KEYS: state, traj, gen, meta, view: drops the trajectory, the checkpoint and the newest view, counts the
-# reset (the counter expires with the metadata, whose expiry each commit renews)
+# KEYS: state, traj, gen, meta, view, kept: drops the trajectory, the checkpoint (its kept segments too) and
+# the newest view, counts the reset (the counter expires with the metadata, whose expiry each commit renews)
 _RESET = """
-redis.call('del', KEYS[1], KEYS[2], KEYS[5])
+redis.call('del', KEYS[1], KEYS[2], KEYS[5], KEYS[6])
 redis.call('incr', KEYS[3])
 local ttl = redis.call('pttl', KEYS[4])
 if ttl > 0 then redis.call('pexpire', KEYS[3], ttl) end
@@ -227,8 +227,11 @@ class RedisStore:
         return alive
 
     def state(self, session_id: str) -> bytes | None:
-        raw = self._call(self.r.get, _k(session_id, "state"))
-        return None if raw is None else bytes(raw)
+        pipe = self.r.pipeline(transaction=False)  # one slot: the checkpoint and its kept segments
+        pipe.get(_k(session_id, "state"))
+        pipe.hvals(_k(session_id, "kept"))
+        raw, kept = self._call(pipe.execute)
+        return None if raw is None else bytes(raw) + b"".join(bytes(k) for k in kept)
 
     def last(self, session_id: str) -> PoseRecord | None:
         return self._newest(session_id, self._call(self.r.xrevrange, _k(session_id, "traj"), count=1))
@@ -356,11 +359,11 @@ class RedisStore:
     def reset(self, session_id: str) -> None:
         """Drop the trajectory and the checkpoint; the generation counter tells watchers (its TTL: the
         meta key's, renewed by each commit)."""
-        keys = [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view")]
+        keys = [_k(session_id, p) for p in ("state", "traj", "gen", "meta", "view", "kept")]
         self._durable_script(session_id, _RESET, keys, [])
 
     def delete(self, session_id: str) -> bool:
-        parts = ("meta", "state", "traj", "gt", "gen", "view", "watched")
+        parts = ("meta", "state", "traj", "gt", "gen", "view", "watched", "kept")
         removed = self._call(self.r.delete, *(_k(session_id, what) for what in parts))
         self._call(self.r.zrem, INDEX, session_id)  # another slot on a cluster: after the keys
         return bool(removed)

@@ -1,4 +1,6 @@
-"""``dfvo bench tracks``: the local map against exact ground truth, on the synthetic hand-held scenes.
+"""``dfvo bench tracks``: the local map against exact ground truth, on the synthetic hand-held scenes and
+a synthetic drive (``street``: every frame a keyframe there, so its tracks are also scored from one
+keyframe to the next).
 
 Each scene is tracked twice from the same measurements (its exact depth images, DIS flow): by the front
 end alone and with the local map. Reported per run: the frame-to-frame pose error against the ground
@@ -32,12 +34,14 @@ from models.registry import resolve_model_set
 from service.bench.suite import SYNTHETIC_FRAMES
 from service.io.datasets import open_sequence
 from service.io.handheld import render_handheld_sequence
+from service.io.street import render_street_sequence
 from service.runner import build_odometry, recipe_for
 
-__all__ = ["bench_tracks", "map_residuals_px", "track_errors_px"]
+__all__ = ["TRACK_SCENES", "bench_tracks", "keyframe_track_errors_px", "map_residuals_px", "track_errors_px"]
 
 F64 = NDArray[np.float64]
 HOPS_CAP = 4  # frames since the keyframe: 1, 2, 3 and "4 or more"
+TRACK_SCENES = (*HANDHELD_MOTIONS, "street")
 
 
 def track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floating]],
@@ -64,6 +68,26 @@ def track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floa
         errors[sel[ok]] = np.linalg.norm(_project(T_cur_w @ T_w_gt[kf], X_kf, K) - uv[sel[ok]], axis=1)
     hops = frame - int(state.frames_k[-1])
     return hops, errors[np.isfinite(errors)]
+
+
+def keyframe_track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floating]],
+                             T_w_gt: dict[int, F64]) -> tuple[int, F64] | None:  # fmt: skip
+    """At a keyframe: (frames since the keyframe before, the error in px of each observation in the newest
+    keyframe of a point the keyframe before saw too) against the ground truth's projection of that earlier
+    observation, lifted by its keyframe's exact depth. The observations the adjustment kept (it drops those
+    beyond 3σ). None with fewer than two keyframes or no such point."""
+    if len(state.frames_k) < 2:
+        return None
+    before, newest = int(state.frames_k[-2]), int(state.frames_k[-1])
+    both = np.isfinite(state.obs_kp2[-2, :, 0]) & np.isfinite(state.obs_kp2[-1, :, 0])
+    if before not in depth_of or not both.any():
+        return None
+    px = state.obs_kp2[-2, both].astype(np.float64)
+    z = sample_depth_nearest(depth_of[before], px)
+    ok = z > 0
+    X_before = bearings_from_pixels(px[ok], K) * z[ok, None]
+    truth = _project(se3_inverse(T_w_gt[newest]) @ T_w_gt[before], X_before, K)
+    return newest - before, np.linalg.norm(truth - state.obs_kp2[-1, both][ok], axis=1)
 
 
 def map_residuals_px(state: MapState, K: F64, T_w_cur: F64, T_w_gt: dict[int, F64],
@@ -115,6 +139,7 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
     poses: dict[str, dict[int, F64]] = {"front_end": {}, "map": {}}
     depth_of: dict[int, NDArray[np.floating]] = {}
     by_hops: dict[int, list[float]] = {}
+    at_keyframes: dict[int, list[float]] = {}
     residuals: list[tuple[float, float]] = []
     keyframes, image_ref = 0, None
     for frame in seq.frames(depth=True):  # measured once, tracked by both
@@ -130,6 +155,9 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
         poses["map"][frame.index] = result.T_w_cur
         assert measured.depth_work_hw is not None
         if result.keyframe:  # the exact depth of the window's keyframes, where the tracks start from
+            hop = keyframe_track_errors_px(states["map"].map, K, depth_of, seq.ground_truth)
+            if hop is not None:
+                at_keyframes.setdefault(min(hop[0], HOPS_CAP), []).extend(hop[1].tolist())
             window = set(states["map"].map.frames_k.tolist())
             depth_of = {k: d for k, d in depth_of.items() if k in window} | {frame.index: measured.depth_work_hw}
         keyframes += bool(result.keyframe)
@@ -141,31 +169,38 @@ def _scene(root: Path, config: DfvoConfig) -> dict[str, Any]:
             fit = map_residuals_px(states["map"].map, K, result.T_w_cur, seq.ground_truth, frame.index)
             if fit is not None:
                 residuals.append(fit)
-    tracks = {
-        f"{h}{'+' if h == HOPS_CAP else ''}": {"frames_since_keyframe": h, "tracks": len(e),
-                                                "error_px_p50": float(np.median(e)),
-                                                "error_px_p90": float(np.percentile(e, 90))}
-        for h, e in sorted(by_hops.items())
-    }  # fmt: skip
+    tracks, keyframe_tracks = _by_hops(by_hops, "frames_since_keyframe"), _by_hops(at_keyframes, "frames_between")
     out = {name: _step_errors(poses[name], seq.ground_truth) for name in poses}
     fits = np.array(residuals).reshape(-1, 2)
     points = {"points_residual_px_p50": float(np.median(fits[:, 0])) if len(fits) else None,
               "points_residual_truth_pose_px_p50": float(np.median(fits[:, 1])) if len(fits) else None}  # fmt: skip
     return {"frames": len(poses["map"]), "keyframes": keyframes, "front_end": out["front_end"],
-            "map": out["map"] | {"tracks": tracks} | points}  # fmt: skip
+            "map": out["map"] | {"tracks": tracks, "keyframe_tracks": keyframe_tracks} | points}  # fmt: skip
+
+
+def _by_hops(errors: dict[int, list[float]], what: str) -> dict[str, dict[str, Any]]:
+    """Median and p90 of the errors per number of frames (the last group: that many or more)."""
+    return {
+        f"{h}{'+' if h == HOPS_CAP else ''}": {what: h, "tracks": len(e), "error_px_p50": float(np.median(e)),
+                                                "error_px_p90": float(np.percentile(e, 90))}
+        for h, e in sorted(errors.items())
+    }  # fmt: skip
 
 
 def bench_tracks(motions: list[str] | None = None, cache: Path = Path("runs/cache"),
                  config: DfvoConfig | None = None, frames: int = SYNTHETIC_FRAMES) -> dict[str, Any]:  # fmt: skip
-    """Every synthetic hand-held scene (or ``motions``), rendered once into ``cache`` as the suite does
-    (``frames``: fewer than the suite's 120, for a quick look)."""
+    """Every synthetic hand-held scene and the drive (or ``motions``), rendered once into ``cache`` as the
+    suite does (``frames``: fewer than the suite's 120, for a quick look)."""
     config = config or DfvoConfig()
-    chosen = motions or list(HANDHELD_MOTIONS)
-    wrong = [m for m in chosen if m not in HANDHELD_MOTIONS]
+    chosen = motions or list(TRACK_SCENES)
+    wrong = [m for m in chosen if m not in TRACK_SCENES]
     if wrong:
-        raise ValueError(f"unknown motion {', '.join(wrong)}; choose from {', '.join(HANDHELD_MOTIONS)}")
+        raise ValueError(f"unknown motion {', '.join(wrong)}; choose from {', '.join(TRACK_SCENES)}")
     scenes = {}
     for motion in chosen:
+        if motion == "street":
+            scenes["synthetic/street"] = _scene(render_street_sequence(cache / "synthetic/street", frames), config)
+            continue
         root = render_handheld_sequence(cache / f"synthetic/handheld-{motion}", motion, frames)
         scenes[f"synthetic/handheld-{motion}"] = _scene(root, config)
     return {"scenes": scenes}

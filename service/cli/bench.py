@@ -303,9 +303,10 @@ def add_commands(sub: Any) -> None:
     bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")
     bli.add_argument("--json", action="store_true", help="print the report as JSON")
     bli.set_defaults(func=_on_this_machine(cmd_bench_limits))
-    bt = bsub.add_parser("tracks", help="the local map against exact ground truth on the synthetic hand-held scenes")
+    bt = bsub.add_parser("tracks", help="the local map against exact ground truth on the synthetic hand-held scenes "
+                         "and a synthetic drive")
     bt.add_argument("--only", type=handheld_motions,
-                    help=f"comma-separated motions ({', '.join(HANDHELD_MOTIONS)}; default: all)")  # fmt: skip
+                    help=f"comma-separated motions ({', '.join(HANDHELD_MOTIONS)}, street; default: all)")  # fmt: skip
     bt.add_argument("--cache", default="runs/cache", help="where the synthetic sequences are rendered (once)")
     bt.add_argument("--config", help="TOML or JSON file the configuration starts from (A/B a change)")
     bt.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -77,6 +77,9 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
         tracks = ", ".join(f"{key}: {t['error_px_p50']:.3f} / {t['error_px_p90']:.3f} px ({t['tracks']})"
                            for key, t in s["map"]["tracks"].items())  # fmt: skip
         print(f"    the map's tracks against the ground truth, by frames since their keyframe (median / p90): {tracks}")
+        hops = ", ".join(f"{key}: {t['error_px_p50']:.3f} / {t['error_px_p90']:.3f} px ({t['tracks']})"
+                         for key, t in s["map"]["keyframe_tracks"].items())  # fmt: skip
+        print(f"    at each keyframe, from the keyframe before, by frames between them (median / p90): {hops}")
         m = s["map"]
         if m["points_residual_px_p50"] is not None:
             print(f"    the map's points fit a frame to {m['points_residual_px_p50']:.3f} px under its pose and "
@@ -85,12 +88,12 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
 
 
 def handheld_motions(text: str) -> tuple[str, ...]:
-    from dfvo_core.synthetic import HANDHELD_MOTIONS
+    from service.bench.tracks import TRACK_SCENES
 
     chosen = tuple(m for m in text.split(",") if m)
-    wrong = [m for m in chosen if m not in HANDHELD_MOTIONS]
+    wrong = [m for m in chosen if m not in TRACK_SCENES]
     if wrong:
-        known = ", ".join(HANDHELD_MOTIONS)
+        known = ", ".join(TRACK_SCENES)
         raise argparse.ArgumentTypeError(f"unknown motion {', '.join(wrong)}; choose from {known}")
     return chosen
 

@@ -532,6 +532,7 @@ def test_kept_keyframe_images_are_written_once_beside_the_checkpoint(
             assert sorted(store.r.hkeys(key(sid, "kept"))) == sorted(n.encode() for n in kept)
             assert store.r.ttl(key(sid, "kept")) > 0  # expires with the session's other keys
         else:
+            assert isinstance(store, MemoryStore)
             checkpoint = store._state[sid]
         assert checkpoint is not None and not any(n.startswith(KEPT_IMAGE_PREFIX) for n in decode_arrays(checkpoint)[1])
         assert len(whole) - len(checkpoint) > 3 * kept[next(iter(kept))].nbytes

@@ -62,10 +62,30 @@ def test_the_bench_tracks_a_short_scene_with_and_without_the_map(tmp_path: Path)
     assert 0.0 <= scene["map"]["points_residual_truth_pose_px_p50"] < 2.0
 
 
+def test_the_drive_is_scored_from_keyframe_to_keyframe(tmp_path: Path) -> None:
+    """On the synthetic drive (exact depth to 256 m in its PNGs) nearly every frame is a keyframe: its
+    tracks are scored at each keyframe from the keyframe before."""
+    from service.io.datasets import open_sequence
+    from service.io.street import STREET_CAMERA, render_street_sequence
+
+    seq = open_sequence(render_street_sequence(tmp_path / "synthetic/street", 4))
+    assert seq.depth_scale == 256.0 and seq.camera.K.tolist() == STREET_CAMERA.K.tolist()
+    depth = next(iter(seq.frames(depth=True))).depth_m
+    assert depth is not None and 20.0 < float(np.nanmax(depth)) <= 256.0  # metres beyond a TUM PNG's 13 m
+    r = bench_tracks(["street"], tmp_path, frames=8)
+    scene = r["scenes"]["synthetic/street"]
+    assert scene["frames"] == 8 and scene["keyframes"] >= 6
+    hops = scene["map"]["keyframe_tracks"]
+    assert hops["1"]["frames_between"] == 1 and hops["1"]["tracks"] > 100
+    assert 0.0 <= hops["1"]["error_px_p50"] <= hops["1"]["error_px_p90"] < 2.0
+    for run in ("front_end", "map"):  # 0.8 m a frame, exact depth: within a few cm and a tenth of a degree
+        assert scene[run]["step_rot_deg_p50"] < 0.1 and scene[run]["step_trans_mm_p50"] < 30.0
+
+
 def test_an_unknown_motion_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["bench", "tracks", "--only", "turn,spin"])
-    assert "unknown motion spin; choose from orbit, turn, sweep, fast-turn" in capsys.readouterr().err
+    assert "unknown motion spin; choose from orbit, turn, sweep, fast-turn, street" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown motion spin"):
         bench_tracks(["spin"])
 

@@ -140,3 +140,16 @@ def test_the_fast_turn_is_rendered_with_motion_blur(tmp_path: Path) -> None:
         energy = [float(np.mean(np.abs(cv2.Sobel(im.astype(np.float32), cv2.CV_32F, 1, 0))))
                   for im in (frame.image, sharp)]  # fmt: skip
         assert energy[0] < 0.9 * energy[1]  # blurred: less gradient than the sharp render at the same pose
+
+
+def test_a_tum_folder_may_name_its_depth_scale_and_a_bad_one_is_a_clear_error(tmp_path: Path) -> None:
+    from service.io.street import render_street_sequence
+
+    root = render_street_sequence(tmp_path / "drive", 2)
+    assert open_sequence(root).depth_scale == 256.0
+    camera = (root / "camera.txt").read_text()
+    (root / "camera.txt").write_text(camera.replace("depth_scale 256", "depth_scale 0"))
+    with pytest.raises(DatasetError, match="depth_scale must be positive"):
+        open_sequence(root)
+    (root / "camera.txt").write_text("\n".join(line for line in camera.splitlines() if "depth_scale" not in line))
+    assert open_sequence(root).depth_scale == 5000.0  # TUM's, when the folder names none

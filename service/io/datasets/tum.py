@@ -1,5 +1,6 @@
 """TUM RGB-D folders: ``rgb.txt``, optional ``depth.txt`` and ``groundtruth.txt``, and intrinsics
-from ``camera.txt`` (``fx 517.3`` … ``dist k1 k2 p1 p2 k3``) or ``--intrinsics``."""
+from ``camera.txt`` (``fx 517.3`` … ``dist k1 k2 p1 p2 k3``, and optionally ``depth_scale``, the depth
+PNGs' value per metre: TUM's 5000 when absent) or ``--intrinsics``."""
 
 from __future__ import annotations
 
@@ -40,12 +41,17 @@ def associate(stamps: list[float], others: list[float], max_dt: float = MAX_DT_S
     return out
 
 
-def _read_camera(path: Path, width: int, height: int) -> Intrinsics:
+def _camera_values(path: Path) -> dict[str, list[float]]:
     values: dict[str, list[float]] = {}
     for line in path.read_text().splitlines():
         parts = line.split("#")[0].split()
         if len(parts) >= 2:
             values[parts[0]] = [float(v) for v in parts[1:]]
+    return values
+
+
+def _read_camera(path: Path, width: int, height: int) -> Intrinsics:
+    values = _camera_values(path)
     try:
         base = [values["fx"][0], values["fy"][0], values["cx"][0], values["cy"][0]]
     except KeyError as exc:
@@ -79,4 +85,9 @@ def open_tum(root: Path, intrinsics: list[float] | None = None) -> Sequence:
         gt_stamps = [float(e.timestamp or 0.0) for e in entries]
         gt_idx = associate(stamps, gt_stamps)
         gt = {i: entries[j].T_w_c for i, j in enumerate(gt_idx) if j is not None}
-    return Sequence(root.name, "tum", camera, specs, depth_scale=5000.0, ground_truth=gt, gt_timestamps=gt_stamps)
+    # a camera.txt may name its depth images' scale (``depth_scale 256``: metres = value / 256); TUM's is 5000
+    named = _camera_values(root / "camera.txt") if (root / "camera.txt").is_file() else {}
+    scale = named.get("depth_scale", [5000.0])[0]
+    if not scale > 0:
+        raise DatasetError(f"{root / 'camera.txt'}: depth_scale must be positive, not {scale}")
+    return Sequence(root.name, "tum", camera, specs, depth_scale=scale, ground_truth=gt, gt_timestamps=gt_stamps)

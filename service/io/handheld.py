@@ -10,16 +10,18 @@ reads TUM (``dfvo run``, ``dfvo bench suite``, evo) reads it unchanged.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from dfvo_core import Intrinsics
 from dfvo_core.synthetic import HANDHELD_MOTIONS, RoomScene, handheld_trajectory
 from service.io.trajectory import PoseEntry, TrajectoryFormat, write_trajectory
 
-__all__ = ["HANDHELD_CAMERA", "HANDHELD_EXPOSURE", "HANDHELD_FPS", "render_handheld_sequence"]
+__all__ = ["HANDHELD_CAMERA", "HANDHELD_EXPOSURE", "HANDHELD_FPS", "render_handheld_sequence", "write_tum_sequence"]
 
 HANDHELD_CAMERA = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
 HANDHELD_FPS = 30.0
@@ -50,28 +52,43 @@ def render_handheld_sequence(
         offsets = np.unique(np.rint((np.arange(S) / (S - 1) - 0.5) * exposure * S).astype(int))
     else:
         poses = handheld_trajectory(frames, motion, seed, HANDHELD_FPS)
+
+    def views() -> Iterator[tuple[NDArray[np.uint8], NDArray[np.floating]]]:
+        for k, T_w_c in enumerate(poses):
+            if exposure:  # the middle's render gives the depth, and its image joins the mean
+                renders = {int(j): scene.render(camera, dense[mids[k] + j]) for j in sorted({0, *offsets})}
+                grey = np.mean([renders[int(j)][0].astype(np.float32) for j in offsets], axis=0).round()
+                yield grey.astype(np.uint8), renders[0][1]
+            else:
+                yield scene.render(camera, T_w_c)
+
+    return write_tum_sequence(root, views(), poses, HANDHELD_FPS, camera, _DEPTH_SCALE, stamp)
+
+
+def write_tum_sequence(root: Path, views: Iterable[tuple[NDArray[np.uint8], NDArray[np.floating]]],
+                       poses: list[NDArray[np.float64]], fps: float, camera: Intrinsics, depth_scale: float,
+                       stamp: str) -> Path:  # fmt: skip
+    """Rendered (grey image, depth in metres) ``views`` at ``poses`` (camera-to-world) written as a TUM RGB-D
+    folder: ``rgb/``, ``depth/`` (16-bit PNG, metres × ``depth_scale``; no depth: 0), the lists, the ground
+    truth, ``camera.txt`` (naming ``depth_scale``) and ``sequence.txt`` (``stamp``, written last: a folder
+    interrupted before it is rendered again)."""
     for sub in ("rgb", "depth"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     names = []
-    for k, T_w_c in enumerate(poses):
-        if exposure:  # the middle's render gives the depth, and its image joins the mean
-            renders = {int(j): scene.render(camera, dense[mids[k] + j]) for j in sorted({0, *offsets})}
-            depth = renders[0][1]
-            grey = np.mean([renders[int(j)][0].astype(np.float32) for j in offsets], axis=0).round().astype(np.uint8)
-        else:
-            grey, depth = scene.render(camera, T_w_c)
-        name = f"{k / HANDHELD_FPS:.6f}.png"
+    for k, (grey, depth) in enumerate(views):
+        name = f"{k / fps:.6f}.png"
+        metres = np.where(np.isfinite(depth), depth, 0.0)
         cv2.imwrite(str(root / "rgb" / name), grey)
-        cv2.imwrite(str(root / "depth" / name), np.clip(np.rint(depth * _DEPTH_SCALE), 0, 65535).astype(np.uint16))
+        cv2.imwrite(str(root / "depth" / name), np.clip(np.rint(metres * depth_scale), 0, 65535).astype(np.uint16))
         names.append(name)
     for sub in ("rgb", "depth"):
-        rows = "".join(f"{k / HANDHELD_FPS:.6f} {sub}/{name}\n" for k, name in enumerate(names))
+        rows = "".join(f"{k / fps:.6f} {sub}/{name}\n" for k, name in enumerate(names))
         (root / f"{sub}.txt").write_text(f"# timestamp filename\n{rows}")
-    entries = [PoseEntry(k, T, k / HANDHELD_FPS) for k, T in enumerate(poses)]
+    entries = [PoseEntry(k, T, k / fps) for k, T in enumerate(poses)]
     write_trajectory(root / "groundtruth.txt", entries, TrajectoryFormat.TUM)
     (root / "camera.txt").write_text(
         f"# synthetic pinhole camera, no distortion\nfx {camera.fx}\nfy {camera.fy}\ncx {camera.cx}\ncy {camera.cy}\n"
-        f"# depth PNG: metres = value / {_DEPTH_SCALE:g}\n"
+        f"depth_scale {depth_scale:g}  # depth PNG: metres = value / depth_scale\n"
     )
     (root / "sequence.txt").write_text(stamp)
     return root

@@ -11,12 +11,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from dfvo_core import Intrinsics
 from dfvo_core.synthetic import StreetScene, street_trajectory
-from service.io.trajectory import PoseEntry, TrajectoryFormat, write_trajectory
+from service.io.handheld import write_tum_sequence
 
 __all__ = ["STREET_CAMERA", "STREET_FPS", "render_street_sequence"]
 
@@ -35,24 +32,5 @@ def render_street_sequence(root: Path, frames: int = 60, seed: int = 0) -> Path:
         return root
     scene = StreetScene(seed, sky=True)
     poses = street_trajectory(frames, step_m=STREET_STEP_M, seed=seed)
-    for sub in ("rgb", "depth"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
-    names = []
-    for k, T_w_c in enumerate(poses):
-        grey, depth = scene.render(cam, T_w_c)
-        name = f"{k / STREET_FPS:.6f}.png"
-        cv2.imwrite(str(root / "rgb" / name), grey)
-        metres = np.where(np.isfinite(depth), depth, 0.0)
-        cv2.imwrite(str(root / "depth" / name), np.clip(np.rint(metres * _DEPTH_SCALE), 0, 65535).astype(np.uint16))
-        names.append(name)
-    for sub in ("rgb", "depth"):
-        rows = "".join(f"{k / STREET_FPS:.6f} {sub}/{name}\n" for k, name in enumerate(names))
-        (root / f"{sub}.txt").write_text(f"# timestamp filename\n{rows}")
-    entries = [PoseEntry(k, T, k / STREET_FPS) for k, T in enumerate(poses)]
-    write_trajectory(root / "groundtruth.txt", entries, TrajectoryFormat.TUM)
-    (root / "camera.txt").write_text(
-        f"# synthetic pinhole camera, no distortion\nfx {cam.fx}\nfy {cam.fy}\ncx {cam.cx}\ncy {cam.cy}\n"
-        f"depth_scale {_DEPTH_SCALE:g}  # depth PNG: metres = value / depth_scale (TUM: 5000)\n"
-    )
-    (root / "sequence.txt").write_text(stamp)
-    return root
+    views = (scene.render(cam, T_w_c) for T_w_c in poses)
+    return write_tum_sequence(root, views, poses, STREET_FPS, cam, _DEPTH_SCALE, stamp)

@@ -5,7 +5,7 @@ session's keys share one cluster slot, see :mod:`service.api.store.redis_keys`):
 ``dfvo:{s}:meta`` (JSON), ``dfvo:{s}:state`` (tracker checkpoint bytes), ``dfvo:{s}:traj`` (a Redis
 Stream, one entry per frame, field ``r`` = the compact pose record), ``dfvo:{s}:lock`` (per-session lock
 for replicas taking turns, holding its holder's random token), ``dfvo:{s}:gt`` and ``dfvo:{s}:gen`` (the
-viewer's ground truth and reset generation).
+viewer's ground truth and reset generation), ``dfvo:{s}:kept`` (the local map's kept images, a hash).
 
 A frame costs three round trips: taking the lock reads the newest record in the same pipeline; while
 the frame is tracked, the bulk of its checkpoint (~0.6 MB of arrays) is staged under the holder's own

@@ -88,8 +88,8 @@ class Committer:
         trajectory entry). A lock lost in the meantime is 503 session_busy, nothing written."""
         start = time.perf_counter()
         record = PoseRecord.of_result(session_id, result)
-        kept = kept_change(before, state)
         record_s = time.perf_counter() - start
+        kept = kept_change(before, state)
         # a failed stage: the whole state
         rest = state.rest_bytes(measured.checkpoint_arrays(), kept_apart=True) if staged else None
         pending = store_call(lambda: txn.send_commit(record, rest, self.ttl_s, kept)) if rest is not None else None

@@ -61,11 +61,8 @@ def track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArray[np.floa
     for k in np.unique(newest[live]):
         kf = int(state.frames_k[k])
         sel = np.flatnonzero(live & (newest == k))
-        px = state.obs_kp2[k, sel].astype(np.float64)
-        z = sample_depth_nearest(depth_of[kf], px)
-        ok = z > 0
-        X_kf = bearings_from_pixels(px[ok], K) * z[ok, None]
-        errors[sel[ok]] = np.linalg.norm(_project(T_cur_w @ T_w_gt[kf], X_kf, K) - uv[sel[ok]], axis=1)
+        ok, truth = _where_truth_puts(state.obs_kp2[k, sel], depth_of[kf], T_cur_w @ T_w_gt[kf], K)
+        errors[sel[ok]] = np.linalg.norm(truth - uv[sel[ok]], axis=1)
     hops = frame - int(state.frames_k[-1])
     return hops, errors[np.isfinite(errors)]
 
@@ -82,11 +79,8 @@ def keyframe_track_errors_px(state: MapState, K: F64, depth_of: dict[int, NDArra
     both = np.isfinite(state.obs_kp2[-2, :, 0]) & np.isfinite(state.obs_kp2[-1, :, 0])
     if before not in depth_of or not both.any():
         return None
-    px = state.obs_kp2[-2, both].astype(np.float64)
-    z = sample_depth_nearest(depth_of[before], px)
-    ok = z > 0
-    X_before = bearings_from_pixels(px[ok], K) * z[ok, None]
-    truth = _project(se3_inverse(T_w_gt[newest]) @ T_w_gt[before], X_before, K)
+    T_newest_before = se3_inverse(T_w_gt[newest]) @ T_w_gt[before]
+    ok, truth = _where_truth_puts(state.obs_kp2[-2, both], depth_of[before], T_newest_before, K)
     return newest - before, np.linalg.norm(truth - state.obs_kp2[-1, both][ok], axis=1)
 
 
@@ -108,6 +102,16 @@ def map_residuals_px(state: MapState, K: F64, T_w_cur: F64, T_w_gt: dict[int, F6
         return float(np.median(np.linalg.norm(_project(se3_inverse(T_w_c), X_w, K) - uv, axis=1)))
 
     return residual(T_w_cur), residual(T_w_truth)
+
+
+def _where_truth_puts(px_n2: NDArray[np.floating], depth_hw: NDArray[np.floating], T_to_from: F64,
+                      K: F64) -> tuple[NDArray[np.bool_], F64]:  # fmt: skip
+    """Pixels of a keyframe lifted by its exact depth and seen by the camera ``T_to_from`` (the true motion):
+    (which had depth, where those project)."""
+    px = px_n2.astype(np.float64)
+    z = sample_depth_nearest(depth_hw, px)
+    ok = z > 0
+    return ok, _project(T_to_from, bearings_from_pixels(px[ok], K) * z[ok, None], K)
 
 
 def _project(T_c_x: F64, X_x_n3: F64, K: F64) -> F64:

@@ -50,8 +50,7 @@ def _camera_values(path: Path) -> dict[str, list[float]]:
     return values
 
 
-def _read_camera(path: Path, width: int, height: int) -> Intrinsics:
-    values = _camera_values(path)
+def _read_camera(path: Path, values: dict[str, list[float]], width: int, height: int) -> Intrinsics:
     try:
         base = [values["fx"][0], values["fy"][0], values["cx"][0], values["cy"][0]]
     except KeyError as exc:
@@ -64,10 +63,12 @@ def open_tum(root: Path, intrinsics: list[float] | None = None) -> Sequence:
     if not rgb:
         raise DatasetError(f"{root / 'rgb.txt'} lists no images")
     height, width = read_image(root / rgb[0][1]).shape[:2]
+    has_camera = (root / "camera.txt").is_file()
+    named = _camera_values(root / "camera.txt") if has_camera else {}
     if intrinsics is not None:
         camera = Intrinsics.from_values(intrinsics, width, height)
-    elif (root / "camera.txt").is_file():
-        camera = _read_camera(root / "camera.txt", width, height)
+    elif has_camera:
+        camera = _read_camera(root / "camera.txt", named, width, height)
     else:
         raise DatasetError(f"{root} has no camera.txt: pass --intrinsics fx,fy,cx,cy[,k1,k2,p1,p2,k3]")
     stamps = [s for s, _ in rgb]
@@ -86,7 +87,6 @@ def open_tum(root: Path, intrinsics: list[float] | None = None) -> Sequence:
         gt_idx = associate(stamps, gt_stamps)
         gt = {i: entries[j].T_w_c for i, j in enumerate(gt_idx) if j is not None}
     # a camera.txt may name its depth images' scale (``depth_scale 256``: metres = value / 256); TUM's is 5000
-    named = _camera_values(root / "camera.txt") if (root / "camera.txt").is_file() else {}
     scale = named.get("depth_scale", [5000.0])[0]
     if not scale > 0:
         raise DatasetError(f"{root / 'camera.txt'}: depth_scale must be positive, not {scale}")

@@ -39,6 +39,7 @@ class Motion:
     scale: float | None
     scale_source: ScaleSource
     reason: str | None = None
+    scale_log_var: float | None = None  # the scale filter's variance of log(scale) after this frame, if it ran
 
 
 def choose_with_essential(

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from dfvo_core.errors import ConfigError
 from dfvo_core.revisit_config import RevisitConfig
+from dfvo_core.scale_config import ScaleConfig, ScaleMethod
 
 __all__ = [
     "DepthConfig",
@@ -151,22 +152,6 @@ class EssentialConfig(_Frozen):
     )
     flow_threshold_px: float = Field(5.0, ge=0.0, description="mean flow needed with validity=flow")
     min_cheirality_ratio: float = Field(0.1, ge=0.0, le=1.0)
-
-
-class ScaleMethod(StrEnum):
-    CONSENSUS = "consensus"
-    RANSAC = "ransac"
-
-
-class ScaleConfig(_Frozen):
-    """Scale from triangulated vs. current-frame depth (Zhan et al., ICRA 2020, §III: scale recovery)."""
-
-    method: ScaleMethod = Field(
-        ScaleMethod.CONSENSUS, description="deterministic closed-form consensus, or sklearn-style RANSAC"
-    )
-    ratio_threshold: float = Field(0.1, gt=0.0, lt=1.0, description="inlier if |1 − s·z_tri/z_depth| < this")
-    min_points: int = Field(10, ge=3)
-    ransac_trials: int = Field(100, ge=1)
 
 
 class PnPSolver(StrEnum):
@@ -354,7 +339,7 @@ class DfvoConfig(_Frozen):
                 gric_sigma=GricSigma.FIXED,
                 homography_method=HomographyMethod.RANSAC,
             ),
-            scale=ScaleConfig(method=ScaleMethod.RANSAC),
+            scale=ScaleConfig(method=ScaleMethod.RANSAC, relative_sigma=0.0),
             pnp=PnPConfig(
                 repeat=5, refine=False, min_inlier_ratio=0.0, solver=PnPSolver.ITERATIVE, guided_min_inlier_ratio=None
             ),

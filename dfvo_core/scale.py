@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core.config import ScaleConfig, ScaleMethod
-from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views
+from dfvo_core.scale_config import ScaleConfig, ScaleMethod
+from dfvo_core.triangulation import bearings_from_pixels, depths_from_two_views, rays_meet_at
 from dfvo_core.types import Correspondences
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "sample_depth_bilinear",
     "sample_depth_nearest",
     "scale_from_depth_ratio",
+    "scale_from_median_ratio",
 ]
 
 F64 = NDArray[np.float64]
@@ -87,20 +88,26 @@ def depth_pairs_for_scale(
     K: F64,
     depth_hw: NDArray[np.floating],
     in_ref: bool = False,
+    min_parallax_deg: float = 0.0,
+    ref_stride: int = 1,
 ) -> tuple[F64, F64]:
     """(z_tri, z_depth) at the correspondences where both are valid (> 0 and finite).
 
     By default ``depth_hw`` is the cur frame's (sampled at the sub-pixel cur points); with
-    ``in_ref=True`` it is the ref frame's, read exactly at the integer ref points.
+    ``in_ref=True`` it is the ref frame's, read exactly at the integer ref points (or, on a map of every
+    ``ref_stride``-th pixel, at the nearest one it has). Only rays that meet at ``min_parallax_deg`` or more
+    count.
     """
     f_ref = bearings_from_pixels(corr.kp_ref_n2, K)
     f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
     z_tri_ref, z_tri_cur = depths_from_two_views(f_ref, f_cur, R_ref_cur, t_ref_cur)
     if in_ref:
-        z_tri, z_depth = z_tri_ref, sample_depth_nearest(depth_hw, corr.kp_ref_n2)
+        z_tri, z_depth = z_tri_ref, sample_depth_nearest(depth_hw, corr.kp_ref_n2 / ref_stride)
     else:
         z_tri, z_depth = z_tri_cur, sample_depth_bilinear(depth_hw, corr.kp_cur_n2)
     ok = np.isfinite(z_tri) & (z_tri > 0) & (z_depth > 0)
+    if min_parallax_deg > 0.0:
+        ok &= rays_meet_at(f_ref, f_cur, R_ref_cur, min_parallax_deg)
     return z_tri[ok], z_depth[ok]
 
 
@@ -151,3 +158,13 @@ def scale_from_depth_ratio(z_tri_n: F64, z_depth_n: F64, config: ScaleConfig, rn
     if inliers.sum() >= 3:
         s = _refit(r, inliers)
     return ScaleResult(s, int(inliers.sum()), n)
+
+
+def scale_from_median_ratio(z_tri_n: F64, z_depth_n: F64, min_points: int) -> ScaleResult:
+    """``s = median(z_depth / z_tri)``: for depths whose errors are wide but seldom gross (the last frame's
+    triangulation against this frame's), where the densest window of the consensus is the noisier
+    and the more biased estimate (measured: README, The scale filter)."""
+    n = int(z_tri_n.size)
+    if n <= min_points:
+        return ScaleResult(None, 0, n, f"only {n} points with depth for scale")
+    return ScaleResult(float(np.median(z_depth_n / z_tri_n)), n, n)

@@ -36,8 +36,10 @@ class TrackerState:
     T_ref_prev: F64 = field(default_factory=lambda: np.eye(4))  # (4,4) last relative motion
     t_direction: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # (3,) last unit translation
     scale: float | None = None  # last metric scale
+    scale_log_var: float | None = None  # variance of log(scale) where a filter keeps it ([scale] relative_sigma)
     depth_ref_hw: NDArray[np.float32] | None = None  # valid metric depth of the last frame (0 = invalid)
-    mono_depth_ref_hw: NDArray[np.float32] | None = None  # triangulated depth, trajectory units (no sensor)
+    # triangulated depth, trajectory units: without a sensor, or (float16) for a depth network's scale filter
+    mono_depth_ref_hw: NDArray[np.floating] | None = None
 
     @property
     def reference_depth_hw(self) -> NDArray[np.float32] | None:
@@ -65,6 +67,7 @@ class TrackerState:
             "T_ref_prev": self.T_ref_prev.tolist(),
             "t_direction": self.t_direction.tolist(),
             "scale": self.scale,
+            "scale_log_var": self.scale_log_var,
         }
         arrays = {
             name: value
@@ -83,6 +86,7 @@ class TrackerState:
                 T_ref_prev=np.array(meta["T_ref_prev"], dtype=np.float64).reshape(4, 4),
                 t_direction=np.array(meta["t_direction"], dtype=np.float64).reshape(3),
                 scale=None if meta["scale"] is None else float(meta["scale"]),
+                scale_log_var=None if meta.get("scale_log_var") is None else float(meta["scale_log_var"]),
                 depth_ref_hw=arrays.get("depth_ref_hw"),
                 mono_depth_ref_hw=arrays.get("mono_depth_ref_hw"),
             )

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from dfvo_core.camera import Intrinsics
 from dfvo_core.choice import Motion, choose_against_rotation, choose_with_essential
-from dfvo_core.config import DfvoConfig, ModelChoice, TrackingMode
+from dfvo_core.config import DepthOrigin, DfvoConfig, ModelChoice, TrackingMode
 from dfvo_core.correspondences import check_flow_pair, fb_inconsistency_px, select_correspondences
 from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
@@ -22,6 +22,7 @@ from dfvo_core.essential import EssentialResult, pose_from_essential
 from dfvo_core.pnp import pose_from_pnp
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
+from dfvo_core.scale_filter import carried_depth, filter_scale, relative_scale, wide_enough
 from dfvo_core.se3 import se3_from_rt
 from dfvo_core.state import TrackerState
 from dfvo_core.triangulation import depth_from_backward_flow
@@ -225,8 +226,37 @@ class Tracker:
         counts["num_scale_inliers"] = sc.num_inliers
         if sc.scale is None:
             return None, sc.failure
-        source = ScaleSource.DEPTH if depth is not None else ScaleSource.RELATIVE
-        return Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, source), None
+        if depth is None:
+            return Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, ScaleSource.RELATIVE), None
+        scale, log_var = self._filtered_scale(sc.scale, inliers, R, t, state, counts)
+        motion = Motion(se3_from_rt(R, scale * t), TrackingMethod.ESSENTIAL, scale, ScaleSource.DEPTH, None, log_var)
+        return motion, None
+
+    @property
+    def filters_scale(self) -> bool:
+        """Whether a depth network's scale is filtered with the one the last frame's triangulation carries."""
+        return self.config.scale.relative_sigma > 0.0 and self.config.metric.origin is DepthOrigin.NETWORK
+
+    def _filtered_scale(
+        self,
+        scale_network: float,
+        inliers: Correspondences,
+        R: F64,
+        t: F64,
+        state: TrackerState,
+        counts: dict[str, int | float | None],
+    ) -> tuple[float, float | None]:
+        """(scale, variance of its log): the network's alone, or through the scale filter (dfvo_core.scale_filter)."""
+        cfg = self.config.scale
+        if not self.filters_scale:
+            return scale_network, None
+        counts["scale_network"] = scale_network
+        relative = None
+        if state.mono_depth_ref_hw is not None and state.scale_log_var is not None:
+            relative = relative_scale(inliers, R, t, self.K, state.mono_depth_ref_hw, cfg)
+        filtered = filter_scale(scale_network, relative, state.scale_log_var, cfg)
+        counts["scale_relative"] = filtered.relative
+        return filtered.scale, filtered.log_var
 
     @staticmethod
     def _with_hint(motion: Motion, obs: FrameObservation, state: TrackerState) -> Motion:
@@ -261,8 +291,9 @@ class Tracker:
             T_ref_prev=motion.T_ref_cur,
             t_direction=t / norm if norm > 1e-12 else state.t_direction,
             scale=motion.scale if motion.scale is not None else state.scale,
+            scale_log_var=self._scale_log_var(motion),
             depth_ref_hw=depth,
-            mono_depth_ref_hw=self._mono_depth(state, obs, depth, motion, clock),
+            mono_depth_ref_hw=self._mono_depth(state, obs, depth, motion, clock, corr),
         )
         status = {
             TrackingMethod.INITIAL: TrackingState.INITIALISING,
@@ -285,6 +316,13 @@ class Tracker:
         )
         return new_state, result
 
+    def _scale_log_var(self, motion: Motion) -> float | None:
+        """The filter's variance after this frame: its own, else a network's metres alone (None: the next
+        frame starts it afresh)."""
+        if motion.scale_log_var is not None or not self.filters_scale:
+            return motion.scale_log_var
+        return self.config.scale.network_sigma**2 if motion.scale_source.in_units else None
+
     def _mono_depth(
         self,
         state: TrackerState,
@@ -292,9 +330,11 @@ class Tracker:
         depth: NDArray[np.float32] | None,
         motion: Motion,
         clock: StageClock,
-    ) -> NDArray[np.float32] | None:
-        """Without metric depth, triangulate this frame's depth so the next frame keeps the scale."""
-        if depth is not None or state.depth_ref_hw is not None or obs.flow is None:
+        corr: Correspondences | None = None,
+    ) -> NDArray[np.floating] | None:
+        """Without metric depth (or to filter a network's scale), triangulate this frame's depth so the next
+        frame keeps the scale."""
+        if obs.flow is None or (not self.filters_scale and (depth is not None or state.depth_ref_hw is not None)):
             return None
         if motion.method is TrackingMethod.NO_MOTION:
             return state.mono_depth_ref_hw  # same viewpoint, same depth
@@ -302,10 +342,16 @@ class Tracker:
                     TrackingMethod.ROTATION_DEPTH)  # fmt: skip
         if motion.method not in measured or not motion.scale_source.in_units:
             return None
+        # for the scale filter, only where this frame's correspondences had the parallax it needs
+        if depth is not None and (corr is None or not wide_enough(corr, motion.T_ref_cur[:3, :3], self.K,
+                                                                  self.config.scale)):  # fmt: skip
+            return None
         with clock.stage("mono_depth"):
             backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
             consistent = fb_inconsistency_px(backward, validate=False) < self.config.keypoints.fb_threshold_px
-            return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
+            if depth is None:
+                return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
+            return carried_depth(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur, self.config.scale)
 
     @staticmethod
     def check_order(state: TrackerState, frame_index: int) -> None:

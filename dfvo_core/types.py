@@ -120,6 +120,10 @@ class FrameResult:
     state: TrackingState
     scale: float | None  # metres per unit of essential-matrix translation, if it applies
     scale_source: ScaleSource
+    # with the scale filter ([scale] relative_sigma): the depth network's scale and the one the last frame's
+    # triangulation carried, which ``scale`` combines
+    scale_network: float | None = None
+    scale_relative: float | None = None
     num_correspondences: int = 0
     num_essential_inliers: int = 0
     num_cheirality: int = 0

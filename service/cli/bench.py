@@ -17,6 +17,7 @@ from service.cli.bench_tracking import (
     cmd_bench_bundle,
     cmd_bench_geometry,
     cmd_bench_limits,
+    cmd_bench_scale,
     cmd_bench_suite,
     cmd_bench_tracks,
     handheld_motions,
@@ -303,6 +304,13 @@ def add_commands(sub: Any) -> None:
     bli.add_argument("source", help="a TUM RGB-D folder with depth files and ground truth")
     bli.add_argument("--json", action="store_true", help="print the report as JSON")
     bli.set_defaults(func=_on_this_machine(cmd_bench_limits))
+    bsc = bsub.add_parser("scale", help="a depth network's scale frame to frame against ground truth: alone and "
+                          "through the scale filter")
+    bsc.add_argument("source", help="a sequence folder with ground truth (KITTI, TUM, EuRoC)")
+    bsc.add_argument("--model-set", default="default", help="the model set whose depth network and flow to run")
+    bsc.add_argument("--config", help="TOML or JSON file the configuration starts from (A/B a change)")
+    bsc.add_argument("--json", action="store_true", help="print the report as JSON")
+    bsc.set_defaults(func=_on_this_machine(cmd_bench_scale))
     bt = bsub.add_parser("tracks", help="the local map against exact ground truth on the synthetic hand-held scenes "
                          "and a synthetic drive")
     bt.add_argument("--only", type=handheld_motions,

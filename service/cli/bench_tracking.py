@@ -1,4 +1,4 @@
-"""``dfvo bench geometry|bundle|suite|limits|tracks``: the tracker's speed and accuracy benchmarks."""
+"""``dfvo bench geometry|bundle|suite|limits|tracks|scale``: the tracker's speed and accuracy benchmarks."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from dfvo_core.config import TrackingMode
 from models.runtime import machine
 
 __all__ = [
-    "cmd_bench_bundle", "cmd_bench_geometry", "cmd_bench_limits", "cmd_bench_suite", "cmd_bench_tracks",
-    "handheld_motions", "suite_modes",
+    "cmd_bench_bundle", "cmd_bench_geometry", "cmd_bench_limits", "cmd_bench_scale", "cmd_bench_suite",
+    "cmd_bench_tracks", "handheld_motions", "suite_modes",
 ]  # fmt: skip
 
 
@@ -181,4 +181,34 @@ def cmd_bench_limits(args: argparse.Namespace) -> int:
     for key in ("by_sharpness", "by_angular_speed", "by_depth_misregistration_deg"):
         thirds = (f"{t['third']} ({t['key_median']:.2f}) {t['rpe_deg']:.3f}° {t['rpe_mm']:.2f} mm" for t in r[key])
         print(f"  {key.replace('_', ' ')}: " + ", ".join(thirds))
+    return 0
+
+
+def cmd_bench_scale(args: argparse.Namespace) -> int:
+    from dfvo_core import DfvoConfig
+    from service.bench.scale import bench_scale
+
+    config = DfvoConfig.from_file(args.config) if args.config else None
+    r = bench_scale(Path(args.source), config, args.model_set)
+    if args.json:
+        print(json.dumps(r | {"machine": machine()}))
+        return 0
+
+    def stats(s: dict[str, Any]) -> str:
+        if not s["n"]:
+            return "none"
+        lag = f", lag-1 autocorrelation {s['lag1_autocorrelation']:.2f}" if s.get("lag1_autocorrelation") else ""
+        return f"mean {s['mean']:+.4f}, std {s['std']:.4f} over {s['n']} frames{lag}"
+
+    print(f"dfvo bench scale: {r['sequence']}, {r['frames']} frames, model set {r['model_set']}; the filter's "
+          f"relative σ {r['relative_sigma']}, network σ {r['network_sigma']} (log scale a frame)")  # fmt: skip
+    for name in ("network", "filtered"):
+        run = r[name]
+        ms = run["mono_depth_ms_p50"]
+        print(f"  {name}: ATE 6-DoF {run['ate_6dof_m']:.4f} m, 7-DoF {run['ate_7dof_m']:.4f} m"
+              + ("" if ms is None else f"; triangulation for the filter {ms:.2f} ms/frame (median)"))  # fmt: skip
+        print(f"    scale error log(s/g): {stats(run['scale_log_error'])}")
+        if run["network_log_error"]["n"]:
+            print(f"    the network's alone: {stats(run['network_log_error'])}")
+            print(f"    the relative scale's step error: {stats(run['relative_step_log_error'])}")
     return 0

@@ -141,6 +141,7 @@
     view.drawnRefinedVertices = adjusted.map(toCanvas);
     const drawn = pts.map(toCanvas);
     ctx.lineWidth = 2;
+    ctx.lineCap = "round"; ctx.lineJoin = "round"; // ink at every vertex, the newest (the line's end) included
     ctx.strokeStyle = "#2f6fde";
     ctx.beginPath();
     drawn.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));

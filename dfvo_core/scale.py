@@ -23,6 +23,7 @@ __all__ = [
     "depth_pairs_for_scale",
     "sample_depth_bilinear",
     "sample_depth_nearest",
+    "sample_depth_strided",
     "scale_from_depth_ratio",
     "scale_from_median_ratio",
 ]
@@ -46,6 +47,18 @@ def sample_depth_nearest(depth_hw: NDArray[np.floating], kp_n2: F64) -> F64:
     inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
     out = np.zeros(len(kp_n2))
     out[inside] = depth_hw[ys[inside], xs[inside]]
+    return out
+
+
+def sample_depth_strided(depth_small: NDArray[np.floating], kp_n2: F64, stride: int) -> F64:
+    """(N,) depth at each keypoint from a map of every ``stride``-th pixel of every ``stride``-th row: its nearest
+    pixel there, the last row and column taking what lies beyond them. Halves round to even, so that the pixels
+    between two of the map's fall to either side alike: rounding them all one way reads every other point a
+    pixel lower on the image, and on a road that biased the carried scale (README: The scale filter)."""
+    h, w = depth_small.shape
+    xs = np.clip(np.rint(kp_n2[:, 0] / stride), 0, w - 1).astype(np.intp)
+    ys = np.clip(np.rint(kp_n2[:, 1] / stride), 0, h - 1).astype(np.intp)
+    out: F64 = depth_small[ys, xs].astype(np.float64)
     return out
 
 
@@ -102,7 +115,9 @@ def depth_pairs_for_scale(
     f_cur = bearings_from_pixels(corr.kp_cur_n2, K)
     z_tri_ref, z_tri_cur = depths_from_two_views(f_ref, f_cur, R_ref_cur, t_ref_cur)
     if in_ref:
-        z_tri, z_depth = z_tri_ref, sample_depth_nearest(depth_hw, corr.kp_ref_n2 / ref_stride)
+        sampled = sample_depth_nearest(depth_hw, corr.kp_ref_n2) if ref_stride == 1 else sample_depth_strided(
+            depth_hw, corr.kp_ref_n2, ref_stride)  # fmt: skip
+        z_tri, z_depth = z_tri_ref, sampled
     else:
         z_tri, z_depth = z_tri_cur, sample_depth_bilinear(depth_hw, corr.kp_cur_n2)
     ok = np.isfinite(z_tri) & (z_tri > 0) & (z_depth > 0)

@@ -36,7 +36,7 @@ class ScaleConfig(BaseModel):
         0.03, gt=0.0, description="σ of a depth network's scale in one frame (log), for the filter above"
     )
     network_gate_sigma: float = Field(
-        2.0, gt=0.0, description="the filter moves by at most this many σ of its innovation a frame (Huber)"
+        2.0, gt=0.0, description="the network's scale counts as at most this many σ from the carried one (Huber)"
     )
     relative_min_parallax_deg: float = Field(
         1.0, gt=0.0, description="for the filter, the last frame's depth only where its rays meet at this angle "

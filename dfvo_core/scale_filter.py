@@ -21,13 +21,16 @@ from dfvo_core.scale_config import ScaleConfig
 from dfvo_core.triangulation import bearings_from_pixels, depth_from_backward_flow, rays_meet_at
 from dfvo_core.types import Correspondences
 
-__all__ = ["FilteredScale", "carried_depth", "filter_scale", "relative_scale", "wide_enough"]
+__all__ = ["FilteredScale", "carried_depth", "filter_scale", "relative_scale", "scale_through_filter", "wide_enough"]
 
 F64 = NDArray[np.float64]
+F16_MAX = float(np.finfo(np.float16).max)
 
 
 @dataclass(frozen=True)
 class FilteredScale:
+    """One frame's scale after the filter, and what it knows for the next frame."""
+
     scale: float  # metres per unit of this frame's essential-matrix translation
     log_var: float  # the variance of log(scale) after this frame
     relative: float | None  # the carried scale that joined the network's; None: the network's alone
@@ -59,6 +62,17 @@ def filter_scale(scale_network: float, relative: float | None, prior_log_var: fl
     return FilteredScale(float(np.exp(log_scale)), (1.0 - gain) * prior_var, relative)
 
 
+def scale_through_filter(scale_network: float, inliers: Correspondences, R_ref_cur: F64, t_ref_cur: F64, K: F64,
+                         depth_prev_hw: NDArray[np.float16] | None, prior_log_var: float | None,
+                         config: ScaleConfig) -> FilteredScale:  # fmt: skip
+    """This frame's scale: the network's (metres per unit of ``t_ref_cur``, the unit translation of cur in ref)
+    with the one the last frame's depth carries, where there is one (:func:`relative_scale`)."""
+    relative = None
+    if depth_prev_hw is not None and prior_log_var is not None:
+        relative = relative_scale(inliers, R_ref_cur, t_ref_cur, K, depth_prev_hw, config)
+    return filter_scale(scale_network, relative, prior_log_var, config)
+
+
 def wide_enough(corr: Correspondences, R_ref_cur: F64, K: F64, config: ScaleConfig) -> bool:
     """Whether a tenth of the correspondences' rays meet at the filter's parallax: on driving most do; where
     fewer do (at 30 Hz in a hand), the next frame's carried scale came out of too few points or none, so its
@@ -74,4 +88,5 @@ def carried_depth(backward_hw2: NDArray[np.float32], consistent_hw: NDArray[np.b
     pixel, in half precision (0.05 %), for the time and the bytes of a session's checkpoint."""
     depth = depth_from_backward_flow(backward_hw2, consistent_hw, K, T_ref_cur, config.relative_min_parallax_deg,
                                      config.relative_depth_stride)  # fmt: skip
+    depth[depth > F16_MAX] = 0.0  # beyond float16 (a unit translation of millimetres): no depth, not infinity
     return depth.astype(np.float16)

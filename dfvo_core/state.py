@@ -38,8 +38,10 @@ class TrackerState:
     scale: float | None = None  # last metric scale
     scale_log_var: float | None = None  # variance of log(scale) where a filter keeps it ([scale] relative_sigma)
     depth_ref_hw: NDArray[np.float32] | None = None  # valid metric depth of the last frame (0 = invalid)
-    # triangulated depth, trajectory units: without a sensor, or (float16) for a depth network's scale filter
-    mono_depth_ref_hw: NDArray[np.floating] | None = None
+    mono_depth_ref_hw: NDArray[np.float32] | None = None  # triangulated depth, trajectory units (no sensor)
+    # with a depth network's scale filter: the last frame's triangulated depth at every stride-th pixel
+    # (⌈H/stride⌉, ⌈W/stride⌉), float16, trajectory units ([scale] relative_depth_stride)
+    scale_depth_ref_hw: NDArray[np.float16] | None = None
 
     @property
     def reference_depth_hw(self) -> NDArray[np.float32] | None:
@@ -71,7 +73,8 @@ class TrackerState:
         }
         arrays = {
             name: value
-            for name, value in (("depth_ref_hw", self.depth_ref_hw), ("mono_depth_ref_hw", self.mono_depth_ref_hw))
+            for name, value in (("depth_ref_hw", self.depth_ref_hw), ("mono_depth_ref_hw", self.mono_depth_ref_hw),
+                                ("scale_depth_ref_hw", self.scale_depth_ref_hw))
             if value is not None
         }
         return meta, arrays
@@ -89,6 +92,7 @@ class TrackerState:
                 scale_log_var=None if meta.get("scale_log_var") is None else float(meta["scale_log_var"]),
                 depth_ref_hw=arrays.get("depth_ref_hw"),
                 mono_depth_ref_hw=arrays.get("mono_depth_ref_hw"),
+                scale_depth_ref_hw=arrays.get("scale_depth_ref_hw"),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise StateError(f"tracker state is incomplete: {exc}") from exc

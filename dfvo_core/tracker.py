@@ -22,7 +22,7 @@ from dfvo_core.essential import EssentialResult, pose_from_essential
 from dfvo_core.pnp import pose_from_pnp
 from dfvo_core.rotation import rotation_from_bearings
 from dfvo_core.scale import depth_pairs_for_scale, scale_from_depth_ratio
-from dfvo_core.scale_filter import carried_depth, filter_scale, relative_scale, wide_enough
+from dfvo_core.scale_filter import carried_depth, scale_through_filter, wide_enough
 from dfvo_core.se3 import se3_from_rt
 from dfvo_core.state import TrackerState
 from dfvo_core.triangulation import depth_from_backward_flow
@@ -39,6 +39,9 @@ from dfvo_core.types import (
 __all__ = ["FrameObservation", "Tracker"]
 
 F64 = NDArray[np.float64]
+# the motions a frame's depth can be triangulated with (not the first frame, no motion, pure rotation, lost)
+_MEASURED = (TrackingMethod.ESSENTIAL, TrackingMethod.PNP, TrackingMethod.ESSENTIAL_ROTATION,
+             TrackingMethod.ROTATION_DEPTH)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -229,7 +232,8 @@ class Tracker:
         if depth is None:
             return Motion(se3_from_rt(R, sc.scale * t), TrackingMethod.ESSENTIAL, sc.scale, ScaleSource.RELATIVE), None
         scale, log_var = self._filtered_scale(sc.scale, inliers, R, t, state, counts)
-        motion = Motion(se3_from_rt(R, scale * t), TrackingMethod.ESSENTIAL, scale, ScaleSource.DEPTH, None, log_var)
+        motion = Motion(se3_from_rt(R, scale * t), TrackingMethod.ESSENTIAL, scale, ScaleSource.DEPTH,
+                        scale_log_var=log_var)  # fmt: skip
         return motion, None
 
     @property
@@ -237,25 +241,14 @@ class Tracker:
         """Whether a depth network's scale is filtered with the one the last frame's triangulation carries."""
         return self.config.scale.relative_sigma > 0.0 and self.config.metric.origin is DepthOrigin.NETWORK
 
-    def _filtered_scale(
-        self,
-        scale_network: float,
-        inliers: Correspondences,
-        R: F64,
-        t: F64,
-        state: TrackerState,
-        counts: dict[str, int | float | None],
-    ) -> tuple[float, float | None]:
+    def _filtered_scale(self, scale_network: float, inliers: Correspondences, R: F64, t: F64, state: TrackerState,
+                        counts: dict[str, int | float | None]) -> tuple[float, float | None]:  # fmt: skip
         """(scale, variance of its log): the network's alone, or through the scale filter (dfvo_core.scale_filter)."""
-        cfg = self.config.scale
         if not self.filters_scale:
             return scale_network, None
-        counts["scale_network"] = scale_network
-        relative = None
-        if state.mono_depth_ref_hw is not None and state.scale_log_var is not None:
-            relative = relative_scale(inliers, R, t, self.K, state.mono_depth_ref_hw, cfg)
-        filtered = filter_scale(scale_network, relative, state.scale_log_var, cfg)
-        counts["scale_relative"] = filtered.relative
+        filtered = scale_through_filter(scale_network, inliers, R, t, self.K, self._scale_depth_of(state),
+                                        state.scale_log_var, self.config.scale)  # fmt: skip
+        counts.update(scale_network=scale_network, scale_relative=filtered.relative)
         return filtered.scale, filtered.log_var
 
     @staticmethod
@@ -291,9 +284,10 @@ class Tracker:
             T_ref_prev=motion.T_ref_cur,
             t_direction=t / norm if norm > 1e-12 else state.t_direction,
             scale=motion.scale if motion.scale is not None else state.scale,
-            scale_log_var=self._scale_log_var(motion),
+            scale_log_var=self._scale_log_var(state, motion),
             depth_ref_hw=depth,
-            mono_depth_ref_hw=self._mono_depth(state, obs, depth, motion, clock, corr),
+            mono_depth_ref_hw=self._mono_depth(state, obs, depth, motion, clock),
+            scale_depth_ref_hw=self._scale_depth(state, obs, depth, motion, clock, corr),
         )
         status = {
             TrackingMethod.INITIAL: TrackingState.INITIALISING,
@@ -316,12 +310,38 @@ class Tracker:
         )
         return new_state, result
 
-    def _scale_log_var(self, motion: Motion) -> float | None:
-        """The filter's variance after this frame: its own, else a network's metres alone (None: the next
-        frame starts it afresh)."""
+    def _scale_depth_of(self, state: TrackerState) -> NDArray[np.float16] | None:
+        """The state's depth for the filter, if it is of this camera and stride (a resumed checkpoint may not be)."""
+        depth, stride = state.scale_depth_ref_hw, self.config.scale.relative_depth_stride
+        shape = (-(-self.camera.height // stride), -(-self.camera.width // stride))
+        return depth if depth is not None and depth.shape == shape else None
+
+    def _scale_log_var(self, state: TrackerState, motion: Motion) -> float | None:
+        """The scale filter's variance after this frame: its own; the last one where the camera stood still; else
+        a network's metres alone (None: the next frame starts the filter afresh)."""
         if motion.scale_log_var is not None or not self.filters_scale:
             return motion.scale_log_var
+        if motion.method is TrackingMethod.NO_MOTION:
+            return state.scale_log_var
         return self.config.scale.network_sigma**2 if motion.scale_source.in_units else None
+
+    def _scale_depth(self, state: TrackerState, obs: FrameObservation, depth: NDArray[np.float32] | None,
+                     motion: Motion, clock: StageClock,
+                     corr: Correspondences | None) -> NDArray[np.float16] | None:  # fmt: skip
+        """For the scale filter, this frame's depth triangulated from its flow (dfvo_core.scale_filter), where the
+        next frame can use it: E may track it (not in PnP mode), this frame's correspondences had the parallax."""
+        if not self.filters_scale or depth is None or obs.flow is None:
+            return None
+        if motion.method is TrackingMethod.NO_MOTION:
+            return state.scale_depth_ref_hw  # same viewpoint, same depth
+        if (motion.method not in _MEASURED or not motion.scale_source.in_units or corr is None
+                or self.config.tracking.mode is TrackingMode.PNP
+                or not wide_enough(corr, motion.T_ref_cur[:3, :3], self.K, self.config.scale)):  # fmt: skip
+            return None
+        with clock.stage("scale_depth"):
+            backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
+            consistent = fb_inconsistency_px(backward, validate=False) < self.config.keypoints.fb_threshold_px
+            return carried_depth(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur, self.config.scale)
 
     def _mono_depth(
         self,
@@ -330,28 +350,18 @@ class Tracker:
         depth: NDArray[np.float32] | None,
         motion: Motion,
         clock: StageClock,
-        corr: Correspondences | None = None,
-    ) -> NDArray[np.floating] | None:
-        """Without metric depth (or to filter a network's scale), triangulate this frame's depth so the next
-        frame keeps the scale."""
-        if obs.flow is None or (not self.filters_scale and (depth is not None or state.depth_ref_hw is not None)):
+    ) -> NDArray[np.float32] | None:
+        """Without metric depth, triangulate this frame's depth so the next frame keeps the scale."""
+        if depth is not None or state.depth_ref_hw is not None or obs.flow is None:
             return None
         if motion.method is TrackingMethod.NO_MOTION:
             return state.mono_depth_ref_hw  # same viewpoint, same depth
-        measured = (TrackingMethod.ESSENTIAL, TrackingMethod.PNP, TrackingMethod.ESSENTIAL_ROTATION,
-                    TrackingMethod.ROTATION_DEPTH)  # fmt: skip
-        if motion.method not in measured or not motion.scale_source.in_units:
-            return None
-        # for the scale filter, only where this frame's correspondences had the parallax it needs
-        if depth is not None and (corr is None or not wide_enough(corr, motion.T_ref_cur[:3, :3], self.K,
-                                                                  self.config.scale)):  # fmt: skip
+        if motion.method not in _MEASURED or not motion.scale_source.in_units:
             return None
         with clock.stage("mono_depth"):
             backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
             consistent = fb_inconsistency_px(backward, validate=False) < self.config.keypoints.fb_threshold_px
-            if depth is None:
-                return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
-            return carried_depth(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur, self.config.scale)
+            return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
 
     @staticmethod
     def check_order(state: TrackerState, frame_index: int) -> None:

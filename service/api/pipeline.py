@@ -172,7 +172,8 @@ class FramePipeline:
 
         state = self._states.get(session_id)
         if state is not None:
-            for array in (state.image_ref_work, state.tracker.depth_ref_hw, state.tracker.mono_depth_ref_hw):
+            t = state.tracker
+            for array in (state.image_ref_work, t.depth_ref_hw, t.mono_depth_ref_hw, t.scale_depth_ref_hw):
                 add(array)
         built = self._pipelines.get(session_id)
         if built is not None:

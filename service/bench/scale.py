@@ -10,7 +10,7 @@ length ``g_k``:
 * the relative scale's step error ``log(s_rel,k / s_k−1) − log(g_k / g_k−1)``: how well the last frame's
   triangulated depth carries the scale to this frame (its mean is a drift per frame);
 * the filtered scale's error ``log(s_k / g_k)``;
-* the time of the triangulation the filter needs (the tracker's ``mono_depth`` stage, median).
+* the time of the triangulation the filter needs (the tracker's ``scale_depth`` stage, median).
 """
 
 from __future__ import annotations
@@ -65,13 +65,13 @@ def _report(results: list[FrameResult], gt: dict[int, Any]) -> dict[str, Any]:
         before, g_before = by_index.get(k - 1), true_len.get(k - 1)
         if r.scale_relative is not None and before is not None and before.scale and g_before and g_before >= MIN_STEP_M:
             steps.append(np.log(r.scale_relative / before.scale) - np.log(g / g_before))
-    mono_ms = [r.timings_ms["mono_depth"] for r in results if "mono_depth" in r.timings_ms]
+    mono_ms = [r.timings_ms["scale_depth"] for r in results if "scale_depth" in r.timings_ms]
     return {
         "ate_6dof_m": ate["6dof"], "ate_7dof_m": ate["7dof"],
         "network_log_error": _stats(network, lag1=True),
         "relative_step_log_error": _stats(steps),
         "scale_log_error": _stats(filtered, lag1=True),
-        "mono_depth_ms_p50": float(np.median(mono_ms)) if mono_ms else None,
+        "scale_depth_ms_p50": float(np.median(mono_ms)) if mono_ms else None,
     }  # fmt: skip
 
 

@@ -204,7 +204,7 @@ def cmd_bench_scale(args: argparse.Namespace) -> int:
           f"relative σ {r['relative_sigma']}, network σ {r['network_sigma']} (log scale a frame)")  # fmt: skip
     for name in ("network", "filtered"):
         run = r[name]
-        ms = run["mono_depth_ms_p50"]
+        ms = run["scale_depth_ms_p50"]
         print(f"  {name}: ATE 6-DoF {run['ate_6dof_m']:.4f} m, 7-DoF {run['ate_7dof_m']:.4f} m"
               + ("" if ms is None else f"; triangulation for the filter {ms:.2f} ms/frame (median)"))  # fmt: skip
         print(f"    scale error log(s/g): {stats(run['scale_log_error'])}")

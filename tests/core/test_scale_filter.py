@@ -8,8 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dfvo_core import DfvoConfig, FrameObservation, Tracker, TrackerState, TrackingMethod
-from dfvo_core.scale import depth_pairs_for_scale, scale_from_median_ratio
+from dfvo_core import DfvoConfig, FlowPair, FrameObservation, Tracker, TrackerState, TrackingMethod
+from dfvo_core.scale import depth_pairs_for_scale, sample_depth_strided, scale_from_median_ratio
+from dfvo_core.scale_config import ScaleConfig
+from dfvo_core.scale_filter import carried_depth, filter_scale
 from dfvo_core.se3 import se3_from_rt
 from dfvo_core.synthetic import StreetScene, street_trajectory
 from dfvo_core.triangulation import depth_from_backward_flow
@@ -82,7 +84,7 @@ def test_the_filter_resumes_from_a_checkpoint(long_street: SyntheticSequence) ->
     depths, config = network_like(long_street), DfvoConfig().merged(FILTERED)
     _, straight = track(long_street, depths, config)
     state, first = track(long_street, depths, config, stop=6)
-    assert state.scale_log_var is not None and state.mono_depth_ref_hw is not None
+    assert state.scale_log_var is not None and state.scale_depth_ref_hw is not None and state.mono_depth_ref_hw is None
     resumed = TrackerState.from_bytes(state.to_bytes())
     assert resumed.scale_log_var == state.scale_log_var
     _, rest = track(long_street, depths, config, resumed, start=6)
@@ -93,7 +95,7 @@ def test_the_filter_resumes_from_a_checkpoint(long_street: SyntheticSequence) ->
 def test_a_sensor_depth_is_never_filtered(long_street: SyntheticSequence) -> None:
     config = DfvoConfig().merged({**FILTERED, "metric": {"origin": "sensor"}})
     state, results = track(long_street, long_street.depths, config, stop=5)
-    assert state.scale_log_var is None and state.mono_depth_ref_hw is None
+    assert state.scale_log_var is None and state.mono_depth_ref_hw is None and state.scale_depth_ref_hw is None
     assert all(r.scale_network is None for r in results)
 
 
@@ -130,3 +132,49 @@ def test_a_strided_triangulation_is_the_full_one_at_its_pixels(long_street: Synt
     coarse = depth_from_backward_flow(flow.backward_hw2, consistent, CAMERA.K, T, 1.0, stride=2)
     assert coarse.shape == (96, 320) and (coarse > 0).mean() > 0.3
     assert np.array_equal(coarse, full[::2, ::2])
+
+
+def test_the_filter_step_by_the_numbers() -> None:
+    cfg = ScaleConfig(relative_sigma=0.01, network_sigma=0.03, network_gate_sigma=2.0)
+    alone = filter_scale(2.0, None, 1e-4, cfg)
+    assert (alone.scale, alone.log_var, alone.relative) == (2.0, pytest.approx(9e-4), None)
+    prior_var = 1e-4 + 1e-4  # the last variance plus the carried scale's σ²
+    gain = prior_var / (prior_var + 9e-4)
+    near = filter_scale(1.02, 1.0, 1e-4, cfg)  # within the gate: the textbook update
+    assert np.log(near.scale) == pytest.approx(gain * np.log(1.02))
+    assert near.log_var == pytest.approx((1 - gain) * prior_var) and near.relative == 1.0
+    outlier = filter_scale(0.33, 1.0, 1e-4, cfg)  # a network frame at a third of the length: bounded at 2σ
+    bound = 2.0 * np.sqrt(prior_var + 9e-4)
+    assert np.log(outlier.scale) == pytest.approx(-gain * bound)
+    assert outlier.scale > 0.97  # it moves the scale by 3 %, not to a third
+
+
+def test_standing_still_keeps_the_filter(long_street: SyntheticSequence) -> None:
+    depths, config = network_like(long_street), DfvoConfig().merged(FILTERED)
+    tracker = Tracker(CAMERA, config)
+    state, _ = track(long_street, depths, config, stop=5)
+    zero = np.zeros((CAMERA.height, CAMERA.width, 2), np.float32)
+    still, r = tracker.step(state, FrameObservation(5, 5.0, FlowPair(zero, zero), depths[4]))
+    assert r.method is TrackingMethod.NO_MOTION
+    assert still.scale_log_var == state.scale_log_var and still.scale_depth_ref_hw is state.scale_depth_ref_hw
+
+
+def test_a_strided_map_is_read_at_the_nearest_pixel_it_has() -> None:
+    small = np.arange(12, dtype=np.float16).reshape(3, 4)  # every 2nd pixel of a 6x8 image
+    kp = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [2.9, 2.2], [7.0, 5.0], [6.4, 4.6]])
+    # halves to even (x 1 → column 0, x 3 → column 2); x 7 and y 5 → the last column and row, not beyond them
+    assert sample_depth_strided(small, kp, 2).tolist() == [0.0, 0.0, 2.0, 5.0, 11.0, 11.0]
+
+
+def test_depths_beyond_half_precision_are_dropped_not_infinite() -> None:
+    h, w = 8, 8
+    K = np.array([[8.0, 0.0, 3.5], [0.0, 8.0, 3.5], [0.0, 0.0, 1.0]])
+    backward = np.zeros((h, w, 2), np.float32)
+    backward[..., 0] = 1e-4  # a hair of flow for a metre to the right: every pixel 80 km away
+    backward[:4, :, 0] = 0.2  # and the top half 40 m away
+    T = se3_from_rt(np.eye(3), np.array([1.0, 0.0, 0.0]))
+    cfg = ScaleConfig(relative_min_parallax_deg=1e-6, relative_depth_stride=1)
+    assert depth_from_backward_flow(backward, np.ones((h, w), bool), K, T, 1e-6)[4:].min() > 7e4  # > float16's max
+    depth = carried_depth(backward, np.ones((h, w), bool), K, T, cfg)
+    assert depth.dtype == np.float16 and np.isfinite(depth).all()
+    assert (depth[4:] == 0).all() and np.allclose(depth[:4], 40.0, rtol=1e-3)

@@ -20,8 +20,8 @@ def test_the_filter_halves_the_frame_to_frame_scale_error_on_kitti_06(capsys: py
     r = json.loads(out.out)
     alone, filtered = r["network"], r["filtered"]
     assert r["relative_sigma"] == 0.01 and alone["network_log_error"]["n"] == 0  # alone: no filter inputs
-    assert alone["mono_depth_ms_p50"] is None and filtered["mono_depth_ms_p50"] > 0
-    # the network's own scale is the same in both runs, frame for frame (the filter only reads it)
+    assert alone["scale_depth_ms_p50"] is None and filtered["scale_depth_ms_p50"] > 0
+    # the network's own scale spreads alike in both runs (the filter reads it and does not change it)
     assert filtered["network_log_error"]["std"] == pytest.approx(alone["scale_log_error"]["std"], rel=0.05)
     steps = filtered["relative_step_log_error"]
     assert steps["n"] >= 40 and abs(steps["mean"]) < 0.003 and steps["std"] < 0.02

@@ -137,7 +137,7 @@ def test_a_strided_triangulation_is_the_full_one_at_its_pixels(long_street: Synt
 def test_the_filter_step_by_the_numbers() -> None:
     cfg = ScaleConfig(relative_sigma=0.01, network_sigma=0.03, network_gate_sigma=2.0)
     alone = filter_scale(2.0, None, 1e-4, cfg)
-    assert (alone.scale, alone.log_var, alone.relative) == (2.0, pytest.approx(9e-4), None)
+    assert alone.scale == 2.0 and alone.log_var == pytest.approx(9e-4) and alone.relative is None
     prior_var = 1e-4 + 1e-4  # the last variance plus the carried scale's σ²
     gain = prior_var / (prior_var + 9e-4)
     near = filter_scale(1.02, 1.0, 1e-4, cfg)  # within the gate: the textbook update

@@ -169,6 +169,8 @@ class FrameResult:
             "parallax_px": self.parallax_px,
             "scale_confidence": self.scale_confidence,
             "ground_height_m": self.ground_height_m,
+            "scale_network": self.scale_network,
+            "scale_relative": self.scale_relative,
             "revisited_keyframe": self.revisited_keyframe,
             "reason": self.reason,
         }

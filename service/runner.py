@@ -180,8 +180,6 @@ def result_to_json(r: FrameResult) -> dict[str, Any]:
         "state": str(r.state),
         "scale": r.scale,
         "scale_source": str(r.scale_source),
-        "scale_network": r.scale_network,
-        "scale_relative": r.scale_relative,
         "metric": r.metric,
         "metric_verdict": None if r.metric_verdict is None else str(r.metric_verdict),
         **r.diagnostics(),

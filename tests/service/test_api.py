@@ -93,6 +93,11 @@ def test_session_lifecycle_and_frames(store: SessionStore, stereo_frames: list[t
         # (too few frames have seen the ground: dfvo_core.metric_check)
         assert results[2]["scale_source"] == "depth" and results[2]["metric_verdict"] == "uncertain"
         assert not results[2]["metric"] and 0 < results[2]["diagnostics"]["scale_confidence"] < 1
+        # the network's scale went through the scale filter: both its inputs are in the answer, and stored
+        d2 = results[2]["diagnostics"]
+        assert d2["scale_network"] > 0 and d2["scale_relative"] > 0
+        stored = c.get(f"/sessions/{sid}/trajectory").json()[2]["diagnostics"]
+        assert (stored["scale_network"], stored["scale_relative"]) == (d2["scale_network"], d2["scale_relative"])
         again = post_png(c, sid, 2, stereo_frames[2][0])
         assert again["replayed"] and again["pose"] == results[2]["pose"]
         same = {k: v for k, v in again.items() if k not in ("timings_ms", "replayed")}

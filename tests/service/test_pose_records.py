@@ -84,3 +84,19 @@ def test_the_revisited_keyframe_round_trips_and_version_6_still_reads() -> None:
     body = PoseRecord.from_compact("s1", v6).result
     assert body["keyframe"] and body["revisions"] == [] and body["diagnostics"]["revisited_keyframe"] is None
     assert body["method"] == "essential" and body["diagnostics"]["reason"].startswith("essential")
+
+
+def test_the_scale_filters_inputs_round_trip_and_version_7_still_reads() -> None:
+    from dataclasses import replace
+
+    r = replace(_result(), scale=1.19, scale_source=ScaleSource.DEPTH, scale_network=1.25, scale_relative=1.18)
+    record = PoseRecord.of_result("s1", r)
+    d = PoseRecord.from_compact("s1", record.to_compact()).result["diagnostics"]
+    assert d["scale_network"] == 1.25 and d["scale_relative"] == 1.18
+    assert record.result["diagnostics"]["scale_network"] == 1.25  # the answer carries them as well
+    T = np.eye(4)[:3].ravel().tolist()
+    v7 = _LAYOUTS[7].pack(7, 4, 0.5, *T, *T, 0.8, 1.0, 10.0, 12.0, 0.5, 2.0, 1.1, 0.9, 1.6, 42.0,
+                          2000, 900, 880, 0, 600, 0, 1, 0, 3, 1, 0, -1) + b"essential: GRIC E 10 < H 12"  # fmt: skip
+    old = PoseRecord.from_compact("s1", v7).result
+    assert old["diagnostics"]["scale_network"] is None and old["diagnostics"]["scale_relative"] is None
+    assert old["diagnostics"]["ground_height_m"] == 1.6 and old["timings_ms"] == {"pipeline": 42.0}

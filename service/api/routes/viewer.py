@@ -62,6 +62,7 @@ def pose_event(record: PoseRecord) -> dict[str, Any]:
         "tracking_state": r["tracking_state"], "method": r["method"], "scale": r["scale"],
         "scale_source": r["scale_source"], "metric": r["metric"], "metric_verdict": r.get("metric_verdict"),
         "scale_confidence": d.get("scale_confidence"), "ground_height_m": d.get("ground_height_m"),
+        "scale_network": d.get("scale_network"), "scale_relative": d.get("scale_relative"),
         "inliers": {k: d.get(k) for k in ("correspondences", "essential_inliers", "pnp_inliers", "scale_inliers")},
         "pipeline_ms": r["timings_ms"].get("pipeline"), "reason": d.get("reason"),
         "keyframe": bool(r.get("keyframe")), "revisions": r.get("revisions") or [],

@@ -248,7 +248,9 @@
       ["frame", `${f.frame_index}${f.timestamp === null ? "" : ` (t = ${fmt(f.timestamp)} s)`}`],
       ["state", f.tracking_state], ["method", f.method],
       ["position (m)", f.position.map((v) => fmt(v)).join(", ")],
-      ["scale", `${fmt(f.scale, 4)} from ${f.scale_source}${f.metric ? " (metric)" : ""}`],
+      ["scale", `${fmt(f.scale, 4)} from ${f.scale_source}${f.metric ? " (metric)" : ""}`
+        + (f.scale_network === null || f.scale_network === undefined ? ""
+          : `; the network ${fmt(f.scale_network, 4)}, carried ${fmt(f.scale_relative, 4)}`)],
       ["metres?", f.metric_verdict
         ? `${f.metric_verdict} (confidence ${fmt(f.scale_confidence, 2)}; ground ${f.ground_height_m === null || f.ground_height_m === undefined ? "not seen" : `${fmt(f.ground_height_m, 2)} m below`})`
         : "–"],

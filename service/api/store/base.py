@@ -166,20 +166,23 @@ def _result_of_compact(session_id: str, data: bytes) -> dict[str, Any]:
     }  # fmt: skip
 
 
-_COMPACT_VERSION = 7
+_COMPACT_VERSION = 8
 # version, frame index, timestamp, 24 pose values, scale, the float diagnostics (and the pipeline's ms),
 # 5 counts, 4 enum bytes (the last: bit 0 metric, bits 1–2 the session's metric verdict); from version 6
 # a keyframe byte and the number of revisions that follow the layout (each a frame index and 12 float64); from
-# version 7 the older keyframe the local map returned to (int32, -1: none)
+# version 7 the older keyframe the local map returned to (int32, -1: none); from version 8 the scale filter's
+# two inputs among the floats
 _FLOATS = ("median_flow_px", "gric_e", "gric_h", "t_sigma_deg", "parallax_px", "evidence_cost")
-_FLOATS_NOW = (*_FLOATS, "scale_confidence", "ground_height_m")
+_FLOATS_V5 = (*_FLOATS, "scale_confidence", "ground_height_m")
+_FLOATS_NOW = (*_FLOATS_V5, "scale_network", "scale_relative")
 _COUNTS = ("correspondences", "essential_inliers", "cheirality", "pnp_inliers", "scale_inliers")
 _FLOAT_NAMES = {
     2: _FLOATS[:3],  # records written before the direction evidence
     3: _FLOATS,  # before the pipeline's time
     4: (*_FLOATS, "pipeline_ms"),  # before the evidence for the metres
-    5: (*_FLOATS_NOW, "pipeline_ms"),  # before the local map
-    6: (*_FLOATS_NOW, "pipeline_ms"),  # before the map returned to older keyframes
+    5: (*_FLOATS_V5, "pipeline_ms"),  # before the local map
+    6: (*_FLOATS_V5, "pipeline_ms"),  # before the map returned to older keyframes
+    7: (*_FLOATS_V5, "pipeline_ms"),  # before the scale filter's inputs
     _COMPACT_VERSION: (*_FLOATS_NOW, "pipeline_ms"),
 }
 _LAYOUTS = {v: struct.Struct(f"<Bqd24d{1 + len(names)}d{len(_COUNTS)}i4B" + ("BH" if v >= 6 else "")

@@ -380,6 +380,28 @@ def test_restart_and_replicas_continue_the_same_trajectory(
                    for f, s in zip(front, straight, strict=True))  # fmt: skip
 
 
+def test_a_network_sessions_scale_filter_resumes_from_redis(
+    redis_url: str, stereo_frames: list[tuple[bytes, bytes]]
+) -> None:
+    """With the depth network the scale filter runs, and its state (the carried depth, the variance) is part
+    of the checkpoint: a new process and a second replica give the same poses as one process straight through."""
+    from service.api.store.redis_store import RedisStore
+
+    with client_for(RedisStore(redis_url)) as c:
+        sid = c.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        straight = [post_png(c, sid, k, left) for k, (left, _) in enumerate(stereo_frames)]
+    assert all(a["diagnostics"]["scale_relative"] is not None for a in straight[2:])  # the filter ran
+    with client_for(RedisStore(redis_url)) as first:
+        sid2 = first.post("/sessions", json={"camera": CAMERA}).json()["id"]
+        for k in range(4):
+            post_png(first, sid2, k, stereo_frames[k][0])
+    with client_for(RedisStore(redis_url)) as a, client_for(RedisStore(redis_url)) as b:
+        resumed = [post_png(a if k % 2 else b, sid2, k, stereo_frames[k][0]) for k in range(4, 8)]
+    for s, r in zip(straight[4:], resumed, strict=True):
+        assert s["pose"]["T_w_c"] == r["pose"]["T_w_c"] and s["scale"] == r["scale"]  # bit for bit
+        assert s["diagnostics"]["scale_relative"] == r["diagnostics"]["scale_relative"]
+
+
 def test_dead_redis_is_a_503_and_readyz_says_so(stereo_frames: list[tuple[bytes, bytes]]) -> None:
     from service.api.store.redis_store import RedisStore
 

@@ -18,6 +18,7 @@ from dfvo_core.types import Correspondences, FlowPair
 
 __all__ = [
     "Selection",
+    "backward_consistent",
     "fb_inconsistency_px",
     "select_correspondences",
     "select_global_best_n",
@@ -48,24 +49,33 @@ def check_flow_pair(flow: FlowPair) -> tuple[int, int]:
     return fwd.shape[0], fwd.shape[1]
 
 
-def fb_inconsistency_px(flow: FlowPair, *, validate: bool = True) -> F32:
+def fb_inconsistency_px(flow: FlowPair, *, validate: bool = True, stride: int = 1) -> F32:
     """(H,W) ``‖F_fwd(p) + F_bwd(p + F_fwd(p))‖`` in pixels; +inf where ``p + F_fwd(p)`` leaves the image.
 
     The backward flow is sampled bilinearly at pixel-centre coordinates (``align_corners=True``
     semantics). Unlike the reference, which zero-pads and so lets small flows leaving the image pass,
     out-of-image targets are excluded explicitly. ``validate=False``: the caller has already passed the
-    pair through :func:`check_flow_pair` (it costs a pass over both maps).
+    pair through :func:`check_flow_pair` (it costs a pass over both maps). ``stride`` > 1: only at every
+    stride-th pixel of every stride-th row, a (⌈H/stride⌉, ⌈W/stride⌉) map of the same values.
     """
     h, w = check_flow_pair(flow) if validate else flow.forward_hw2.shape[:2]
-    fwd = np.ascontiguousarray(flow.forward_hw2, dtype=np.float32)
+    fwd = np.ascontiguousarray(flow.forward_hw2[::stride, ::stride], dtype=np.float32)
     bwd = np.ascontiguousarray(flow.backward_hw2, dtype=np.float32)
-    target = _pixel_grid(h, w) + fwd  # (H,W,2) q = p + F_fwd(p)
+    target = np.ascontiguousarray(_pixel_grid(h, w)[::stride, ::stride]) + fwd  # q = p + F_fwd(p)
     bwd_at_q = cv2.remap(bwd, target, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     d = cv2.add(fwd, bwd_at_q)
     diff = np.asarray(cv2.magnitude(d[..., 0], d[..., 1]), dtype=np.float32)
     inside = cv2.inRange(target, (0.0, 0.0), (w - 1.0, h - 1.0))
     diff[inside == 0] = np.inf
     return diff
+
+
+def backward_consistent(flow: FlowPair, threshold_px: float, stride: int = 1) -> NDArray[np.bool_]:
+    """(H,W) (or strided, see :func:`fb_inconsistency_px`) whether each cur pixel's backward flow is consistent
+    with the forward flow it lands on (the cur-frame pixels a triangulation or a new map point may use)."""
+    reverse = FlowPair(flow.backward_hw2, flow.forward_hw2)
+    consistent: NDArray[np.bool_] = fb_inconsistency_px(reverse, validate=False, stride=stride) < threshold_px
+    return consistent
 
 
 @lru_cache(maxsize=8)

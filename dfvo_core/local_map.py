@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from dfvo_core.bundle import adjust_bundle
 from dfvo_core.config import MapConfig
-from dfvo_core.correspondences import fb_inconsistency_px
+from dfvo_core.correspondences import backward_consistent
 from dfvo_core.errors import StateError
 from dfvo_core.frames import to_gray
 from dfvo_core.revisit import KeyframeArchive, Revisit, find_revisit
@@ -171,8 +171,7 @@ class LocalMap:
         # new points where the frame has too few tracks, from its depth
         consistent = None
         if flow is not None and cfg.seed_fb_threshold_px is not None:
-            backward = FlowPair(flow.backward_hw2, flow.forward_hw2)
-            consistent = fb_inconsistency_px(backward, validate=False) < cfg.seed_fb_threshold_px
+            consistent = backward_consistent(flow, cfg.seed_fb_threshold_px)
         gray = to_gray(image_hw)
         strength = seed_strength(gray, depth_hw, edge_margin_px=cfg.seed_edge_margin_px)  # shared with the archive
         seeds = seed_pixels(image_hw, depth_hw, uv[alive], cfg.grid, cfg.points_per_cell,

@@ -85,7 +85,8 @@ def wide_enough(corr: Correspondences, R_ref_cur: F64, K: F64, config: ScaleConf
 def carried_depth(backward_hw2: NDArray[np.float32], consistent_hw: NDArray[np.bool_], K: F64, T_ref_cur: F64,
                   config: ScaleConfig) -> NDArray[np.float16]:  # fmt: skip
     """This frame's depth for the next frame's carried scale: triangulated at every ``relative_depth_stride``-th
-    pixel, in half precision (0.05 %), for the time and the bytes of a session's checkpoint."""
+    pixel (``consistent_hw`` given at those pixels), in half precision (0.05 %), for the time and the bytes of
+    a session's checkpoint."""
     depth = depth_from_backward_flow(backward_hw2, consistent_hw, K, T_ref_cur, config.relative_min_parallax_deg,
                                      config.relative_depth_stride)  # fmt: skip
     depth[depth > F16_MAX] = 0.0  # beyond float16 (a unit translation of millimetres): no depth, not infinity

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from dfvo_core.camera import Intrinsics
 from dfvo_core.choice import Motion, choose_against_rotation, choose_with_essential
 from dfvo_core.config import DepthOrigin, DfvoConfig, ModelChoice, TrackingMode
-from dfvo_core.correspondences import check_flow_pair, fb_inconsistency_px, select_correspondences
+from dfvo_core.correspondences import backward_consistent, check_flow_pair, select_correspondences
 from dfvo_core.depth import valid_depth
 from dfvo_core.errors import FrameOrderError, InvalidInputError
 from dfvo_core.essential import EssentialResult, pose_from_essential
@@ -339,9 +339,9 @@ class Tracker:
                 or not wide_enough(corr, motion.T_ref_cur[:3, :3], self.K, self.config.scale)):  # fmt: skip
             return None
         with clock.stage("scale_depth"):
-            backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
-            consistent = fb_inconsistency_px(backward, validate=False) < self.config.keypoints.fb_threshold_px
-            return carried_depth(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur, self.config.scale)
+            cfg = self.config.scale
+            consistent = backward_consistent(obs.flow, self.config.keypoints.fb_threshold_px, cfg.relative_depth_stride)
+            return carried_depth(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur, cfg)
 
     def _mono_depth(
         self,
@@ -359,8 +359,7 @@ class Tracker:
         if motion.method not in _MEASURED or not motion.scale_source.in_units:
             return None
         with clock.stage("mono_depth"):
-            backward = FlowPair(obs.flow.backward_hw2, obs.flow.forward_hw2)
-            consistent = fb_inconsistency_px(backward, validate=False) < self.config.keypoints.fb_threshold_px
+            consistent = backward_consistent(obs.flow, self.config.keypoints.fb_threshold_px)
             return depth_from_backward_flow(obs.flow.backward_hw2, consistent, self.K, motion.T_ref_cur)
 
     @staticmethod

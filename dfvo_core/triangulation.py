@@ -66,10 +66,11 @@ def depth_from_backward_flow(
 
     Used without a depth sensor: the map carries the trajectory's (relative) scale to the next frame.
     Pixels whose rays meet at less than ``min_parallax_deg`` are left 0 (their depth is mostly noise).
-    ``stride`` > 1: only every stride-th pixel of every stride-th row, as a (⌈H/stride⌉, ⌈W/stride⌉) map.
+    ``stride`` > 1: only every stride-th pixel of every stride-th row, as a (⌈H/stride⌉, ⌈W/stride⌉) map, and
+    ``consistent_hw`` is given at those pixels only (:func:`dfvo_core.correspondences.backward_consistent`).
     """
-    ys, xs = np.nonzero(consistent_hw[::stride, ::stride])
-    h, w = consistent_hw[::stride, ::stride].shape
+    ys, xs = np.nonzero(consistent_hw)
+    h, w = consistent_hw.shape
     out_ys, out_xs = ys, xs
     ys, xs = ys * stride, xs * stride
     kp_cur = np.column_stack([xs, ys]).astype(np.float64)

@@ -129,7 +129,7 @@ def test_a_strided_triangulation_is_the_full_one_at_its_pixels(long_street: Synt
     flow, T = long_street.flow(3), long_street.T_ref_cur(3)
     consistent = np.ones(flow.backward_hw2.shape[:2], bool)
     full = depth_from_backward_flow(flow.backward_hw2, consistent, CAMERA.K, T, 1.0)
-    coarse = depth_from_backward_flow(flow.backward_hw2, consistent, CAMERA.K, T, 1.0, stride=2)
+    coarse = depth_from_backward_flow(flow.backward_hw2, consistent[::2, ::2], CAMERA.K, T, 1.0, stride=2)
     assert coarse.shape == (96, 320) and (coarse > 0).mean() > 0.3
     assert np.array_equal(coarse, full[::2, ::2])
 

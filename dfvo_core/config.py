@@ -124,6 +124,7 @@ class GricSigma(StrEnum):
     FIXED = "fixed"
     AUTO = "auto"
     AUTO_WITHOUT_DEPTH = "auto_without_depth"
+    AUTO_WITHOUT_SENSOR_DEPTH = "auto_without_sensor_depth"
 
 
 class EssentialConfig(_Frozen):
@@ -139,8 +140,9 @@ class EssentialConfig(_Frozen):
     validity: ValidityMethod = ValidityMethod.GRIC
     gric_sigma_px: float = Field(0.8, gt=0.0, description="GRIC noise σ (the reference's fixed value), or its cap")
     gric_sigma: GricSigma = Field(
-        GricSigma.AUTO_WITHOUT_DEPTH,
-        description="fixed σ, σ estimated from the E residuals, or estimated only when PnP has no depth (ours)",
+        GricSigma.AUTO_WITHOUT_SENSOR_DEPTH,
+        description="fixed σ, σ estimated from the E residuals, estimated only when PnP has no depth, or "
+        "estimated unless PnP has a sensor's depth (ours)",
     )
     gric_sigma_min_px: float = Field(0.1, gt=0.0)
     homography_threshold_px: float = Field(1.0, gt=0.0)

@@ -12,7 +12,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dfvo_core.config import EssentialConfig, EssentialMethod, GricSigma, HomographyMethod, ValidityMethod
+from dfvo_core.config import (
+    DepthOrigin,
+    EssentialConfig,
+    EssentialMethod,
+    GricSigma,
+    HomographyMethod,
+    ValidityMethod,
+)
 from dfvo_core.model_selection import (
     fundamental_from_essential,
     gric,
@@ -66,26 +73,36 @@ def _find_essential(kp_cur: F64, kp_ref: F64, K: F64, config: EssentialConfig) -
     return E[:3].astype(np.float64), mask.ravel().astype(bool)
 
 
-def gric_sigma_px(e_sq: F64, config: EssentialConfig, has_depth_fallback: bool) -> float:
+def gric_sigma_px(e_sq: F64, config: EssentialConfig, fallback_depth: DepthOrigin | None) -> float:
     """Noise level σ for GRIC: the reference's fixed 0.8 px, or a robust estimate from the E residuals.
 
     Torr's GRIC assumes σ is known. With accurate flow (σ ≈ 0.05 px at 640x192) a fixed 0.8 px makes a
-    homography win on clearly translating frames. When PnP on metric depth can take over, that caution
-    pays (measured on TUM fr1/xyz: small-baseline E is worse than PnP), so by default σ is estimated,
-    ``1.4826·median|e|`` clipped to ``[gric_sigma_min_px, gric_sigma_px]``, only when there is no depth.
+    homography win on clearly translating frames. Where PnP on a sensor's metric depth can take over, that
+    caution pays (small-baseline E is worse than PnP on exact depth: the synthetic hand-held scenes, TUM
+    fr1/xyz). On a depth network's it does not: its errors tilt PnP's translation more than a small
+    baseline tilts E's direction (KITTI 07 starting off, the VAMR checkerboard; README: How the tracker
+    chooses its model). So by default σ is estimated, ``1.4826·median|e|`` clipped to
+    ``[gric_sigma_min_px, gric_sigma_px]``, unless ``fallback_depth`` (the depth PnP would use; None: none)
+    is a sensor's; ``auto_without_depth`` keeps it fixed for any depth, as before.
     """
     mode = config.gric_sigma
-    if mode is GricSigma.FIXED or (mode is GricSigma.AUTO_WITHOUT_DEPTH and has_depth_fallback):
+    fixed = mode is GricSigma.FIXED or (
+        fallback_depth is not None
+        and (mode is GricSigma.AUTO_WITHOUT_DEPTH
+             or (mode is GricSigma.AUTO_WITHOUT_SENSOR_DEPTH and fallback_depth is DepthOrigin.SENSOR))
+    )  # fmt: skip
+    if fixed:
         return config.gric_sigma_px
     sigma = 1.4826 * float(np.sqrt(np.median(e_sq)))
     return float(np.clip(sigma, config.gric_sigma_min_px, config.gric_sigma_px))
 
 
 def _gric_scores(
-    E: F64, H: F64 | None, e_sq: F64, corr: Correspondences, config: EssentialConfig, has_depth_fallback: bool
+    E: F64, H: F64 | None, e_sq: F64, corr: Correspondences, config: EssentialConfig,
+    fallback_depth: DepthOrigin | None,
 ) -> tuple[float, float]:
     """(GRIC of E, of H) over all correspondences; ``e_sq``: their squared Sampson distances to E."""
-    sigma = gric_sigma_px(e_sq, config, has_depth_fallback)
+    sigma = gric_sigma_px(e_sq, config, fallback_depth)
     gric_e = gric(e_sq, sigma, d=3, k=5)
     if H is None:
         return gric_e, float("inf")
@@ -125,10 +142,11 @@ def pose_from_essential(
     K: F64,
     config: EssentialConfig,
     rng: np.random.Generator,
-    has_depth_fallback: bool = False,
+    fallback_depth: DepthOrigin | None = None,
 ) -> EssentialResult:
     """Estimate ``T_ref_cur`` up to scale. ``rng`` shuffles the points between repeated runs;
-    ``has_depth_fallback`` says whether PnP on metric depth could take over (it sets GRIC's σ)."""
+    ``fallback_depth`` says where the metric depth comes from that PnP could take over with (None: no such
+    depth); it sets GRIC's σ."""
     n = len(corr)
     none_mask = np.zeros(n, dtype=bool)
 
@@ -163,7 +181,7 @@ def pose_from_essential(
         mask[order] = mask_shuffled
         e_sq = sampson_sq(fundamental_from_essential(E, K), corr.kp_cur_n2, corr.kp_ref_n2)
         if config.validity is ValidityMethod.GRIC:
-            scores = _gric_scores(E, H, e_sq, corr, config, has_depth_fallback)
+            scores = _gric_scores(E, H, e_sq, corr, config, fallback_depth)
             valid_runs += scores[1] > scores[0]
         elif config.validity is ValidityMethod.FLOW:
             mean_flow = float(np.linalg.norm(corr.kp_cur_n2 - corr.kp_ref_n2, axis=1).mean())

@@ -121,13 +121,10 @@ class Tracker:
         if mode is not TrackingMode.PNP:
             metric_pnp = mode is not TrackingMode.ESSENTIAL and state.depth_ref_hw is not None
             with clock.stage("essential"):
-                ess = pose_from_essential(corr, self.K, self.config.essential, rng, metric_pnp)
-            counts.update(
-                num_essential_inliers=ess.num_inliers,
-                num_cheirality=ess.num_cheirality,
-                gric_e=ess.gric_e,
-                gric_h=ess.gric_h,
-            )
+                ess = pose_from_essential(corr, self.K, self.config.essential, rng,
+                                          self.config.metric.origin if metric_pnp else None)  # fmt: skip
+            counts.update(num_essential_inliers=ess.num_inliers, num_cheirality=ess.num_cheirality,
+                          gric_e=ess.gric_e, gric_h=ess.gric_h)  # fmt: skip
             if ess.evidence is not None:
                 counts.update(t_sigma_deg=ess.evidence.t_sigma_deg, parallax_px=ess.evidence.parallax_px)
             reason = ess.failure

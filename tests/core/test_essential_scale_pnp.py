@@ -2,8 +2,10 @@ import numpy as np
 import pytest
 
 from dfvo_core.config import (
+    DepthOrigin,
     EssentialConfig,
     EssentialMethod,
+    GricSigma,
     KeypointConfig,
     PnPConfig,
     PnPSolver,
@@ -134,6 +136,38 @@ def test_essential_with_too_few_points_is_a_value() -> None:
     c = Correspondences(np.zeros((5, 2)), np.ones((5, 2)), np.zeros(5))
     res = pose_from_essential(c, np.eye(3), EssentialConfig(), np.random.default_rng(0))
     assert res.failure is not None and "too few" in res.failure
+
+
+def test_gric_sigma_is_fixed_only_where_pnp_has_a_sensors_depth() -> None:
+    """A frame starting off (8 cm forward, 4–40 m deep, 0.05 px noise): under the fixed 0.8 px σ GRIC takes
+    the parallax for noise and prefers a homography; σ estimated from the residuals sees the translation.
+    By default σ is fixed only where PnP would run on a sensor's depth, not on a network's."""
+    import cv2
+
+    K = np.array([[370.0, 0, 320], [0, 368, 96], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    X_ref = rng.uniform([-10, -3, 4], [10, 3, 40], (2000, 3))
+    R_cur_ref, t_cur_ref = cv2.Rodrigues(np.array([0.002, 0.01, 0.0]))[0], np.array([0.0, 0.0, -0.08])
+
+    def project(X: np.ndarray) -> np.ndarray:
+        p = X @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    ref, cur = project(X_ref), project(X_ref @ R_cur_ref.T + t_cur_ref)
+    inside = np.all((ref > 0) & (ref < (640, 192)) & (cur > 0) & (cur < (640, 192)), axis=1)
+    corr = Correspondences(ref[inside], cur[inside] + rng.normal(0, 0.05, (int(inside.sum()), 2)),
+                           np.zeros(int(inside.sum())))
+
+    def failure(config: EssentialConfig, fallback: DepthOrigin | None) -> str | None:
+        return pose_from_essential(corr, K, config, np.random.default_rng(0), fallback).failure
+
+    default = EssentialConfig()
+    assert default.gric_sigma is GricSigma.AUTO_WITHOUT_SENSOR_DEPTH
+    assert failure(default, None) is None and failure(default, DepthOrigin.NETWORK) is None
+    assert failure(default, DepthOrigin.SENSOR) == "GRIC prefers a homography"
+    assert failure(EssentialConfig(gric_sigma=GricSigma.FIXED), None) == "GRIC prefers a homography"
+    before = EssentialConfig(gric_sigma=GricSigma.AUTO_WITHOUT_DEPTH)
+    assert failure(before, DepthOrigin.NETWORK) == "GRIC prefers a homography" and failure(before, None) is None
 
 
 def test_rotation_only_fit() -> None:
